@@ -209,7 +209,7 @@ def _run_current_position(
         out[k, 0] = state[S_I]
         out[k, 1] = x_meas
         out[k, 2] = state[S_P]
-        _plant_substeps(state, cfg, i_ref, a_pa_per_m2, b_pa_per_m)
+        _plant_substeps(state, cfg, i_ref, cfg.current_limit_a, a_pa_per_m2, b_pa_per_m)
 
 
 @njit(cache=True)
@@ -234,7 +234,7 @@ def _run_position_pressure(
         out[k, 1] = x_meas
         out[k, 2] = state[S_P]
         i_ref = position_step(coef, mem, x_ref_m[k] - x_meas, 0.0, cfg.m_current_limit_a)
-        _plant_substeps(state, cfg, i_ref, a_pa_per_m2, b_pa_per_m)
+        _plant_substeps(state, cfg, i_ref, cfg.current_limit_a, a_pa_per_m2, b_pa_per_m)
 
 
 def _record(

@@ -27,7 +27,31 @@ from core.estimator import RLS_STATE_SIZE, rls_update
 from core.planner import plan_step
 from core.position_loop import position_step
 from core.pressure_map import invert_map_m, static_pressure_pa
-from core.telemetry import ZONE_DEAD, ZONE_OPERATIVE
+from core.supervisor import (
+    FAULT_MAP,
+    FAULT_POSITION,
+    FAULT_PRESSURE,
+    SUP_FAULT,
+    SUP_GOOD,
+    SUP_ILIM,
+    SUP_OBS,
+    SUP_PFORCE,
+    SUP_STATE_SIZE,
+    SUP_XBAD,
+    SupervisorConfig,
+    check_consistency,
+    check_current,
+    check_position,
+    check_pressure,
+    check_reference,
+    note_map_change,
+    observe_force,
+    read_pressure,
+    release_map_change,
+    track_good_estimates,
+    update_faults,
+)
+from core.telemetry import COLUMN_INDEX, ZONE_DEAD, ZONE_OPERATIVE
 
 __all__ = [
     "PLANT_SUBSTEPS",
@@ -86,8 +110,13 @@ S_DPID_I = S_XH_MODEL + 1
 S_DPID_D, S_DPID_E = S_DPID_I + 1, S_DPID_I + 2
 S_DPID_U, S_DPID_SAT = S_DPID_I + 3, S_DPID_I + 4
 S_MODE = S_DPID_SAT + 1
+S_SUP = S_MODE + 1  # SUP_STATE_SIZE slots: the fault supervisor (core.supervisor)
 #: Length of the state vector.
-STATE_SIZE = S_MODE + 1
+STATE_SIZE = S_SUP + SUP_STATE_SIZE
+# Telemetry columns written beyond the first fourteen.
+_C_P_TRUE = COLUMN_INDEX["p_true_bar"]
+_C_RESIDUAL = COLUMN_INDEX["force_residual_bar"]
+_C_FAULT = COLUMN_INDEX["fault"]
 
 
 class KernelConfig(NamedTuple):
@@ -107,7 +136,7 @@ class KernelConfig(NamedTuple):
     hysteresis_m: float
     lag_alpha: float  # 1 - exp(-dt_plant / T_i)
     current_alpha: float  # 1 - exp(-dt_plant * w_i)
-    current_limit_a: float
+    current_limit_a: float  # the drive's limit (the kernel takes it per tick, for faults)
     p_quantum_pa: float
     x_quantum_m: float
     m_mass_kg: float
@@ -134,6 +163,7 @@ class KernelConfig(NamedTuple):
     p_on_pa: float
     p_off_pa: float
     est_enabled: float
+    est_information0: float  # information the estimator restarts from on a map change
     est_mu: float
     est_floor: float
     est_deadband_bar: float
@@ -164,10 +194,15 @@ def _quantise(value: float, quantum: float) -> float:
 
 @njit(cache=True)
 def _plant_substeps(
-    state: np.ndarray, cfg: KernelConfig, i_ref_a: float, a_pa_per_m2: float, b_pa_per_m: float
+    state: np.ndarray,
+    cfg: KernelConfig,
+    i_ref_a: float,
+    limit: float,
+    a_pa_per_m2: float,
+    b_pa_per_m: float,
 ) -> None:
-    """Integrate eq. (1) with the current loop, play and hydraulic lag, in place."""
-    limit = cfg.current_limit_a
+    """Integrate eq. (1) with the current loop (limited to ``limit``, A), play and
+    hydraulic lag, in place."""
     i_cmd = min(max(i_ref_a, -limit), limit)
     x = state[S_X]
     v = state[S_V]
@@ -324,6 +359,15 @@ def _hybrid(
         state[S_MODE] = 0.0
     if state[S_MODE] > 0.0:
         return _pressure_loop(state, cfg, p_ref_pa, p_meas_pa, x_meas_m, a_si, b_si)
+    return _position_on_map(state, cfg, p_ref_pa, a_si, b_si)
+
+
+@njit(cache=True)
+def _position_on_map(
+    state: np.ndarray, cfg: KernelConfig, p_ref_pa: float, a_si: float, b_si: float
+) -> float:
+    """Position control on the map estimate: the target where the map gives ``p_ref``,
+    m; the pressure correction rests (hybrid's first phase, the pressure-fault mode)."""
     state[S_CORR_INT] = 0.0
     state[S_CORR] = 0.0
     state[S_LEAD] = 0.0
@@ -335,6 +379,7 @@ def _hybrid(
 def advance(
     state: np.ndarray,
     cfg: KernelConfig,
+    scfg: SupervisorConfig,
     pid_coef: np.ndarray,
     p_ref_pa: np.ndarray,
     i_open_loop_a: np.ndarray,
@@ -342,6 +387,9 @@ def advance(
     b_true_pa_per_m: np.ndarray,
     noise_p_pa: np.ndarray,
     noise_x_m: np.ndarray,
+    p_offset_pa: np.ndarray,
+    p_stuck: np.ndarray,
+    i_limit_a: np.ndarray,
     out: np.ndarray,
 ) -> None:
     """Advance the closed loop by ``len(p_ref_pa)`` pressure-loop ticks, in place.
@@ -352,6 +400,8 @@ def advance(
         Plant and controller state; updated in place.
     cfg : KernelConfig
         Plant truth, controller model and gains.
+    scfg : SupervisorConfig
+        Thresholds of the fault supervisor (:mod:`core.supervisor`).
     pid_coef : ndarray
         :meth:`core.position_loop.PositionController.coefficients`.
     p_ref_pa : ndarray, shape (n,)
@@ -363,7 +413,13 @@ def advance(
     noise_p_pa : ndarray, shape (n,)
         Pressure-sensor noise per pressure tick, Pa.
     noise_x_m : ndarray, shape (n * POSITION_SUBSTEPS,)
-        Position-sensor noise per position tick, m.
+        Position-sensor noise (and injected offset) per position tick, m.
+    p_offset_pa : ndarray, shape (n,)
+        Injected pressure-sensor error per pressure tick, Pa (NaN: no reading).
+    p_stuck : ndarray, shape (n,)
+        1.0 where the pressure sensor's output is frozen.
+    i_limit_a : ndarray, shape (n,)
+        The drive's current limit per pressure tick, A (the plant's, or a fault's).
     out : ndarray, shape (n, len(COLUMNS))
         Telemetry rows, written in the units of :data:`core.telemetry.COLUMNS`.
     """
@@ -371,16 +427,47 @@ def advance(
     plan = state[S_PLAN : S_PLAN + 3]
     pid_mem = state[S_PID : S_PID + 6]
     rls = state[S_RLS : S_RLS + RLS_STATE_SIZE]
-    drive = cfg.planning_force_n
+    sup = state[S_SUP : S_SUP + SUP_STATE_SIZE]
     for k in range(n):
-        p_ref = p_ref_pa[k]
-        p_meas = _quantise(state[S_P] + noise_p_pa[k], cfg.p_quantum_pa)
+        p_ref = check_reference(sup, scfg, p_ref_pa[k])
+        p_true0 = state[S_P]
         i_meas = state[S_I]
+        x_meas0 = check_position(
+            sup, scfg, _quantise(state[S_X] + noise_x_m[k * POSITION_SUBSTEPS], cfg.x_quantum_m)
+        )
+        p_raw = read_pressure(
+            sup, state[S_P], noise_p_pa[k], p_offset_pa[k], p_stuck[k], cfg.p_quantum_pa
+        )
+        p_meas = check_pressure(sup, scfg, p_raw, x_meas0, cfg.m_x_dz_m)
+        released = state[S_ZONE] == ZONE_OPERATIVE
         zone = _supervise(state, cfg, p_ref)
         operative = zone == ZONE_OPERATIVE
-        x_meas0 = _quantise(state[S_X] + noise_x_m[k * POSITION_SUBSTEPS], cfg.x_quantum_m)
+        if released and not operative and release_map_change(sup, rls):
+            rls[2] = cfg.est_information0
+            rls[3] = 0.0
+            rls[4] = cfg.est_information0
+        p_map = (rls[0] * state[S_PHI] + rls[1] * state[S_PHI + 1]) * 1e5
+        check_consistency(sup, scfg, p_meas, p_map, operative and x_meas0 > cfg.m_x_dz_m)
+        new_faults = update_faults(sup, scfg)
+        faults = int(sup[SUP_FAULT])
+        if new_faults & (FAULT_PRESSURE | FAULT_POSITION):
+            # fall back on the estimates of the last calm window, before the detection
+            rls[0] = sup[SUP_GOOD]
+            rls[1] = sup[SUP_GOOD + 1]
+        if new_faults & FAULT_MAP:
+            # a map change beyond what the estimator follows: let it re-learn quickly
+            note_map_change(sup)
+            rls[2] = cfg.est_information0
+            rls[3] = 0.0
+            rls[4] = cfg.est_information0
+        sensors_ok = (faults & (FAULT_PRESSURE | FAULT_POSITION)) == 0
+        if not operative:
+            sup[SUP_ILIM] = cfg.m_current_limit_a
+        limit = min(cfg.m_current_limit_a, sup[SUP_ILIM])
+        drive = min(cfg.planning_force_n, 0.9 * limit * cfg.m_force_per_amp_n_per_a)
         if (
             operative
+            and sensors_ok
             and cfg.est_enabled > 0.0
             and p_meas * 1e-5 > cfg.est_min_p_bar
             and x_meas0 > cfg.m_x_dz_m
@@ -395,6 +482,7 @@ def advance(
             )
         if (
             operative
+            and sensors_ok
             and cfg.est_enabled > 0.0
             and p_meas * 1e-5 > cfg.est_min_p_bar
             and x_meas0 > cfg.m_x_dz_m
@@ -406,14 +494,20 @@ def advance(
             )
             # the adapted map takes over what the correction integrator had learnt
             state[S_CORR_INT] *= cfg.corr_handover
+        track_good_estimates(sup, rls[0], rls[1])
         b_si = rls[0] * 1e8
         a_si = rls[1] * 1e11
-        direct = operative and cfg.strategy == STRATEGY_DIRECT_PID
+        pressure_fault = (faults & FAULT_PRESSURE) != 0
+        direct = operative and cfg.strategy == STRATEGY_DIRECT_PID and not pressure_fault
         if direct:
             # no position loop in the pressure path: the PID drives the current and the
             # position loop idles on the piston, ready to retract it at release
             state[S_DPID_U] = _direct_pid(state, cfg, p_ref, p_meas, x_meas0)
             state[S_XTARGET] = x_meas0
+        elif operative and pressure_fault:
+            # no trusted pressure: position control on the last good map
+            state[S_MODE] = 0.0
+            state[S_XTARGET] = _position_on_map(state, cfg, p_ref, a_si, b_si)
         elif operative and cfg.strategy == STRATEGY_HYBRID:
             state[S_XTARGET] = _hybrid(state, cfg, p_ref, p_meas, x_meas0, a_si, b_si)
         elif operative:
@@ -437,8 +531,20 @@ def advance(
         x_ref0 = 0.0
         i_ref0 = 0.0
         for j in range(POSITION_SUBSTEPS):
-            x_meas = x_meas0 if j == 0 else _quantise(
-                state[S_X] + noise_x_m[k * POSITION_SUBSTEPS + j], cfg.x_quantum_m
+            if j == 0:
+                x_meas = x_meas0
+                p_sample = p_meas
+            else:
+                x_meas = check_position(sup, scfg, _quantise(
+                    state[S_X] + noise_x_m[k * POSITION_SUBSTEPS + j], cfg.x_quantum_m
+                ))
+                p_sample = check_pressure(sup, scfg, read_pressure(
+                    sup, state[S_P], noise_p_pa[k], p_offset_pa[k], p_stuck[k], cfg.p_quantum_pa
+                ), x_meas, cfg.m_x_dz_m)
+            observe_force(
+                sup, scfg, x_meas, cfg.m_force_per_amp_n_per_a * state[S_I], p_sample,
+                cfg.m_mass_kg, cfg.m_damping_n_s_per_m, cfg.m_spring_n_per_m, cfg.m_area_m2,
+                _DT_POS,
             )
             # the estimator's regressors use the map side of the model's play
             if x_meas > state[S_XH_MODEL] + cfg.m_hysteresis_m:
@@ -494,9 +600,11 @@ def advance(
                 else:
                     x_ref = target
                     i_ff = 0.0
-                i_ref = position_step(
-                    pid_coef, pid_mem, x_ref - x_meas, i_ff, cfg.m_current_limit_a
-                )
+                i_ref = position_step(pid_coef, pid_mem, x_ref - x_meas, i_ff, limit)
+            if sup[SUP_XBAD] > 0.0 or not np.isfinite(i_ref):
+                # no usable position: release (the return spring retracts the piston)
+                i_ref = 0.0
+                pid_mem[:] = 0.0
             if cfg.open_loop > 0.0:
                 i_ref = i_open_loop_a[k]
                 x_ref = x_meas
@@ -504,7 +612,10 @@ def advance(
             if j == 0:
                 x_ref0 = x_ref
                 i_ref0 = i_ref
-            _plant_substeps(state, cfg, i_ref, a_true_pa_per_m2[k], b_true_pa_per_m[k])
+            _plant_substeps(
+                state, cfg, i_ref, i_limit_a[k], a_true_pa_per_m2[k], b_true_pa_per_m[k]
+            )
+            check_current(sup, scfg, i_ref, state[S_I])
         state[S_SAT] = saturated if cfg.open_loop == 0.0 else 0.0
         row = out[k]
         row[0] = state[S_TICK] * PRESSURE_DT_S
@@ -521,6 +632,9 @@ def advance(
         row[11] = b_true_pa_per_m[k] * 1e-8
         row[12] = state[S_EVENT] if operative else -1.0
         row[13] = state[S_SAT]
+        row[_C_P_TRUE] = p_true0 * 1e-5
+        row[_C_RESIDUAL] = (sup[SUP_OBS + 4] - sup[SUP_PFORCE]) * 1e-5
+        row[_C_FAULT] = faults
         state[S_TICK] += 1.0
         # flush decaying lags to zero before they turn subnormal (10x slower arithmetic)
         for m in range(state.shape[0]):

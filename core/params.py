@@ -19,10 +19,13 @@ from core.errors import ParameterError
 
 __all__ = [
     "ControllerParams",
+    "FAULT_KINDS",
     "EstimatorParams",
+    "FaultParams",
     "Params",
     "PlantParams",
     "ScenarioParams",
+    "SupervisorParams",
     "describe",
     "flatten",
     "with_overrides",
@@ -163,6 +166,116 @@ class EstimatorParams:
 
 
 @dataclass(frozen=True)
+class SupervisorParams:
+    """Plausibility checks of the fault supervisor (see :mod:`core.supervisor`).
+
+    The defaults are set from physics with margin: the hydraulics change the pressure
+    by at most ~7 bar per 5 ms (a map four times stiffer than nominal), the piston
+    accelerates at most ~4 m/s^2 (a second difference of 0.004 mm at 1 kHz), and the
+    force balance of the nominal model holds within ~1 bar across the plant spreads of
+    the test suite.
+    """
+
+    enabled: bool = _flag(True, "run the fault checks and fallbacks")
+    max_reference_bar: float = _num(
+        40.0, 1.0, 200.0, "bar", "a lever request above this is a glitch"
+    )
+    reference_timeout_s: float = _num(
+        0.1, 0.005, 10.0, "s", "bad lever samples for this long release the brake"
+    )
+    release_rate_bar_per_s: float = _num(
+        50.0, 1.0, 1e4, "bar/s", "rate of that release"
+    )
+    max_pressure_bar: float = _num(80.0, 1.0, 500.0, "bar", "pressure reading range, top")
+    pressure_step_bar: float = _num(
+        10.0, 0.5, 100.0, "bar", "a reading jumping more than this in 1 ms is a spike"
+    )
+    stuck_samples: int = _num(
+        8, 2, 1000, "samples", "bit-identical readings (1 kHz) while moving: stuck"
+    )
+    stuck_travel_mm: float = _num(
+        0.15, 0.001, 5.0, "mm", "travel that must change it (more than twice the play)"
+    )
+    observer_bandwidth_hz: float = _num(
+        20.0, 1.0, 200.0, "Hz", "low-pass of the force-balance observer"
+    )
+    force_residual_bar: float = _num(
+        2.0, 0.1, 100.0, "bar", "force balance against reading: fault above this ..."
+    )
+    force_residual_fraction: float = _num(
+        0.15, 0.0, 10.0, "1", "... plus this fraction of the pressure"
+    )
+    damping_tolerance: float = _num(
+        0.35, 0.0, 10.0, "1", "... plus this fraction of the model's damping force ..."
+    )
+    mass_tolerance: float = _num(
+        0.15, 0.0, 10.0, "1", "... plus this fraction of its inertial force"
+    )
+    position_jump_mm: float = _num(
+        0.1, 0.005, 10.0, "mm", "a position innovation above this is an offset step"
+    )
+    position_noise_mm: float = _num(
+        0.012, 0.001, 10.0, "mm", "RMS second difference of the position above this: noise"
+    )
+    current_error_a: float = _num(
+        1.5, 0.1, 50.0, "A", "current short of its command by more than this ..."
+    )
+    current_samples: int = _num(6, 1, 1000, "samples", "... and flat for this many (1 kHz)")
+    map_residual_bar: float = _num(
+        2.0, 0.1, 100.0, "bar", "map prediction error: map change above this ..."
+    )
+    map_residual_fraction: float = _num(
+        0.4, 0.0, 10.0, "1", "... plus this fraction of the pressure ..."
+    )
+    map_ticks: int = _num(3, 1, 1000, "ticks", "... for this many pressure-loop ticks")
+    hold_s: float = _num(0.1, 0.005, 10.0, "s", "a fault stays active this long after its evidence")
+
+
+#: Values of ``fault.kind``: the faults the simulation can inject.
+FAULT_KINDS: tuple[str, ...] = (
+    "none",
+    "pressure-stuck",
+    "pressure-dropout",
+    "pressure-spike",
+    "pressure-drift",
+    "position-noise",
+    "position-offset",
+    "current-limit",
+    "lever-glitch",
+    "map-jump",
+)
+
+
+@dataclass(frozen=True)
+class FaultParams:
+    """A fault injected into the simulated plant, its sensors or the lever reference.
+
+    The fault acts from ``start_s`` for ``duration_s``; the defaults fit the ``fault-*``
+    scenarios (the rise of their second braking event, cleared before the third).
+    """
+
+    kind: str = _choice("none", FAULT_KINDS, "fault to inject")
+    start_s: float = _num(1.73, 0.0, 1e6, "s", "when the fault starts")
+    duration_s: float = _num(0.9, 0.0, 1e6, "s", "how long it lasts")
+    pressure_spike_bar: float = _num(20.0, 0.0, 500.0, "bar", "pressure-spike: height")
+    pressure_spike_period_s: float = _num(
+        0.035, 0.005, 10.0, "s", "pressure-spike: one spike every this long"
+    )
+    pressure_drift_bar_per_s: float = _num(
+        100.0, -1e4, 1e4, "bar/s", "pressure-drift: rate of the offset"
+    )
+    position_noise_mm: float = _num(0.03, 0.0, 5.0, "mm", "position-noise: added std")
+    position_offset_mm: float = _num(0.3, -20.0, 20.0, "mm", "position-offset: step")
+    current_limit_factor: float = _num(
+        0.5, 0.0, 1.0, "1", "current-limit: fraction of the limit the drive delivers"
+    )
+    map_factor: float = _num(
+        0.4, 0.05, 20.0, "1", "map-jump: factor on the plant's a and b"
+    )
+    lever_spike_bar: float = _num(200.0, 0.0, 1e4, "bar", "lever-glitch: height of the spike")
+
+
+@dataclass(frozen=True)
 class ScenarioParams:
     """Knobs of the built-in scenarios."""
 
@@ -178,6 +291,8 @@ class Params:
     plant: PlantParams = field(default_factory=PlantParams)
     controller: ControllerParams = field(default_factory=ControllerParams)
     estimator: EstimatorParams = field(default_factory=EstimatorParams)
+    supervisor: SupervisorParams = field(default_factory=SupervisorParams)
+    fault: FaultParams = field(default_factory=FaultParams)
     scenario: ScenarioParams = field(default_factory=ScenarioParams)
 
 
@@ -268,7 +383,7 @@ def with_overrides(params: Params, overrides: dict[str, Any]) -> Params:
             known = sorted(n for n in leaves if n.split(".")[0] == name.split(".")[0])
             hint = f"a known parameter name (e.g. {', '.join(known[:6])})" if known else (
                 "a known parameter name; top-level groups are plant, controller, "
-                "estimator, scenario"
+                "estimator, supervisor, fault, scenario"
             )
             raise ParameterError(name, raw, hint)
         params = _replace_path(params, name.split("."), _coerce(name, leaves[name], raw))

@@ -16,12 +16,14 @@ import numpy as np
 from core.baselines import design_direct_pid, preload_travel_m
 from core.errors import ParameterError, SimulationError
 from core.estimator import rls_init
+from core.fault_injection import inject
 from core.kernel import (
     PLANT_SUBSTEPS,
     POSITION_SUBSTEPS,
     PRESSURE_DT_S,
     S_EVENT,
     S_RLS,
+    S_SUP,
     STATE_SIZE,
     STRATEGY_CODES,
     KernelConfig,
@@ -29,9 +31,17 @@ from core.kernel import (
 )
 from core.params import Params
 from core.position_loop import design_position_controller
-from core.telemetry import COLUMNS, ZONE_DEAD, Telemetry
+from core.supervisor import SUP_STATE_SIZE, SupervisorConfig, initial_supervisor_state
+from core.telemetry import COLUMN_INDEX, COLUMNS, ZONE_DEAD, Telemetry
 
-__all__ = ["PRESSURE_RATE_HZ", "Inputs", "Simulation", "kernel_config", "simulate"]
+__all__ = [
+    "PRESSURE_RATE_HZ",
+    "Inputs",
+    "Simulation",
+    "kernel_config",
+    "simulate",
+    "supervisor_config",
+]
 
 #: Rate of the pressure loop and of the telemetry, Hz.
 PRESSURE_RATE_HZ = 1.0 / PRESSURE_DT_S
@@ -169,6 +179,7 @@ def kernel_config(params: Params) -> tuple[KernelConfig, np.ndarray]:
         p_on_pa=ctrl.p_on_bar * 1e5,
         p_off_pa=0.5 * ctrl.p_on_bar * 1e5,
         est_enabled=1.0 if est.enabled and strategy not in ("direct-pid", "hybrid") else 0.0,
+        est_information0=_RLS_INFORMATION0,
         est_mu=est.forgetting,
         est_floor=_RLS_INFORMATION_FLOOR,
         est_deadband_bar=est.deadband_bar,
@@ -192,12 +203,50 @@ def kernel_config(params: Params) -> tuple[KernelConfig, np.ndarray]:
     return cfg, pid.coefficients()
 
 
+def supervisor_config(params: Params) -> SupervisorConfig:
+    """The fault supervisor's thresholds in SI units and ticks (:mod:`core.supervisor`)."""
+    sup, model = params.supervisor, params.controller.model
+    return SupervisorConfig(
+        enabled=1.0 if sup.enabled else 0.0,
+        ref_min_pa=-0.5e5,
+        ref_max_pa=sup.max_reference_bar * 1e5,
+        ref_timeout_ticks=sup.reference_timeout_s / PRESSURE_DT_S,
+        ref_release_pa_per_tick=sup.release_rate_bar_per_s * 1e5 * PRESSURE_DT_S,
+        p_min_pa=-2e5,
+        p_max_pa=sup.max_pressure_bar * 1e5,
+        p_step_pa=sup.pressure_step_bar * 1e5,
+        stuck_samples=float(sup.stuck_samples),
+        stuck_travel_m=sup.stuck_travel_mm * 1e-3,
+        obs_w_rad_per_s=2 * math.pi * sup.observer_bandwidth_hz,
+        obs_zeta=0.8,
+        force_thr_pa=sup.force_residual_bar * 1e5,
+        force_rel=sup.force_residual_fraction,
+        force_damping_tol=sup.damping_tolerance,
+        force_mass_tol=sup.mass_tolerance,
+        x_min_m=-0.5e-3,
+        x_max_m=(model.stroke_mm + 0.5) * 1e-3,
+        x_jump_m=sup.position_jump_mm * 1e-3,
+        x_noise_m=sup.position_noise_mm * 1e-3,
+        x_noise_alpha=0.05,
+        i_err_a=sup.current_error_a,
+        i_flat_a=0.1,
+        i_samples=float(sup.current_samples),
+        map_thr_pa=sup.map_residual_bar * 1e5,
+        map_rel=sup.map_residual_fraction,
+        map_ticks=float(sup.map_ticks),
+        hold_ticks=sup.hold_s / PRESSURE_DT_S,
+    )
+
+
 def initial_state(params: Params) -> np.ndarray:
     """State at rest: piston retracted, no pressure, estimates = the controller's model."""
     state = np.zeros(STATE_SIZE)
     state[S_EVENT] = -1.0
     model = params.controller.model
     state[S_RLS : S_RLS + 5] = rls_init(model.b_bar_per_mm, model.a_bar_per_mm2, _RLS_INFORMATION0)
+    state[S_SUP : S_SUP + SUP_STATE_SIZE] = initial_supervisor_state(
+        model.b_bar_per_mm, model.a_bar_per_mm2, model.current_limit_a
+    )
     assert ZONE_DEAD == 0
     return state
 
@@ -224,6 +273,7 @@ class Simulation:
         rng = np.random.default_rng(params.scenario.seed)
         self._unit_noise_p = rng.standard_normal(n)
         self._unit_noise_x = rng.standard_normal(n * POSITION_SUBSTEPS)
+        self._unit_noise_fault = rng.standard_normal(n * POSITION_SUBSTEPS)
         self.state = initial_state(params)
         self.tick = 0
         self.params = params
@@ -238,6 +288,7 @@ class Simulation:
         cfg, coef = kernel_config(params)
         if self.inputs.i_open_loop_a is not None:
             cfg = cfg._replace(open_loop=1.0)
+        self._scfg = supervisor_config(params)
         old, new = self.params.controller.model, params.controller.model
         if (old.a_bar_per_mm2, old.b_bar_per_mm) != (new.a_bar_per_mm2, new.b_bar_per_mm):
             self.state[S_RLS] = new.b_bar_per_mm
@@ -265,18 +316,27 @@ class Simulation:
         a_pa = np.full(n, plant.a_bar_per_mm2 * 1e11) if a is None else np.asarray(a[lo:hi]) * 1e11
         b_pa = np.full(n, plant.b_bar_per_mm * 1e8) if b is None else np.asarray(b[lo:hi]) * 1e8
         sub = slice(lo * POSITION_SUBSTEPS, hi * POSITION_SUBSTEPS)
+        fault = inject(
+            self.params.fault, np.arange(lo, hi) * PRESSURE_DT_S, self._p_ref_pa[lo:hi],
+            plant.current_limit_a, self._unit_noise_fault[sub],
+        )
         advance(
             self.state,
             self._cfg,
+            self._scfg,
             self._coef,
-            self._p_ref_pa[lo:hi],
+            fault.p_ref_pa,
             self._i_ol[lo:hi],
-            a_pa,
-            b_pa,
+            a_pa * fault.map_factor,
+            b_pa * fault.map_factor,
             self._unit_noise_p[lo:hi] * (plant.pressure_noise_bar * 1e5),
-            self._unit_noise_x[sub] * (plant.position_noise_mm * 1e-3),
+            self._unit_noise_x[sub] * (plant.position_noise_mm * 1e-3) + fault.x_error_m,
+            fault.p_offset_pa,
+            fault.p_stuck,
+            fault.i_limit_a,
             out,
         )
+        out[:, COLUMN_INDEX["fault_injected"]] = fault.injected
         self.tick = hi
         return Telemetry(out)
 

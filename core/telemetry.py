@@ -36,6 +36,10 @@ COLUMNS: tuple[str, ...] = (
     "b_true_bar_per_mm",
     "event",
     "current_saturated",
+    "p_true_bar",
+    "force_residual_bar",
+    "fault",
+    "fault_injected",
 )
 COLUMN_INDEX: dict[str, int] = {name: k for k, name in enumerate(COLUMNS)}
 
@@ -55,7 +59,12 @@ class Telemetry:
         Values in the units named by :data:`COLUMNS`. ``zone`` holds
         :data:`ZONE_DEAD` or :data:`ZONE_OPERATIVE`; ``event`` is the braking-event
         index from 0, or -1 between events; ``current_saturated`` is 1.0 where the
-        current command hit its limit during the tick.
+        current command hit its limit during the tick. ``p_true_bar`` is the plant's
+        pressure (``p_bar`` is what the controller accepted from the sensor),
+        ``force_residual_bar`` the supervisor's low-passed reading minus the pressure it
+        infers from the force balance (motor current and piston motion);
+        ``fault`` and ``fault_injected`` are masks of :data:`core.supervisor.FAULT_BITS`
+        (detected, and injected by the simulation).
     """
 
     data: np.ndarray

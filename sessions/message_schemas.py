@@ -6,10 +6,13 @@ from __future__ import annotations
 from collections.abc import Iterable
 from typing import Any
 
+from core.supervisor import FAULT_BITS
 from core.telemetry import COLUMNS, ZONE_NAMES
 
 __all__ = [
     "EVENT_SCHEMA",
+    "FAULT_EVENT_SCHEMA",
+    "OPTIONAL_TELEMETRY_FIELDS",
     "PARAMETER_CHANGE_KEYS",
     "PARAMETER_CHANGE_SCHEMA",
     "TELEMETRY_FIELDS",
@@ -19,6 +22,12 @@ __all__ = [
 #: Fields of a ``bbw.Telemetry`` message, in file order (DESIGN §4.4): the telemetry
 #: columns less the kernel's internal saturation flag.
 TELEMETRY_FIELDS: tuple[str, ...] = tuple(c for c in COLUMNS if c != "current_saturated")
+#: Fields added by the fault supervisor (issue 6): written always, not required when
+#: read, so that files from before them stay readable.
+OPTIONAL_TELEMETRY_FIELDS: tuple[str, ...] = (
+    "p_true_bar", "force_residual_bar", "fault", "fault_injected",
+)
+_FAULT_LIST = "'+'-joined names of " + ", ".join(FAULT_BITS.values()) + ", or 'none'"
 
 _JSON_SCHEMA_DIALECT = "https://json-schema.org/draft/2020-12/schema"
 _NUMBER_OR_NULL = ["number", "null"]
@@ -30,7 +39,12 @@ def _prop(type_: str | list[str], description: str, **extra: Any) -> dict[str, A
 
 
 def _object_schema(
-    title: str, description: str, properties: dict[str, dict[str, Any]], *, closed: bool
+    title: str,
+    description: str,
+    properties: dict[str, dict[str, Any]],
+    *,
+    closed: bool,
+    optional: Iterable[str] = (),
 ) -> dict[str, Any]:
     schema = {
         "$schema": _JSON_SCHEMA_DIALECT,
@@ -38,7 +52,7 @@ def _object_schema(
         "description": description,
         "type": "object",
         "properties": properties,
-        "required": list(properties),
+        "required": [name for name in properties if name not in set(optional)],
     }
     if closed:
         schema["additionalProperties"] = False
@@ -63,6 +77,15 @@ _TELEMETRY_PROPERTIES: dict[str, dict[str, Any]] = {
     "a_true_bar_per_mm2": _prop(_NUMBER_OR_NULL, "plant a, null for real data [bar/mm^2]"),
     "b_true_bar_per_mm": _prop(_NUMBER_OR_NULL, "plant b, null for real data [bar/mm]"),
     "event": _prop("integer", "braking-event index from 0, -1 between events [-]", minimum=-1),
+    "p_true_bar": _prop(_NUMBER_OR_NULL, "plant pressure, null for real data [bar]"),
+    "force_residual_bar": _prop(
+        _NUMBER_OR_NULL,
+        "low-passed pressure reading minus the pressure the force balance infers [bar]",
+    ),
+    "fault": _prop("string", f"faults the supervisor reports: {_FAULT_LIST} [-]"),
+    "fault_injected": _prop(
+        ["string", "null"], f"faults the simulation injects: {_FAULT_LIST}; null for real data [-]"
+    ),
 }
 
 EVENT_SCHEMA = _object_schema(
@@ -81,6 +104,19 @@ EVENT_SCHEMA = _object_schema(
         "delay_ms": _prop(_NUMBER_OR_NULL, "lag of pressure behind reference [ms]"),
     },
     closed=False,
+)
+
+FAULT_EVENT_SCHEMA = _object_schema(
+    "bbw.FaultEvent",
+    "One interval during which the supervisor reported a fault.",
+    {
+        "fault": _prop("string", "fault name, one of " + ", ".join(FAULT_BITS.values()) + " [-]",
+                       enum=list(FAULT_BITS.values())),
+        "t_start_s": _prop("number", "first tick reporting it, from session start [s]"),
+        "t_end_s": _prop("number", "first tick no longer reporting it (or the end) [s]"),
+        "active_at_end": _prop("boolean", "still reported at the end of the session [-]"),
+    },
+    closed=True,
 )
 
 PARAMETER_CHANGE_KEYS = ("t_s", "name", "old", "new")
@@ -129,4 +165,5 @@ def telemetry_schema(fields: Iterable[str] | None = None) -> dict[str, Any]:
         "One pressure-loop tick of a brake-by-wire session.",
         properties,
         closed=True,
+        optional=OPTIONAL_TELEMETRY_FIELDS,
     )

@@ -15,6 +15,7 @@ import numpy as np
 from core.metrics import braking_events
 from core.params import Params, flatten, with_overrides
 from core.simulation import PRESSURE_RATE_HZ, Inputs, Simulation
+from core.supervisor import fault_intervals
 from core.telemetry import BrakingEvent, Telemetry
 from sessions.scenarios import get_scenario
 
@@ -49,11 +50,13 @@ class SessionResult:
     parameter_changes: list[dict[str, Any]] = field(default_factory=list)
 
     def as_json(self) -> dict[str, Any]:
-        """The ``--json`` document of ``bbw run`` (DESIGN.md §4.6)."""
+        """The ``--json`` document of ``bbw run`` (DESIGN.md §4.6), with ``faults``: the
+        intervals the supervisor reported a fault (``bbw.FaultEvent``, issue 6)."""
         return {
             "scenario": self.scenario,
             "kpis": self.kpis,
             "events": [e.as_dict() for e in self.events],
+            "faults": fault_intervals(self.telemetry["t_s"], self.telemetry["fault"]),
             "parameter_changes": self.parameter_changes,
         }
 

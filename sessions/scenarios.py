@@ -16,8 +16,9 @@ import numpy as np
 
 from core.map_drift import dilated_map, stint_dilation
 from core.metrics import frequency_response, step_metrics
-from core.params import Params
+from core.params import FAULT_KINDS, Params
 from core.simulation import PRESSURE_RATE_HZ, Inputs
+from core.supervisor import fault_names
 from core.telemetry import Telemetry
 
 __all__ = ["SCENARIOS", "Scenario", "UnknownScenarioError", "get_scenario", "scenario_names"]
@@ -316,6 +317,69 @@ def _build_stint(params: Params) -> tuple[Params, Inputs]:
     return params, Inputs(p, a_true_bar_per_mm2=a, b_true_bar_per_mm=b)
 
 
+# --- fault-* (reliability) ---------------------------------------------------------------
+
+#: Start times of the four braking events of the fault scenarios, s.
+FAULT_EVENT_STARTS_S = (0.2, 1.7, 3.2, 4.7)
+#: Braking event (index) during which the fault acts, and the first one after it.
+FAULT_EVENT, RECOVERY_EVENT = 1, 2
+# Sensors as a real actuator has them: a pressure ADC of 0.01 bar with 0.02 bar noise and
+# a position encoder of 1 um (a stuck output is then told apart from a quiet one).
+_FAULT_SENSORS = {
+    "pressure_noise_bar": 0.02,
+    "pressure_quantum_bar": 0.01,
+    "position_quantum_mm": 0.001,
+}
+
+
+def _fault_builder(kind: str) -> Callable[[Params], tuple[Params, Inputs]]:
+    def build(params: Params) -> tuple[Params, Inputs]:
+        """Four hard stops to 12 bar; ``fault.kind`` acts from ``fault.start_s`` (by
+        default in the rise of the second) for ``fault.duration_s`` (by default cleared
+        before the third)."""
+        plant = dataclasses.replace(params.plant, **_FAULT_SENSORS)
+        params = dataclasses.replace(
+            params, plant=plant, fault=dataclasses.replace(params.fault, kind=kind)
+        )
+        t = _time(6.0)
+        p = np.zeros_like(t)
+        for t0 in FAULT_EVENT_STARTS_S:
+            p += _braking_shape(t, t0, peak_bar=12.0, rise_s=0.08, hold_s=0.45, release_s=0.35)
+        return params, Inputs(p)
+
+    return build
+
+
+def _kpis_fault(tel: Telemetry, inputs: Inputs) -> dict[str, Any]:
+    """Detection of the injected fault, safety and per-event tracking."""
+    injected = tel["fault_injected"].astype(np.int64)
+    detected = tel["fault"].astype(np.int64)
+    t = tel["t_s"]
+    active = np.flatnonzero(injected)
+    detection_ms = None
+    if active.size:
+        bit = int(injected[active[0]])
+        hits = np.flatnonzero((detected & bit) != 0)
+        hits = hits[hits >= active[0]]
+        if hits.size:
+            # to the microsecond: tick times are k * 5 ms in floating point
+            detection_ms = round(float(1e3 * (t[hits[0]] - t[active[0]])), 3)
+    outputs = ("x_ref_mm", "i_ref_a", "a_hat_bar_per_mm2", "b_hat_bar_per_mm", "p_bar", "x_mm")
+    ev = tel.event_index
+    mse = [
+        float(np.mean((inputs.p_ref_bar[ev == k] - tel["p_true_bar"][ev == k]) ** 2))
+        for k in np.unique(ev[ev >= 0])
+    ]
+    return {
+        "fault_detected": detection_ms is not None,
+        "detection_ms": detection_ms,
+        "faults_reported": fault_names(int(np.bitwise_or.reduce(detected))),
+        "outputs_finite": bool(all(np.all(np.isfinite(tel[name])) for name in outputs)),
+        "max_excess_over_peak_bar": float(np.max(tel["p_true_bar"]) - np.max(inputs.p_ref_bar)),
+        "event_true_mse_bar2": mse,
+    }
+
+
 def _laps_reference(params: Params, *, laps: int) -> tuple[np.ndarray, list[tuple[int, int]]]:
     from sessions.circuit import load_track
     from sessions.lapgen import generate_stint, riders
@@ -350,6 +414,11 @@ SCENARIOS: dict[str, Scenario] = {
         Scenario("lap", "one synthetic lap of scenario.track", _build_lap),
         Scenario("stint", "scenario.laps laps with temperature drift, wear and knock-offs",
                  _build_stint),
+        *(
+            Scenario(f"fault-{kind}", f"four hard stops; {kind} injected in the second "
+                     "(fault.start_s, fault.duration_s)", _fault_builder(kind), _kpis_fault)
+            for kind in FAULT_KINDS[1:]
+        ),
     )
 }
 

@@ -6,6 +6,9 @@ A session file holds
   the fields of :data:`TELEMETRY_FIELDS`; NaN (e.g. the plant truth of real data) is
   written as JSON ``null``;
 - ``/bbw/events`` (schema ``bbw.BrakingEvent``): one message per braking event;
+- ``/bbw/faults`` (schema ``bbw.FaultEvent``): one message per interval during which
+  the supervisor reported a fault (``fault``, ``t_start_s``, ``t_end_s``,
+  ``active_at_end``); the telemetry's ``fault`` field says which faults each tick;
 - ``/bbw/parameter_changes`` (schema ``bbw.ParameterChange``, optional):
   ``{t_s, name, old, new}`` for every parameter changed during the session;
 - the metadata record ``bbw.session``: ``scenario``, ``params`` (the parameter tree as
@@ -33,11 +36,14 @@ from mcap.records import Message
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
+from core.supervisor import fault_intervals, fault_label
 from core.telemetry import ZONE_NAMES, BrakingEvent, Telemetry
 from sessions.errors import TelemetryFileError
 from sessions.mcap_scan import MCAP_MAGIC, MCAP_READ_ERRORS, McapScan
 from sessions.message_schemas import (
     EVENT_SCHEMA,
+    FAULT_EVENT_SCHEMA,
+    OPTIONAL_TELEMETRY_FIELDS,
     PARAMETER_CHANGE_KEYS,
     PARAMETER_CHANGE_SCHEMA,
     TELEMETRY_FIELDS,
@@ -46,6 +52,7 @@ from sessions.message_schemas import (
 
 __all__ = [
     "EVENTS_TOPIC",
+    "FAULTS_TOPIC",
     "FLOAT_FORMAT",
     "PARAMETER_CHANGES_TOPIC",
     "SESSION_METADATA_NAME",
@@ -63,6 +70,7 @@ __all__ = [
 
 TELEMETRY_TOPIC = "/bbw/telemetry"
 EVENTS_TOPIC = "/bbw/events"
+FAULTS_TOPIC = "/bbw/faults"
 PARAMETER_CHANGES_TOPIC = "/bbw/parameter_changes"
 SESSION_METADATA_NAME = "bbw.session"
 
@@ -211,11 +219,18 @@ def _zone_strings(codes: np.ndarray) -> np.ndarray:
     return names[np.searchsorted(keys, codes)]
 
 
+def _fault_strings(masks: np.ndarray) -> np.ndarray:
+    codes, inverse = np.unique(masks.astype(np.int64), return_inverse=True)
+    return np.array([fault_label(int(c)) for c in codes], dtype=object)[inverse]
+
+
 def _file_columns(telemetry: Telemetry) -> dict[str, np.ndarray]:
-    """The §4.4 fields of ``telemetry``: zone as strings, event as integers."""
+    """The §4.4 fields of ``telemetry``: zone and faults as strings, event as integers."""
     columns = {name: telemetry[name] for name in TELEMETRY_FIELDS}
     columns["zone"] = _zone_strings(telemetry["zone"])
     columns["event"] = telemetry.event_index
+    columns["fault"] = _fault_strings(telemetry["fault"])
+    columns["fault_injected"] = _fault_strings(telemetry["fault_injected"])
     return columns
 
 
@@ -312,6 +327,9 @@ def write_telemetry_mcap(
         rows = encode_json_rows(_file_columns(telemetry))
         rows_ns = log_time_ns(telemetry["t_s"])
         event_rows, event_ns = _encode_events(events)
+        faults = fault_intervals(telemetry["t_s"], telemetry["fault"])
+        fault_rows = [_dumps(f) for f in faults]
+        fault_ns = log_time_ns(np.array([f["t_start_s"] for f in faults], dtype=float))
         changes = None
         if parameter_changes is not None:
             changes = _encode_parameter_changes(parameter_changes)
@@ -325,6 +343,8 @@ def write_telemetry_mcap(
         _add_messages(writer, telemetry_id, rows, rows_ns)
         events_id = _add_channel(writer, EVENTS_TOPIC, EVENT_SCHEMA)
         _add_messages(writer, events_id, event_rows, event_ns)
+        faults_id = _add_channel(writer, FAULTS_TOPIC, FAULT_EVENT_SCHEMA)
+        _add_messages(writer, faults_id, fault_rows, fault_ns)
         if changes is not None:
             channel_id = _add_channel(writer, PARAMETER_CHANGES_TOPIC, PARAMETER_CHANGE_SCHEMA)
             _add_messages(writer, channel_id, *changes)
@@ -361,7 +381,10 @@ class TelemetryFile:
     columns : dict of str to ndarray
         One array per :data:`TELEMETRY_FIELDS` name, one element per tick. Floats are
         float64 with NaN where the file has ``null``; ``zone`` is an array of the strings
-        ``"dead_zone"``/``"operative_zone"``; ``event`` is int64.
+        ``"dead_zone"``/``"operative_zone"``; ``event`` is int64; ``fault`` and
+        ``fault_injected`` are the file's strings (``"none"``, ``"pressure_sensor"``,
+        ``"pressure_sensor+map_change"``...). A file from before the supervisor's fields
+        (:data:`OPTIONAL_TELEMETRY_FIELDS`) reads them as NaN and ``"none"``.
     events : list of dict
         The ``bbw.BrakingEvent`` messages in file order, ``null`` read back as NaN (the
         same keys and values as :meth:`BrakingEvent.as_dict`).
@@ -370,12 +393,15 @@ class TelemetryFile:
         from its JSON).
     parameter_changes : list of dict
         The ``{t_s, name, old, new}`` records; empty if the file has none.
+    faults : list of dict
+        The ``bbw.FaultEvent`` messages; empty if the file has none.
     """
 
     columns: dict[str, np.ndarray]
     events: list[dict[str, Any]]
     session: dict[str, Any]
     parameter_changes: list[dict[str, Any]] = field(default_factory=list)
+    faults: list[dict[str, Any]] = field(default_factory=list)
 
     def __len__(self) -> int:
         """Number of telemetry ticks."""
@@ -425,6 +451,9 @@ def _column(name: str, values: list[Any]) -> np.ndarray:
         return np.array(values, dtype=str)
     if name == "event":
         return np.array(values, dtype=np.int64)
+    if name in ("fault", "fault_injected"):
+        # null (real data: nothing was injected, or unknown) reads as "none"
+        return np.array(["none" if v is None else str(v) for v in values], dtype=object)
     return np.array(values, dtype=np.float64)
 
 
@@ -434,7 +463,12 @@ def _telemetry_columns(
     columns = {}
     for name in TELEMETRY_FIELDS:
         missing = next((k for k, row in enumerate(rows) if name not in row), None)
-        if missing is not None:
+        if missing is not None and name in OPTIONAL_TELEMETRY_FIELDS and (
+            not rows or all(name not in row for row in rows)
+        ):
+            # a file from before the field: what it did not record reads as null
+            rows = [{**row, name: None} for row in rows]
+        elif missing is not None:
             raise TelemetryFileError(path, f"{TELEMETRY_TOPIC} message {missing} has no {name!r}")
         try:
             columns[name] = _column(name, [row[name] for row in rows])
@@ -510,6 +544,7 @@ def read_telemetry_mcap(path: str | os.PathLike[str]) -> TelemetryFile:
     return TelemetryFile(
         columns=_telemetry_columns(path, rows),
         events=[_none_to_nan(row) for row in events],
+        faults=_decode_objects(path, FAULTS_TOPIC, records.messages.get(FAULTS_TOPIC, [])),
         session=_session(path, records),
         parameter_changes=_decode_objects(path, PARAMETER_CHANGES_TOPIC, changes),
     )

@@ -169,7 +169,8 @@ def test_every_strategy_runs_every_scenario(scenario: str) -> None:
     for s in STRATEGIES:
         tel = _run(scenario, s).telemetry
         assert np.all(np.isfinite(tel.data)), (scenario, s)
-        assert tel["p_bar"].max() < 60.0, (scenario, s)
+        # the plant's pressure (a faulty sensor may read anything in its range)
+        assert tel["p_true_bar"].max() < 60.0, (scenario, s)
 
 
 @pytest.mark.parametrize("strategy", BASELINES)

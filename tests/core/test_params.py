@@ -249,6 +249,9 @@ _UNIT_SUFFIX = {
     "A": "_a",
     "Hz": "_hz",
     "bar": "_bar",
+    "bar/s": "_bar_per_s",
+    "samples": "_samples",
+    "ticks": "_ticks",
 }
 _DIMENSIONLESS = {"1", "laps"}
 
@@ -277,7 +280,7 @@ def test_flatten_and_describe_cover_every_leaf_with_units() -> None:
             assert name.endswith(suffix), f"{name} ({row['unit']}) should end in {suffix}"
     # groups of the tree are all present
     groups = {n.split(".")[0] for n in leaves}
-    assert groups == {"plant", "controller", "estimator", "scenario"}
+    assert groups == {"plant", "controller", "estimator", "supervisor", "fault", "scenario"}
     for cls in (PlantParams, ControllerParams, EstimatorParams, ScenarioParams):
         assert dataclasses.is_dataclass(cls)
 

@@ -59,4 +59,8 @@ def test_scenarios_lists_every_contract_scenario(capsys: pytest.CaptureFixture[s
     assert names == {
         "step", "sweep", "sharp-braking", "fine-modulation", "adaptation", "knock-off",
         "ramp", "lap", "stint",
+        # issue 6: one scenario per injectable fault
+        "fault-pressure-stuck", "fault-pressure-dropout", "fault-pressure-spike",
+        "fault-pressure-drift", "fault-position-noise", "fault-position-offset",
+        "fault-current-limit", "fault-lever-glitch", "fault-map-jump",
     }

@@ -16,18 +16,25 @@ import pytest
 from mcap.reader import NonSeekingReader, make_reader
 
 import sessions.telemetry_mcap as telemetry_module
+from core.supervisor import FAULT_MAP, FAULT_PRESSURE, fault_mask
 from core.telemetry import COLUMN_INDEX, COLUMNS, ZONE_DEAD, ZONE_OPERATIVE, BrakingEvent, Telemetry
 from sessions.errors import TelemetryFileError
+from sessions.mcap_scan import scan_mcap
+from sessions.message_schemas import OPTIONAL_TELEMETRY_FIELDS
 from sessions.telemetry_mcap import (
     TELEMETRY_FIELDS,
+    TELEMETRY_TOPIC,
     encode_json_rows,
+    open_mcap_writer,
     read_telemetry_mcap,
     telemetry_csv,
     write_telemetry_mcap,
 )
 
 RTOL_FORMAT = 1e-11  # %.12g keeps 12 significant digits: error <= 5e-12
-FLOAT_FIELDS = [n for n in TELEMETRY_FIELDS if n not in ("zone", "event")]
+FLOAT_FIELDS = [
+    n for n in TELEMETRY_FIELDS if n not in ("zone", "event", "fault", "fault_injected")
+]
 
 
 def _telemetry(n: int = 2000, *, real_data: bool = False) -> Telemetry:
@@ -52,6 +59,13 @@ def _telemetry(n: int = 2000, *, real_data: bool = False) -> Telemetry:
     starts = np.flatnonzero(np.diff(braking.astype(int)) == 1) + 1
     column["event"][:] = np.where(braking, np.searchsorted(starts, np.arange(n), "right") - 1, -1)
     column["current_saturated"][:] = 0.0
+    column["p_true_bar"][:] = np.nan if real_data else 0.96 * p_ref_bar
+    column["force_residual_bar"][:] = 0.1 * np.sin(t_s)
+    # a pressure-sensor fault injected at 2 s for 1 s, reported from 2.02 s to 3.1 s, with
+    # a map change reported at the same time for 0.1 s
+    column["fault_injected"][:] = np.where((t_s >= 2.0) & (t_s < 3.0), FAULT_PRESSURE, 0)
+    column["fault"][:] = np.where((t_s >= 2.02) & (t_s < 3.1), FAULT_PRESSURE, 0)
+    column["fault"][(t_s >= 2.5) & (t_s < 2.6)] += FAULT_MAP
     return Telemetry(data)
 
 
@@ -119,6 +133,43 @@ def test_round_trip(tmp_path: Path, real_data: bool) -> None:
     _assert_events_equal(file.events, EVENTS)
     assert file.session == {"scenario": "straight-end", "params": PARAMS, "version": "0.1.0"}
     assert file.parameter_changes == CHANGES
+    # the supervisor's fields (issue 6): names joined by "+", and one event per interval
+    assert [fault_mask(v) for v in file.columns["fault"]] == telemetry["fault"].tolist()
+    assert set(file.columns["fault"]) == {"none", "pressure_sensor", "pressure_sensor+map_change"}
+    assert [(f["fault"], f["t_start_s"], f["t_end_s"]) for f in file.faults] == [
+        ("pressure_sensor", pytest.approx(2.02), pytest.approx(3.1)),
+        ("map_change", pytest.approx(2.5), pytest.approx(2.6)),
+    ]
+
+
+def test_files_from_before_the_fault_fields_stay_readable(tmp_path: Path) -> None:
+    """DESIGN §4.4 extended compatibly: a file without the supervisor's fields reads,
+    with them as NaN and "none"."""
+    telemetry = _telemetry()
+    path = tmp_path / "old.mcap"
+    write_telemetry_mcap(path, telemetry, EVENTS, scenario="s", params=PARAMS, version="0")
+    records = scan_mcap(path.read_bytes())
+    rows = [json.loads(m.data) for m in records.messages[TELEMETRY_TOPIC]]
+    old = [{k: v for k, v in row.items() if k not in OPTIONAL_TELEMETRY_FIELDS} for row in rows]
+    old_path = tmp_path / "written-before.mcap"
+    with open(old_path, "wb") as stream:
+        writer = open_mcap_writer(stream)
+        writer.add_metadata("bbw.session", {"scenario": "s", "params": "{}", "version": "0"})
+        schema_id = writer.register_schema(
+            name="bbw.Telemetry", encoding="jsonschema", data=b"{}"
+        )
+        channel = writer.register_channel(
+            topic=TELEMETRY_TOPIC, message_encoding="json", schema_id=schema_id
+        )
+        for k, row in enumerate(old):
+            t_ns = int(round(row["t_s"] * 1e9))
+            writer.add_message(channel, log_time=t_ns, publish_time=t_ns,
+                               data=json.dumps(row).encode(), sequence=k)
+        writer.finish()
+    file = read_telemetry_mcap(old_path)
+    assert set(file.columns["fault"]) == {"none"}
+    assert np.isnan(file.columns["p_true_bar"]).all()
+    np.testing.assert_allclose(file.columns["p_bar"], telemetry["p_bar"], rtol=RTOL_FORMAT)
 
 
 def test_file_contract_with_real_reader(session_file: Path) -> None:
@@ -136,6 +187,7 @@ def test_file_contract_with_real_reader(session_file: Path) -> None:
     expected = {
         "/bbw/telemetry": "bbw.Telemetry",
         "/bbw/events": "bbw.BrakingEvent",
+        "/bbw/faults": "bbw.FaultEvent",
         "/bbw/parameter_changes": "bbw.ParameterChange",
     }
     assert set(channels) == set(expected)
@@ -194,7 +246,9 @@ def test_schemas_are_jsonschema_documents_with_units(session_file: Path) -> None
     for name, document in documents.items():
         assert document["type"] == "object", name
         assert document["title"] == name
-        assert set(document["required"]) == set(document["properties"])
+        # the supervisor's telemetry fields are optional: older files lack them
+        optional = set(OPTIONAL_TELEMETRY_FIELDS) if name == "bbw.Telemetry" else set()
+        assert set(document["required"]) == set(document["properties"]) - optional
         for field, prop in document["properties"].items():
             assert "type" in prop, (name, field)
             assert "[" in prop["description"], (name, field)  # the unit, "[-]" if none
@@ -209,7 +263,7 @@ def test_without_parameter_changes_there_is_no_channel(tmp_path: Path) -> None:
     write_telemetry_mcap(path, _telemetry(100), [], scenario="s", params={}, version="v")
     with open(path, "rb") as stream:
         topics = {c.topic for c in make_reader(stream).get_summary().channels.values()}
-    assert topics == {"/bbw/telemetry", "/bbw/events"}
+    assert topics == {"/bbw/telemetry", "/bbw/events", "/bbw/faults"}
     file = read_telemetry_mcap(path)
     assert file.parameter_changes == []
     assert file.events == []
