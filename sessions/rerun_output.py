@@ -19,7 +19,8 @@ entity                        content
 ``/estimates/b_true``         ``b_true_bar_per_mm`` (not sent when all NaN: real data)
 ``/zone``                     FSM zone code, 0 = ``dead_zone``, 1 = ``operative_zone``
 ``/events``                   text log: one entry per braking event (at its start, with
-                              its KPIs) and per parameter change
+                              its KPIs), per parameter change (``WARN``) and per fault
+                              the supervisor reported (``ERROR``, at its start)
 ``/events/kpis``              markdown table of the per-event KPIs (static)
 ``/laps/{lap}/...``           pressure and position again, on a ``lap_time`` timeline
                               (seconds from the lap's start), so laps overlay
@@ -43,6 +44,7 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
+from core.supervisor import fault_intervals
 from core.telemetry import ZONE_DEAD, ZONE_NAMES, ZONE_OPERATIVE, BrakingEvent, Telemetry
 
 __all__ = [
@@ -391,6 +393,13 @@ def log_run(
     if lap_number is not None:
         _send_lap(rec, telemetry, lap_number)
     _send_events(rec, events, parameter_changes)
+    faults = fault_intervals(telemetry["t_s"], telemetry["fault"])
+    _send_text_log(rec, ((f["t_start_s"], _fault_text(f)) for f in faults), level="ERROR")
+
+
+def _fault_text(fault: Mapping[str, Any]) -> str:
+    end = "still active at the end" if fault["active_at_end"] else f"until {fault['t_end_s']:.3f} s"
+    return f"fault {fault['fault']} reported at {fault['t_start_s']:.3f} s, {end}"
 
 
 def write_rrd(
