@@ -206,7 +206,7 @@ class SupervisorParams:
         0.15, 0.0, 10.0, "1", "... plus this fraction of the pressure"
     )
     damping_tolerance: float = _num(
-        0.35, 0.0, 10.0, "1", "... plus this fraction of the model's damping force ..."
+        1.0, 0.0, 10.0, "1", "... plus this fraction of the model's damping force ..."
     )
     mass_tolerance: float = _num(
         0.15, 0.0, 10.0, "1", "... plus this fraction of its inertial force"

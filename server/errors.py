@@ -10,6 +10,7 @@ exception                                           status
 :class:`sessions.errors.SessionsError`              422
 :class:`InvalidInputError`                          422
 pydantic's ``RequestValidationError``               422
+a body that cannot be parsed (HTTP 400 of FastAPI)  422 (``loc`` = ``body``)
 :class:`NotFoundError` (unknown or malformed id)    404
 :class:`ConflictError` (wrong state)                409
 :class:`PayloadTooLargeError`                       413
@@ -32,8 +33,10 @@ from typing import Any
 
 from fastapi import FastAPI, Request
 from fastapi.encoders import jsonable_encoder
+from fastapi.exception_handlers import http_exception_handler
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import JSONResponse
+from fastapi.responses import JSONResponse, Response
+from starlette.exceptions import HTTPException
 
 from core.errors import ParameterError
 from sessions.errors import SessionsError
@@ -176,6 +179,15 @@ async def _on_validation(request: Request, exc: RequestValidationError) -> JSONR
     return _unprocessable(list(exc.errors()))
 
 
+async def _on_http(request: Request, exc: HTTPException) -> Response:
+    if exc.status_code == 400:  # FastAPI and Starlette: a body that cannot be parsed
+        detail = str(exc.detail).rstrip(".")
+        return _unprocessable(
+            [{"loc": ["body"], "msg": f"cannot be parsed ({detail})", "type": "body_unparsable"}]
+        )
+    return await http_exception_handler(request, exc)
+
+
 async def _on_invalid(request: Request, exc: InvalidInputError) -> JSONResponse:
     return _unprocessable(exc.detail())
 
@@ -206,6 +218,7 @@ async def _on_unexpected(request: Request, exc: Exception) -> JSONResponse:
 def install_error_handlers(app: FastAPI) -> None:
     """Register the mapping above on ``app``."""
     app.add_exception_handler(RequestValidationError, _on_validation)
+    app.add_exception_handler(HTTPException, _on_http)
     app.add_exception_handler(InvalidInputError, _on_invalid)
     app.add_exception_handler(ParameterError, _on_parameter)
     app.add_exception_handler(UnknownScenarioError, _on_scenario)

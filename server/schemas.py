@@ -5,6 +5,10 @@ leaf of the parameter tree named by its dotted name, with its unit in the descri
 its bounds (or choices) in the schema, so ``/docs`` shows every parameter and a request
 is checked field by field: an unknown name, a value out of bounds, NaN or infinity, or a
 boolean where a number belongs is a 422 naming the parameter.
+
+The error bodies are documented too (:class:`ErrorPublic`, :class:`ValidationErrorPublic`):
+each route lists the 4xx/5xx statuses it can answer with :func:`error_responses`, and a
+file download its media type with :func:`file_response`.
 """
 
 from __future__ import annotations
@@ -12,6 +16,7 @@ from __future__ import annotations
 from datetime import datetime
 from typing import Annotated, Any, Literal
 
+from fastapi import Query
 from pydantic import (
     BaseModel,
     BeforeValidator,
@@ -28,14 +33,18 @@ from sessions.scenarios import SCENARIOS
 
 __all__ = [
     "ID_REGEX",
+    "MAX_OFFSET",
     "BatchCreate",
     "BatchPublic",
     "BatchRunPublic",
     "BatchSummary",
     "BrakingEventPublic",
+    "ErrorPublic",
     "Health",
     "LapPublic",
+    "Limit",
     "LiveParameterChange",
+    "Offset",
     "ParameterChangePublic",
     "ParameterPatch",
     "ParameterRow",
@@ -48,7 +57,11 @@ __all__ = [
     "SessionLinks",
     "SessionPublic",
     "SessionSummary",
+    "ValidationErrorPublic",
+    "ValidationIssue",
     "check_grid",
+    "error_responses",
+    "file_response",
     "overrides_of",
 ]
 
@@ -57,6 +70,16 @@ ID_REGEX = r"^[0-9a-f]{32}$"
 Id = Annotated[str, Field(pattern=ID_REGEX, description="an id given by this service")]
 Status = Literal["queued", "running", "done", "failed", "interrupted"]
 Scalar = bool | int | float | str
+#: Largest ``offset`` of a list (SQLite takes 64-bit integers only; no list is this long).
+MAX_OFFSET = 10**9
+Limit = Annotated[int, Query(ge=1, le=1000, description="at most this many")]
+Offset = Annotated[
+    int, Query(ge=0, le=MAX_OFFSET, description="skip this many (newest first)")
+]
+
+
+#: What the API adds to the bounds of a parameter (see ``server.routes.meta.check_laps``).
+_API_NOTES = {"scenario.laps": "at most BBW_MAX_SESSION_LAPS (default 20) through this API"}
 
 
 def _no_bool(value: Any) -> Any:
@@ -84,6 +107,8 @@ def _leaf(row: dict[str, Any], *, nullable: bool) -> tuple[Any, Any]:
         description = (
             f"{doc} [{row['unit']}], {row['min']:g} to {row['max']:g} (default {row['value']:g})"
         )
+    if name in _API_NOTES:
+        description += f"; {_API_NOTES[name]}"
     if nullable:
         kind = kind | None
         description += "; null resets it to the built-in default"
@@ -207,6 +232,57 @@ class BatchCreate(BaseModel):
         description="parameter -> values; every lap runs at every combination",
         max_length=8,
     )
+
+
+# --------------------------------------------------------------------------- errors
+
+
+class ErrorPublic(BaseModel):
+    """Every error but a 422: one line saying what is wrong."""
+
+    detail: str = Field(description="what is wrong, naming the item or the limit")
+
+
+class ValidationIssue(BaseModel):
+    """One problem with the input (FastAPI's shape)."""
+
+    model_config = ConfigDict(extra="allow")
+    loc: list[str | int] = Field(description='where, e.g. ["body", "set", "plant.x_dz_mm"]')
+    msg: str = Field(description="what is wrong with it")
+    type: str = Field(description="kind of problem, e.g. parameter_error")
+    input: Any = Field(None, description="the value rejected (non-finite numbers as strings)")
+
+
+class ValidationErrorPublic(BaseModel):
+    """422: every problem with the field it is in, and all of them as one line."""
+
+    detail: list[ValidationIssue]
+    message: str = Field(description="the problems as one readable line")
+
+
+_ERRORS: dict[int, tuple[type[BaseModel], str]] = {
+    401: (ErrorPublic, "no valid bearer token (only when BBW_API_TOKEN is set)"),
+    404: (ErrorPublic, "no item with this id"),
+    409: (ErrorPublic, "the item (or the server) is in the wrong state for this request"),
+    413: (ErrorPublic, "request body over its limit (BBW_MAX_UPLOAD_MB, 1 MiB for JSON)"),
+    422: (ValidationErrorPublic, "bad input, naming the field"),
+    429: (ErrorPublic, "as many live sessions as BBW_MAX_LIVE_SESSIONS are running"),
+    503: (ErrorPublic, "the service is starting or stopping"),
+}
+
+
+def error_responses(*status_codes: int) -> dict[int | str, dict[str, Any]]:
+    """The ``responses=`` of a route that can answer these error statuses."""
+    return {
+        code: {"model": _ERRORS[code][0], "description": _ERRORS[code][1]}
+        for code in status_codes
+    }
+
+
+def file_response(media_type: str, description: str) -> dict[int | str, dict[str, Any]]:
+    """The ``responses=`` entry of a route that sends a file of ``media_type``."""
+    binary = {"schema": {"type": "string", "format": "binary"}}
+    return {200: {"description": description, "content": {media_type: binary}}}
 
 
 # --------------------------------------------------------------------------- responses

@@ -49,6 +49,10 @@ class Settings(BaseSettings):
     live_chunk_ticks, live_pace, max_live_sessions
         Live sessions: pressure-loop ticks per chunk (10 = 50 ms), simulated seconds per
         wall-clock second (1.0 = real time), how many may run at once.
+    max_session_laps
+        Largest ``scenario.laps`` a session submitted to the API may run (a ``stint`` of
+        20 laps is ~2000 s simulated and ~340 MB at its peak); more is a 422. The
+        command line keeps the full range of the parameter.
     """
 
     model_config = SettingsConfigDict(env_prefix="BBW_", extra="ignore")
@@ -74,6 +78,7 @@ class Settings(BaseSettings):
     live_chunk_ticks: int = Field(10, ge=1, le=200, description="ticks per live chunk")
     live_pace: float = Field(1.0, gt=0, le=1000, description="simulated s per wall-clock s")
     max_live_sessions: int = Field(8, ge=1, le=64, description="live sessions at once")
+    max_session_laps: int = Field(20, ge=1, le=500, description="most scenario.laps per session")
 
     @field_validator("cors_origins", mode="before")
     @classmethod

@@ -1,4 +1,5 @@
-"""``bbw analyze``: the paper's stability analysis and identification (DESIGN §4.6).
+"""``bbw analyze``: the paper's stability analysis and identification (DESIGN §4.6), and
+the robustness campaign (``bbw analyze robustness``, :mod:`sessions.robustness_cli`).
 
 ``bbw analyze stability [--mode continuous|sampled] [--sector LO HI] [--monte-carlo N]
 [--hold interpolate|zoh] [--seed N] [--set NAME=VALUE]... [--json]``
@@ -38,6 +39,8 @@ import core.id_experiments as exps
 import core.identification as ident
 import core.stability as stab
 import sessions.cli as bbw_cli  # a module reference: works while sessions.cli is importing
+import sessions.faults_cli as faults_cli
+import sessions.robustness_cli as robustness_cli
 from core.errors import ParameterError
 from core.params import Params, with_overrides
 from sessions.errors import SessionsError
@@ -71,10 +74,11 @@ class LogColumnsError(SessionsError, ValueError):
 
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
-    """Add the ``analyze`` command (``stability``, ``identify``) to ``subparsers``."""
+    """Add the ``analyze`` command (``stability``, ``identify``, ``robustness``) to
+    ``subparsers``."""
     p = subparsers.add_parser(
         "analyze",
-        help="stability certificates and identification (paper Sections III-V)",
+        help="stability certificates, identification (paper Sections III-V), robustness",
         description="Stability of the pressure loop under mismatch, and identification.",
     )
     sub = p.add_subparsers(dest="analyze_command", required=True)
@@ -107,6 +111,9 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
                         "physical parameters the gray-box fits assume)")
     i.add_argument("--json", action="store_true", help="print one JSON document")
     i.set_defaults(func=cmd_identify)
+
+    robustness_cli.add_parser(sub)
+    faults_cli.add_parser(sub)
     return p
 
 

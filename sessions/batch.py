@@ -1,12 +1,13 @@
-"""Batch replay of logged laps: the engine behind ``bbw replay`` and the server's batches.
+"""Batch replay of logged laps: the engine behind ``bbw replay``, the server's batches and
+``bbw analyze robustness``.
 
-A :class:`LapJob` names one lever-reference file (DESIGN §4.3), the parameter overrides
-to run it with and where to write its session telemetry (§4.4). :func:`run_job` runs one
-job and never raises for a bad input: the outcome says ``ok=False`` with a one-line
-reason. :func:`run_batch` runs many jobs on all local cores (a process pool), on a
-``distributed.LocalCluster`` or on a running Dask scheduler - the same :func:`run_job` in
-every case - and returns the outcomes in input order. :func:`summarize` condenses them
-per grid point.
+A :class:`LapJob` names one lever-reference file (DESIGN §4.3) or one built-in scenario
+(§4.5), the parameter overrides to run it with and where to write its session telemetry
+(§4.4). :func:`run_job` runs one job and never raises for a bad input: the outcome says
+``ok=False`` with a one-line reason. :func:`run_batch` runs many jobs on all local cores
+(a process pool), on a ``distributed.LocalCluster`` or on a running Dask scheduler - the
+same :func:`run_job` in every case - and returns the outcomes in input order.
+:func:`summarize` condenses them per grid point.
 
 With a Dask scheduler, the workers read the inputs and write the outputs themselves:
 paths must be valid on the workers (absolute paths on a shared file system) and the
@@ -35,7 +36,8 @@ from core.simulation import PRESSURE_RATE_HZ
 from core.telemetry import BrakingEvent, Telemetry
 from sessions.errors import SessionsError
 from sessions.lever import read_lever, resample
-from sessions.runner import run_reference
+from sessions.runner import SessionResult, run_reference, run_scenario
+from sessions.scenarios import get_scenario
 
 __all__ = [
     "RUN_KPIS",
@@ -65,12 +67,12 @@ Task = Callable[["LapJob"], "LapOutcome"]
 
 @dataclass
 class LapJob:
-    """One lap to replay.
+    """One lap to replay, or one built-in scenario to run.
 
     Attributes
     ----------
-    path : str
-        The lever-reference file (MCAP or CSV).
+    path : str or None
+        The lever-reference file (MCAP or CSV); None for a scenario job.
     overrides : dict
         Dotted-name parameter overrides (``--set``), values typed or as strings.
     grid_point : dict
@@ -79,17 +81,46 @@ class LapJob:
         Where to write the session telemetry MCAP; None writes nothing. Written only if
         the run succeeds (through a temporary file in the same directory).
     salvage : bool
-        Replay the readable prefix of a file broken part-way instead of rejecting it.
+        Replay the readable prefix of a file broken part-way instead of rejecting it
+        (lever files only).
     keep_telemetry : bool
         Return the per-tick telemetry array in the outcome (for a Rerun recording).
+    scenario : str or None
+        A built-in scenario (``bbw scenarios``) to run instead of a file; exactly one of
+        ``path`` and ``scenario`` is given.
+
+    Raises
+    ------
+    ValueError
+        If both or neither of ``path`` and ``scenario`` are given, or ``salvage`` is
+        asked of a scenario job.
+    sessions.scenarios.UnknownScenarioError
+        For a scenario that is not built in.
     """
 
-    path: str
+    path: str | None = None
     overrides: dict[str, str | float | bool] = field(default_factory=dict)
     grid_point: dict[str, str | float | bool] = field(default_factory=dict)
     out_path: str | None = None
     salvage: bool = False
     keep_telemetry: bool = False
+    scenario: str | None = None
+
+    def __post_init__(self) -> None:
+        if (self.path is None) == (self.scenario is None):
+            raise ValueError(
+                f"a job needs exactly one of path and scenario (path={self.path!r}, "
+                f"scenario={self.scenario!r})"
+            )
+        if self.scenario is not None:
+            get_scenario(self.scenario)
+            if self.salvage:
+                raise ValueError(f"salvage applies to lever files, not scenario {self.scenario!r}")
+
+    @property
+    def source(self) -> str:
+        """The file, or ``"scenario:<name>"`` for a scenario job."""
+        return self.path if self.path is not None else f"scenario:{self.scenario}"
 
     @property
     def effective_overrides(self) -> dict[str, Any]:
@@ -104,7 +135,8 @@ class LapOutcome:
     Attributes
     ----------
     path : str
-        The input file, as in the job.
+        The input file, as in the job; ``"scenario:<name>"`` for a scenario job
+        (:attr:`LapJob.source`).
     grid_point : dict
         The job's grid values.
     ok : bool
@@ -113,8 +145,8 @@ class LapOutcome:
         One-line reason when ``ok`` is False.
     result_json : dict or None
         :meth:`SessionResult.as_json` (``scenario``, ``kpis``, ``events``,
-        ``parameter_changes``) plus ``source`` (the input path) and ``salvaged``; if the
-        file carried measured ``/bbw/telemetry``, each event also has
+        ``parameter_changes``) plus ``source`` (:attr:`LapJob.source`) and, for a lever
+        file, ``salvaged``; if the file carried measured ``/bbw/telemetry``, each event also has
         ``measured_rms_p_error_bar`` and ``measured_rms_x_error_mm`` and ``measured``
         holds the figures over all events (see :func:`compare_measured`). None on failure.
     out_path : str or None
@@ -231,12 +263,35 @@ def _write_atomically(out_path: str, write: Callable[[str], None]) -> None:
         raise
 
 
-def run_job(job: LapJob) -> LapOutcome:
-    """Replay one lap; never raises for a bad input, a bad parameter or an unwritable output.
+def _simulate(job: LapJob, overrides: dict[str, Any]) -> tuple[SessionResult, dict[str, Any]]:
+    """Run the job's scenario or lever file; the result and its JSON document."""
+    if job.scenario is not None:
+        result = run_scenario(job.scenario, overrides)
+        return result, {**result.as_json(), "source": job.source}
+    assert job.path is not None  # LapJob guarantees one of path and scenario
+    ref = read_lever(job.path, salvage=job.salvage)
+    _, p_ref_bar = resample(ref, PRESSURE_RATE_HZ)
+    result = run_reference(p_ref_bar, source=ref.source, overrides=overrides)
+    document = result.as_json()
+    document["source"] = job.path
+    document["salvaged"] = ref.salvaged
+    if ref.measured is not None:
+        comparison = compare_measured(result.telemetry, result.events, ref.measured)
+        for row, per_event in zip(document["events"], comparison["events"], strict=True):
+            row["measured_rms_p_error_bar"] = per_event["rms_p_error_bar"]
+            row["measured_rms_x_error_mm"] = per_event["rms_x_error_mm"]
+        document["measured"] = comparison
+    return result, document
 
-    The overrides are validated before the file is read. The lever reference is
-    resampled to the pressure-loop rate and run from rest with the overridden defaults.
-    The telemetry MCAP is written to ``job.out_path`` only if everything else worked.
+
+def run_job(job: LapJob) -> LapOutcome:
+    """Run one job; never raises for a bad input, a bad parameter or an unwritable output.
+
+    The overrides are validated before the file is read. A lever reference is
+    resampled to the pressure-loop rate and run from rest with the overridden defaults;
+    a scenario is built from them (:func:`sessions.runner.run_scenario`). The telemetry
+    MCAP, with the parameter tree the run started with in its metadata, is written to
+    ``job.out_path`` only if everything else worked.
 
     Parameters
     ----------
@@ -251,34 +306,23 @@ def run_job(job: LapJob) -> LapOutcome:
     grid_point = dict(job.grid_point)
     try:
         overrides = job.effective_overrides
-        params = with_overrides(Params(), overrides)
-        ref = read_lever(job.path, salvage=job.salvage)
-        _, p_ref_bar = resample(ref, PRESSURE_RATE_HZ)
-        result = run_reference(p_ref_bar, source=ref.source, overrides=overrides)
-        document = result.as_json()
-        document["source"] = job.path
-        document["salvaged"] = ref.salvaged
-        if ref.measured is not None:
-            comparison = compare_measured(result.telemetry, result.events, ref.measured)
-            for row, per_event in zip(document["events"], comparison["events"], strict=True):
-                row["measured_rms_p_error_bar"] = per_event["rms_p_error_bar"]
-                row["measured_rms_x_error_mm"] = per_event["rms_x_error_mm"]
-            document["measured"] = comparison
+        with_overrides(Params(), overrides)  # a bad parameter fails before the file is read
+        result, document = _simulate(job, overrides)
         if job.out_path is not None:
             from sessions.telemetry_mcap import write_telemetry_mcap
 
             def write(path: str) -> None:
                 write_telemetry_mcap(
                     path, result.telemetry, result.events, scenario=result.scenario,
-                    params=flatten(params), version=_version(),
+                    params=flatten(result.params), version=_version(),
                     parameter_changes=result.parameter_changes,
                 )
 
             _write_atomically(job.out_path, write)
     except (SessionsError, CoreError, ValueError, OSError) as exc:
-        return LapOutcome(job.path, grid_point, ok=False, error=_one_line(exc))
+        return LapOutcome(job.source, grid_point, ok=False, error=_one_line(exc))
     return LapOutcome(
-        job.path, grid_point, ok=True, result_json=document, out_path=job.out_path,
+        job.source, grid_point, ok=True, result_json=document, out_path=job.out_path,
         telemetry=result.telemetry.data if job.keep_telemetry else None,
     )
 
@@ -310,7 +354,7 @@ def _crash_outcome(job: LapJob, exc: BaseException) -> LapOutcome:
         if isinstance(exc, BrokenProcessPool)
         else f"replay failed unexpectedly: {type(exc).__name__}: {_one_line(exc)}"
     )
-    return LapOutcome(job.path, dict(job.grid_point), ok=False, error=reason)
+    return LapOutcome(job.source, dict(job.grid_point), ok=False, error=reason)
 
 
 class _Collector:
@@ -438,6 +482,10 @@ def run_batch(
         processes for this batch.
     progress : callable, optional
         ``progress(done, total, outcome)``, called in this process as each job ends.
+    _task : callable, optional
+        What runs each job in the workers (default :func:`run_job`): a module-level
+        function ``task(job) -> LapOutcome``, so that it pickles; e.g. one that wraps
+        :func:`run_job` and condenses its telemetry in the worker.
 
     Returns
     -------

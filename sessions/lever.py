@@ -188,6 +188,8 @@ def _json_object(path: PathLike, topic: str, k: int, data: bytes) -> dict[str, A
         row = json.loads(data)
     except ValueError as exc:  # JSONDecodeError and UnicodeDecodeError
         raise LeverFileError(path, f"{topic} message {k} is not JSON ({exc})") from exc
+    except RecursionError as exc:
+        raise LeverFileError(path, f"{topic} message {k} is JSON nested too deeply") from exc
     if not isinstance(row, dict):
         raise LeverFileError(path, f"{topic} message {k} is not a JSON object")
     return row
@@ -214,7 +216,7 @@ def _lever_samples_fast(messages: list[Message]) -> tuple[np.ndarray, np.ndarray
         rows = json.loads(b"[" + b",".join(m.data for m in messages) + b"]")
         t_s = [row["t_s"] for row in rows]
         p_ref = [row["p_ref_bar"] for row in rows]
-    except (ValueError, TypeError, KeyError):
+    except (ValueError, TypeError, KeyError, RecursionError):
         return None
     if len(rows) != len(messages) or not all(map(_is_number, t_s + p_ref)):
         return None
@@ -365,11 +367,23 @@ def read_lever(path: PathLike, *, salvage: bool = False) -> LeverReference:
     ------
     TruncatedFileError
         The MCAP file breaks at ``byte_offset`` after ``messages_read`` readable
-        samples (and ``salvage`` is False, or fewer than two samples are readable).
+        samples (and ``salvage`` is False, or fewer than two samples are readable): cut
+        short, or a record there is corrupt (a CRC mismatch, a chunk that does not
+        decompress, decompresses to another size than it declares or declares more than
+        :data:`sessions.mcap_scan.MAX_CHUNK_BYTES`, a record that does not parse). The
+        reason says which.
     LeverFileError
         Anything else: unreadable or empty file, no ``/bbw/lever`` channel, a message
-        that is not ``{"t_s": number, "p_ref_bar": number}``, wrong CSV header, or
-        samples that fail the checks above.
+        that is not ``{"t_s": number, "p_ref_bar": number}`` (or is JSON nested too
+        deeply to decode), wrong CSV header, text that is not UTF-8, or samples that
+        fail the checks above.
+
+    Notes
+    -----
+    No other exception escapes for any content of the file, and what a damaged size
+    field declares is never allocated: memory is bounded by the file's size and
+    :data:`~sessions.mcap_scan.MAX_CHUNK_BYTES` per chunk
+    (``tests/sessions/test_fuzz_lap_loader.py`` checks both).
     """
     try:
         raw = Path(path).read_bytes()

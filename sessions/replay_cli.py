@@ -36,7 +36,10 @@ from sessions.batch import (
     summarize,
 )
 
-__all__ = ["ProgressBar", "add_parser", "collect_inputs", "output_name", "parse_grid"]
+__all__ = [
+    "ProgressBar", "add_parser", "batch_mode", "check_mode", "collect_inputs", "output_name",
+    "parse_grid",
+]
 
 INPUT_SUFFIXES = (".mcap", ".csv")
 _SCHEDULER = re.compile(r"^tcp://[^\s/:]+:\d{1,5}$")
@@ -150,7 +153,9 @@ def _check_parameters(overrides: dict[str, str], grid: dict[str, list[str]]) -> 
         with_overrides(Params(), {**overrides, **point})
 
 
-def _check_mode(args: argparse.Namespace) -> None:
+def check_mode(args: argparse.Namespace) -> None:
+    """:class:`sessions.cli.UsageError` for ``--scheduler`` with ``--dask`` or
+    ``--workers``, or a scheduler address that is not ``tcp://HOST:PORT``."""
     if args.scheduler is not None:
         if args.dask:
             raise bbw_cli.UsageError("--scheduler and --dask exclude each other")
@@ -165,7 +170,7 @@ def _check_mode(args: argparse.Namespace) -> None:
 
 def _plan(args: argparse.Namespace) -> list[LapJob]:
     """Every job of the command, or UsageError / ParameterError before anything runs."""
-    _check_mode(args)
+    check_mode(args)
     overrides = bbw_cli.parse_overrides(args.set)
     grid = parse_grid(args.grid)
     _check_parameters(overrides, grid)
@@ -220,7 +225,7 @@ def _duration(seconds: float) -> str:
 
 
 class ProgressBar:
-    """A one-line ``\\r`` progress bar: count, laps/s, ETA and failures so far.
+    """A one-line ``\\r`` progress bar: count, rate, ETA and failures so far.
 
     Parameters
     ----------
@@ -230,12 +235,16 @@ class ProgressBar:
         Number of laps.
     width : int
         Characters of the bar itself.
+    unit : str
+        What is counted (``"laps"``, ``"runs"``).
     """
 
-    def __init__(self, stream: IO[str], total: int, *, width: int = 28) -> None:
+    def __init__(self, stream: IO[str], total: int, *, width: int = 28,
+                 unit: str = "laps") -> None:
         self.stream = stream
         self.total = total
         self.width = width
+        self.unit = unit
         self.failed = 0
         self.start_s = time.perf_counter()
 
@@ -246,8 +255,8 @@ class ProgressBar:
         eta = (self.total - done) / rate if rate > 0 else math.inf
         failed = f"  {self.failed} failed" if self.failed else ""
         return (
-            f"[{'#' * filled}{'.' * (self.width - filled)}] {done}/{self.total} laps"
-            f"  {rate:.1f} laps/s  ETA {_duration(eta)}{failed}"
+            f"[{'#' * filled}{'.' * (self.width - filled)}] {done}/{self.total} {self.unit}"
+            f"  {rate:.1f} {self.unit}/s  ETA {_duration(eta)}{failed}"
         )
 
     def draw(self, done: int) -> None:
@@ -373,6 +382,16 @@ def summary_text(outcomes: list[LapOutcome], elapsed_s: float, out_dir: Path | N
 # --- the command ----------------------------------------------------------------------
 
 
+def batch_mode(*, workers: int | None, scheduler: str | None, dask: bool) -> dict[str, Any]:
+    """The keyword arguments of :func:`sessions.batch.run_batch` for ``--workers``,
+    ``--scheduler`` and ``--dask`` (checked by :func:`check_mode`)."""
+    if scheduler is not None:
+        return {"scheduler": scheduler}
+    if dask:
+        return {"dask_local_workers": workers or os.cpu_count() or 1}
+    return {"workers": workers}
+
+
 def _error(message: object) -> None:
     print(f"bbw: error: {message}", file=sys.stderr)
 
@@ -407,14 +426,10 @@ def cmd_replay(args: argparse.Namespace) -> int:
     progress = ProgressBar(sys.stderr, len(jobs)) if sys.stderr.isatty() else None
     if progress is not None:
         progress.draw(0)  # workers take a moment to start: show the bar at once
-    mode: dict[str, Any] = {"workers": args.workers}
-    if args.scheduler is not None:
-        mode = {"scheduler": args.scheduler}
-    elif args.dask:
-        mode = {"dask_local_workers": args.workers or os.cpu_count() or 1}
     start_s = time.perf_counter()
     try:
-        outcomes = run_batch(jobs, progress=progress, **mode)
+        outcomes = run_batch(jobs, progress=progress, **batch_mode(
+            workers=args.workers, scheduler=args.scheduler, dask=args.dask))
     except (OSError, TimeoutError) as exc:  # the Dask scheduler cannot be reached
         _error(f"cannot run the batch: {exc}")
         return bbw_cli.EXIT_FAILED

@@ -9,10 +9,11 @@ grid point, the worst braking events, the failures).
 
 from __future__ import annotations
 
+import math
 from datetime import UTC, datetime
-from typing import Annotated, Any
+from typing import Any
 
-from fastapi import APIRouter, Query, Response
+from fastapi import APIRouter, Response
 from fastapi.responses import FileResponse
 from starlette.concurrency import run_in_threadpool
 
@@ -20,13 +21,23 @@ from core.errors import ParameterError
 from core.params import with_overrides
 from server.deps import State
 from server.errors import ConflictError, InvalidInputError, NotFoundError, parameter_error
-from server.routes.meta import checked_overrides
-from server.schemas import BatchCreate, BatchPublic, BatchSummary, check_grid, overrides_of
+from server.routes.meta import LAPS_PARAMETER, check_laps, checked_overrides
+from server.schemas import (
+    BatchCreate,
+    BatchPublic,
+    BatchSummary,
+    Limit,
+    Offset,
+    check_grid,
+    error_responses,
+    file_response,
+    overrides_of,
+)
 from sessions.batch import LapOutcome, expand_grid, summarize
 
 __all__ = ["MAX_RUNS", "router"]
 
-router = APIRouter(prefix="/batches", tags=["batches"])
+router = APIRouter(prefix="/batches", tags=["batches"], responses=error_responses(422, 503))
 #: Most runs (laps × grid points) one batch may have.
 MAX_RUNS = 10_000
 
@@ -84,12 +95,16 @@ def _unique(values: list[Any]) -> list[Any]:
     return out
 
 
-@router.post("", status_code=202, response_model=BatchPublic, summary="Submit a batch")
+@router.post("", status_code=202, response_model=BatchPublic, summary="Submit a batch",
+             responses=error_responses(401, 409, 413))
 async def create_batch(body: BatchCreate, state: State) -> Any:
-    """Replay laps × grid on the local pool (or the Dask scheduler of the settings)."""
+    """Replay laps × grid on the local pool (or the Dask scheduler of the settings).
+
+    At most ``MAX_RUNS`` (10000) runs, counted before the grid is expanded.
+    """
     request_set = overrides_of(body.set)
     overrides = {**state.store.parameter_defaults(), **request_set}
-    base = checked_overrides(overrides)
+    base = checked_overrides(overrides, max_laps=state.settings.max_session_laps)
     check_grid(body.grid)
     seen: set[str] = set()
     for k, lap_id in enumerate(body.lap_ids):
@@ -103,12 +118,15 @@ async def create_batch(body: BatchCreate, state: State) -> Any:
             raise InvalidInputError(("body", "lap_ids", k), "no uploaded lap has this id",
                                     value=lap_id)
     grid = {name: _unique(values) for name, values in body.grid.items()}
-    points = expand_grid(grid)
-    if len(points) * len(body.lap_ids) > MAX_RUNS:
+    n_points = math.prod(len(values) for values in grid.values())  # before expanding them
+    if n_points * len(body.lap_ids) > MAX_RUNS:
         raise InvalidInputError(
             ("body", "grid"),
-            f"{len(body.lap_ids)} laps × {len(points)} grid points is more than {MAX_RUNS} runs",
+            f"{len(body.lap_ids)} laps × {n_points} grid points is more than {MAX_RUNS} runs",
         )
+    for k, value in enumerate(grid.get(LAPS_PARAMETER, [])):
+        check_laps(value, state.settings.max_session_laps, ("body", "grid", LAPS_PARAMETER, k))
+    points = expand_grid(grid)
     for point in points:
         try:
             with_overrides(base, point)
@@ -128,15 +146,16 @@ async def create_batch(body: BatchCreate, state: State) -> Any:
 @router.get("", response_model=list[BatchSummary], summary="List batches")
 async def list_batches(
     state: State,
-    limit: Annotated[int, Query(ge=1, le=1000, description="at most this many")] = 100,
-    offset: Annotated[int, Query(ge=0, description="skip this many (newest first)")] = 0,
+    limit: Limit = 100,
+    offset: Offset = 0,
 ) -> list[BatchSummary]:
     """Batches, newest first, with their progress."""
     rows = state.store.list_batches(limit=limit, offset=offset)
     return [BatchSummary(**_summary_fields(r)) for r in rows]
 
 
-@router.get("/{batch_id}", response_model=BatchPublic, summary="Show a batch")
+@router.get("/{batch_id}", response_model=BatchPublic, summary="Show a batch",
+            responses=error_responses(404))
 async def get_batch(batch_id: str, state: State) -> Response:
     """Progress, every run's result, mean/worst KPIs per grid point, the worst events."""
     row = state.store.get_batch(batch_id)
@@ -150,7 +169,9 @@ async def get_batch(batch_id: str, state: State) -> Response:
 
 
 @router.get("/{batch_id}/runs/{index}/telemetry.mcap", response_class=FileResponse,
-            summary="Telemetry of one run")
+            summary="Telemetry of one run",
+            responses={**file_response("application/octet-stream", "the telemetry MCAP"),
+                       **error_responses(404, 409)})
 async def run_telemetry(batch_id: str, index: int, state: State) -> FileResponse:
     """The session telemetry MCAP of one finished run of a batch."""
     state.store.get_batch(batch_id)
@@ -168,7 +189,8 @@ async def run_telemetry(batch_id: str, index: int, state: State) -> FileResponse
 
 
 @router.post("/{batch_id}/resubmit", status_code=202, response_model=BatchPublic,
-             summary="Run the unfinished runs of a batch again")
+             summary="Run the unfinished runs of a batch again",
+             responses=error_responses(401, 404, 409, 413))
 async def resubmit_batch(batch_id: str, state: State) -> Any:
     """Queue an ``interrupted`` or ``failed`` batch again; finished runs are kept."""
     row = state.store.get_batch(batch_id)

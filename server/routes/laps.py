@@ -14,17 +14,17 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Annotated, Any, BinaryIO
 
-from fastapi import APIRouter, File, Query, UploadFile
+from fastapi import APIRouter, File, UploadFile
 from starlette.concurrency import run_in_threadpool
 
 from server.deps import State
 from server.errors import InvalidInputError, PayloadTooLargeError
-from server.schemas import LapPublic
+from server.schemas import LapPublic, Limit, Offset, error_responses
 from server.store import new_id
 
 __all__ = ["lap_public", "router"]
 
-router = APIRouter(prefix="/laps", tags=["laps"])
+router = APIRouter(prefix="/laps", tags=["laps"], responses=error_responses(422, 503))
 _UNSAFE = re.compile(r"[\x00-\x1f\x7f/\\]")
 _COPY_CHUNK = 1024 * 1024
 
@@ -57,7 +57,8 @@ def _copy(source: BinaryIO, dest: Path, limit: int) -> int:
     return size
 
 
-@router.post("", status_code=201, response_model=LapPublic, summary="Upload a lap")
+@router.post("", status_code=201, response_model=LapPublic, summary="Upload a lap",
+             responses=error_responses(401, 413))
 async def upload_lap(
     state: State,
     file: Annotated[UploadFile, File(description="lever reference: MCAP (DESIGN §4.3) or CSV "
@@ -107,14 +108,15 @@ async def upload_lap(
 @router.get("", response_model=list[LapPublic], summary="List laps")
 async def list_laps(
     state: State,
-    limit: Annotated[int, Query(ge=1, le=1000, description="at most this many")] = 100,
-    offset: Annotated[int, Query(ge=0, description="skip this many (newest first)")] = 0,
+    limit: Limit = 100,
+    offset: Offset = 0,
 ) -> list[LapPublic]:
     """Uploaded laps, newest first."""
     return [lap_public(r) for r in state.store.list_laps(limit=limit, offset=offset)]
 
 
-@router.get("/{lap_id}", response_model=LapPublic, summary="Show a lap")
+@router.get("/{lap_id}", response_model=LapPublic, summary="Show a lap",
+            responses=error_responses(404))
 async def get_lap(lap_id: str, state: State) -> LapPublic:
     """One uploaded lap."""
     return lap_public(state.store.get_lap(lap_id))

@@ -20,24 +20,35 @@ from server.deps import AppState, State
 from server.errors import ConflictError, InvalidInputError, NotFoundError
 from server.routes.meta import checked_overrides
 from server.schemas import (
+    Limit,
     LiveParameterChange,
+    Offset,
     ParameterChangePublic,
     SessionCreate,
     SessionPublic,
     SessionSummary,
     Status,
+    error_responses,
+    file_response,
     overrides_of,
 )
 from server.store import check_id
 
 __all__ = ["router", "session_public"]
 
-router = APIRouter(prefix="/sessions", tags=["sessions"])
+router = APIRouter(prefix="/sessions", tags=["sessions"], responses=error_responses(422, 503))
 _SUMMARIES = TypeAdapter(list[SessionSummary])
 _FILES = {
     "telemetry.mcap": "application/octet-stream",
     "telemetry.csv": "text/csv; charset=utf-8",
     "recording.rrd": "application/octet-stream",
+}
+
+
+_FILE_RESPONSES = {
+    name: {**file_response(media_type.split(";")[0], f"the session's {name}"),
+           **error_responses(404, 409)}
+    for name, media_type in _FILES.items()
 }
 
 
@@ -78,17 +89,20 @@ def session_public(
     )
 
 
-@router.post("", status_code=202, response_model=SessionPublic, summary="Submit a session")
+@router.post("", status_code=202, response_model=SessionPublic, summary="Submit a session",
+             responses=error_responses(401, 409, 413, 429))
 async def create_session(body: SessionCreate, request: Request, state: State) -> Any:
     """Run a scenario or an uploaded lap, whole (as fast as it computes) or live.
 
     The overrides in force are the stored defaults (``GET /parameters``) with ``set``
-    on top. The answer comes at once with the session ``queued``; poll
-    ``GET /sessions/{id}`` for its status, progress and, once ``done``, its KPIs.
+    on top; ``scenario.laps`` may be at most ``BBW_MAX_SESSION_LAPS`` (20 by default).
+    The answer comes at once with the session ``queued``; poll ``GET /sessions/{id}``
+    for its status, progress and, once ``done``, its KPIs. 429 for a live session while
+    ``BBW_MAX_LIVE_SESSIONS`` run.
     """
     request_set = overrides_of(body.set)
     overrides = {**state.store.parameter_defaults(), **request_set}
-    checked_overrides(overrides)
+    checked_overrides(overrides, max_laps=state.settings.max_session_laps)
     if body.lap_id is not None and not state.store.find_laps([body.lap_id]):
         raise InvalidInputError(("body", "lap_id"), "no uploaded lap has this id",
                                 value=body.lap_id)
@@ -109,8 +123,8 @@ async def list_sessions(
     request: Request,
     state: State,
     status: Annotated[Status | None, Query(description="only sessions in this status")] = None,
-    limit: Annotated[int, Query(ge=1, le=1000, description="at most this many")] = 100,
-    offset: Annotated[int, Query(ge=0, description="skip this many (newest first)")] = 0,
+    limit: Limit = 100,
+    offset: Offset = 0,
 ) -> Response:
     """Sessions, newest first, with their KPIs (events: ``GET /sessions/{id}``)."""
     base = str(request.base_url)
@@ -125,7 +139,8 @@ async def list_sessions(
     return Response(body, media_type="application/json")
 
 
-@router.get("/{session_id}", response_model=SessionPublic, summary="Show a session")
+@router.get("/{session_id}", response_model=SessionPublic, summary="Show a session",
+            responses=error_responses(404))
 async def get_session(session_id: str, request: Request, state: State) -> Any:
     """Status, progress, KPIs, braking events, parameter changes, links."""
     return session_public(state.store.get_session(session_id), state, str(request.base_url))
@@ -149,28 +164,29 @@ def _file(state: AppState, session_id: str, name: str, request: Request) -> File
 
 
 @router.get("/{session_id}/telemetry.mcap", summary="Telemetry (MCAP)",
-            response_class=FileResponse)
+            response_class=FileResponse, responses=_FILE_RESPONSES["telemetry.mcap"])
 async def telemetry_mcap(session_id: str, request: Request, state: State) -> FileResponse:
     """The session telemetry MCAP (DESIGN §4.4), once done."""
     return _file(state, session_id, "telemetry.mcap", request)
 
 
 @router.get("/{session_id}/telemetry.csv", summary="Telemetry (CSV)",
-            response_class=FileResponse)
+            response_class=FileResponse, responses=_FILE_RESPONSES["telemetry.csv"])
 async def telemetry_csv(session_id: str, request: Request, state: State) -> FileResponse:
     """The ``/bbw/telemetry`` fields as CSV, once done."""
     return _file(state, session_id, "telemetry.csv", request)
 
 
 @router.get("/{session_id}/recording.rrd", summary="Rerun recording",
-            response_class=FileResponse)
+            response_class=FileResponse, responses=_FILE_RESPONSES["recording.rrd"])
 async def recording_rrd(session_id: str, request: Request, state: State) -> FileResponse:
     """The Rerun recording, once done (readable cross-origin by the web viewer only)."""
     return _file(state, session_id, "recording.rrd", request)
 
 
 @router.patch("/{session_id}/parameters", response_model=list[ParameterChangePublic],
-              summary="Change parameters of a live session")
+              summary="Change parameters of a live session",
+              responses=error_responses(401, 404, 409, 413))
 async def patch_session_parameters(
     session_id: str, body: LiveParameterChange, state: State
 ) -> Any:
@@ -183,11 +199,12 @@ async def patch_session_parameters(
     check_id("session", session_id)
     row = state.store.get_session(session_id)
     overrides = overrides_of(body.set)
-    checked_overrides({**row["overrides"], **overrides})
+    checked_overrides({**row["overrides"], **overrides}, max_laps=state.settings.max_session_laps)
     return await state.engine.set_live_parameters(session_id, overrides)
 
 
-@router.post("/{session_id}/stop", response_model=SessionPublic, summary="Stop a live session")
+@router.post("/{session_id}/stop", response_model=SessionPublic, summary="Stop a live session",
+             responses=error_responses(401, 404, 409, 413))
 async def stop_session(session_id: str, request: Request, state: State) -> Any:
     """End a live session cleanly: its files are written and it is ``done``, ``stopped``."""
     state.store.get_session(session_id)
@@ -196,7 +213,8 @@ async def stop_session(session_id: str, request: Request, state: State) -> Any:
 
 
 @router.post("/{session_id}/resubmit", status_code=202, response_model=SessionPublic,
-             summary="Run an interrupted or failed session again")
+             summary="Run an interrupted or failed session again",
+             responses=error_responses(401, 404, 409, 413, 429))
 async def resubmit_session(session_id: str, request: Request, state: State) -> Any:
     """Queue the same request again under the same id (``interrupted`` or ``failed``)."""
     row = state.store.get_session(session_id)

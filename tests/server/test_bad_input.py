@@ -269,3 +269,68 @@ def test_no_bad_request_is_a_server_error(client: httpx.Client) -> None:
             response = client.request(method, path, json=body)
         assert 400 <= response.status_code < 500, (method, path, response.text)
     still_serving(client)
+
+
+# --- found by tests/server/test_schemathesis.py -----------------------------------------
+
+
+def test_more_laps_than_a_session_may_run_is_422_naming_it(
+    client: httpx.Client, unchanged: None
+) -> None:
+    # scenario.laps goes to 500 in core; a 500-lap stint is ~50,000 s simulated and
+    # gigabytes of telemetry, so the API stops at BBW_MAX_SESSION_LAPS (default 20).
+    before = client.get("/parameters").json()["overrides"]
+    for method, path, body in [
+        ("POST", "/sessions", {"scenario": "stint", "set": {"scenario.laps": 21}}),
+        ("POST", "/sessions", {"scenario": "stint", "set": {"scenario.laps": 500}, "live": True}),
+        ("PUT", "/parameters", {"set": {"scenario.laps": 21}}),
+        ("PATCH", "/parameters", {"set": {"scenario.laps": 500}}),
+    ]:
+        reply = _unprocessable(client.request(method, path, json=body),
+                               "body", "set", "scenario.laps")
+        assert "BBW_MAX_SESSION_LAPS=20" in reply["message"], reply
+    parameters = client.get("/parameters").json()
+    assert parameters["overrides"] == before
+    (laps,) = [row for row in parameters["parameters"] if row["name"] == "scenario.laps"]
+    assert laps["max"] == 20, "the rows show the bound this server enforces"
+
+
+def test_offset_past_any_list_is_422(client: httpx.Client) -> None:
+    # SQLite takes 64-bit integers only: a larger offset was a 500
+    for path in ("/sessions", "/laps", "/batches"):
+        _unprocessable(client.get(path, params={"offset": 2**70}), "query", "offset")
+    still_serving(client)
+
+
+@pytest.mark.parametrize(
+    ("content_type", "content"),
+    [("application/json", b"\xff\xfe{"),
+     ("multipart/form-data", b"no boundary")],
+)
+def test_body_that_cannot_be_parsed_is_422(
+    client: httpx.Client, unchanged: None, content_type: str, content: bytes
+) -> None:
+    # FastAPI and Starlette answered 400, undocumented, for a body they cannot parse
+    path = "/laps" if content_type.startswith("multipart") else "/sessions"
+    response = client.post(path, content=content, headers={"Content-Type": content_type})
+    body = _unprocessable(response, "body")
+    assert "cannot be parsed" in body["message"], body
+
+
+def test_grid_of_too_many_points_is_refused_before_it_is_expanded(
+    client: httpx.Client, lap_files: list[Path]
+) -> None:
+    # 100 values of 8 parameters: 1e16 grid points, which the route used to list first
+    lap_id = upload(client, lap_files[1]).json()["id"]
+    names = ["plant.x_dz_mm", "controller.model.x_dz_mm", "plant.spring_n_per_m",
+             "plant.damping_n_s_per_m", "controller.model.spring_n_per_m",
+             "controller.model.damping_n_s_per_m", "plant.pressure_noise_bar",
+             "controller.lead_max_bar"]
+    grid = {name: [k / 100 for k in range(100)] for name in names}
+    response = client.post("/batches", json={"lap_ids": [lap_id], "grid": grid}, timeout=10.0)
+    body = _unprocessable(response, "body", "grid")
+    assert "10000000000000000 grid points is more than 10000 runs" in body["message"]
+    laps = client.post("/batches", json={"lap_ids": [lap_id],
+                                         "grid": {"scenario.laps": [1, 21.0]}})
+    assert "BBW_MAX_SESSION_LAPS" in _unprocessable(
+        laps, "body", "grid", "scenario.laps", 1)["message"]

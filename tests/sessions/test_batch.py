@@ -8,6 +8,7 @@ KPIs for the same lap.
 
 from __future__ import annotations
 
+import json
 import math
 import os
 from pathlib import Path
@@ -32,6 +33,7 @@ from sessions.circuit import load_track
 from sessions.lapgen import generate_stint, riders
 from sessions.lever import LeverReference, resample, write_lever_mcap
 from sessions.runner import run_reference
+from sessions.scenarios import UnknownScenarioError
 
 WINDOW_S = 10.0
 N_LAPS = 4
@@ -190,6 +192,40 @@ def test_overrides_are_validated_before_the_file_is_read(tmp_path: Path) -> None
     assert "plant.x_dz_mm" in outcome.error and "does_not_exist" not in outcome.error
     outcome = run_job(LapJob(str(missing), {}, {"plant.no_such_thing": "1"}, None, False))
     assert "plant.no_such_thing" in outcome.error
+
+
+def test_a_job_names_exactly_one_of_a_file_and_a_scenario() -> None:
+    with pytest.raises(ValueError, match="exactly one of path and scenario"):
+        LapJob()
+    with pytest.raises(ValueError, match="exactly one of path and scenario"):
+        LapJob("lap.mcap", scenario="step")
+    with pytest.raises(ValueError, match="salvage applies to lever files"):
+        LapJob(scenario="step", salvage=True)
+    with pytest.raises(UnknownScenarioError, match="no-such"):
+        LapJob(scenario="no-such")
+    assert LapJob(scenario="step").source == "scenario:step"
+    assert LapJob("lap.mcap").source == "lap.mcap"
+
+
+def test_a_scenario_job_runs_the_scenario_and_stores_the_tree_it_started_with(
+    tmp_path: Path,
+) -> None:
+    out = tmp_path / "adaptation.mcap"
+    grid = {"plant.a_bar_per_mm2": 3.0}
+    outcome = run_job(LapJob(scenario="adaptation", grid_point=grid, out_path=str(out)))
+    assert outcome.ok, outcome.error
+    assert outcome.path == outcome.result_json["source"] == "scenario:adaptation"
+    assert outcome.result_json["scenario"] == "adaptation"
+    assert outcome.result_json["kpis"]["braking_events"] == 6
+    _assert_readable_telemetry(out)
+    with open(out, "rb") as stream:
+        metadata = {m.name: m.metadata for m in make_reader(stream).iter_metadata()}
+    params = json.loads(metadata["bbw.session"]["params"])
+    assert params["plant.a_bar_per_mm2"] == 3.0
+    # the scenario starts the model from a* = 0.4 a of the plant: that is what is stored
+    assert params["controller.model.a_bar_per_mm2"] == pytest.approx(1.2)
+    bad = run_job(LapJob(scenario="step", overrides={"plant.x_dz_mm": "99"}))
+    assert not bad.ok and "plant.x_dz_mm" in bad.error
 
 
 def test_grid_point_applies_on_top_of_overrides(laps: list[Path]) -> None:

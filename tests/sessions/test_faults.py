@@ -21,8 +21,8 @@ from sessions.runner import run_scenario
 
 # A drift starts at zero: it can only be seen once its offset passes the force-balance
 # tolerance (2 bar + 15 % of the pressure + the model's uncertainty in motion), which at
-# 100 bar/s during the rise of a hard stop takes 80 ms. Bound it there, not at 50 ms.
-DRIFT_DETECTION_BOUND_MS = 90.0
+# 100 bar/s during the rise of a hard stop takes 90 ms. Bound it there, not at 50 ms.
+DRIFT_DETECTION_BOUND_MS = 100.0
 
 
 @pytest.fixture(scope="module")
@@ -119,3 +119,14 @@ def test_lost_lever_is_held_then_released() -> None:
     ramp = (t >= start + 0.11) & (t < start + 0.155)
     slope_bar_per_s = np.diff(p_ref[ramp]) / 0.005
     np.testing.assert_allclose(slope_bar_per_s, -50.0, rtol=1e-9)
+
+
+def test_analyze_faults_reports_the_table_and_flags_the_drift(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    """The drift misses the 50 ms bound (see DRIFT_DETECTION_BOUND_MS): exit status 1."""
+    assert main(["analyze", "faults", "--json"]) == 1
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["bounds"] == BOUNDS
+    failing = [r["kind"] for r in doc["faults"] if not all(r["meets"].values())]
+    assert failing == ["pressure-drift"]

@@ -8,6 +8,8 @@ with ``rtol=1e-11``: the relative rounding error of ``%.12g`` is at most 5e-12.
 from __future__ import annotations
 
 import json
+import re
+import struct
 from pathlib import Path
 
 import numpy as np
@@ -17,6 +19,7 @@ from mcap.reader import NonSeekingReader, make_reader
 from mcap.writer import CompressionType, Writer
 
 import sessions.lever as lever_module
+from sessions import mcap_scan
 from sessions.errors import LeverFileError, SessionsError, TelemetryFileError, TruncatedFileError
 from sessions.lever import (
     LeverReference,
@@ -314,6 +317,74 @@ def test_no_raw_exception_escapes_from_any_cut_or_flip(
             assert len(ref) >= 2
 
 
+def _chunk_data_offset(raw: bytes, chunk_start: int) -> int:
+    """Offset of a Chunk record's compressed data: after its fixed fields and its name."""
+    (name_length,) = struct.unpack_from("<I", raw, chunk_start + 9 + 8 + 8 + 8 + 4)
+    return chunk_start + 9 + 8 + 8 + 8 + 4 + 4 + name_length + 8
+
+
+@pytest.mark.parametrize(
+    ("field", "expected"),
+    [("zstd_content_size", "corrupt Chunk record (zstd data"),
+     ("uncompressed_size", "uncompressed size 1099511627776 bytes is over the limit")],
+)
+def test_a_chunk_declaring_a_terabyte_is_corrupt_not_allocated(
+    lap_mcap: tuple[Path, np.ndarray, np.ndarray], tmp_path: Path, field: str, expected: str
+) -> None:
+    # Found by tests/sessions/test_fuzz_lap_loader.py: the mcap library's one-shot zstd
+    # decompression allocated the size a damaged header declared (MemoryError).
+    path, _, _ = lap_mcap
+    raw = bytearray(path.read_bytes())
+    start, _ = _chunk_offsets(path)[1]
+    huge = (1 << 40).to_bytes(8, "little")
+    if field == "zstd_content_size":  # frame header: single segment, 8-byte content size
+        frame = _chunk_data_offset(bytes(raw), start)
+        raw[frame + 4 : frame + 13] = b"\xe0" + huge
+    else:
+        raw[start + 9 + 8 + 8 : start + 9 + 8 + 8 + 8] = huge
+    bad = tmp_path / "huge.mcap"
+    bad.write_bytes(bytes(raw))
+
+    with pytest.raises(TruncatedFileError, match=re.escape(expected)) as caught:
+        read_lever(bad)
+    assert caught.value.byte_offset == start
+    assert read_lever(bad, salvage=True).salvaged  # the first chunk is intact
+
+
+def test_the_chunks_of_a_file_decompress_to_a_bounded_total(
+    lap_mcap: tuple[Path, np.ndarray, np.ndarray], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # A small file of highly compressible chunks must not expand into gigabytes: here
+    # the budget is lowered to 1.5 chunks of 64 KiB, so the second chunk is refused.
+    path, _, _ = lap_mcap
+    monkeypatch.setattr(mcap_scan, "MAX_DECOMPRESSED_BYTES", 96 * 1024)
+    with pytest.raises(TruncatedFileError, match="decompresses to over 98304 bytes") as caught:
+        read_lever(path)
+    assert caught.value.byte_offset == _chunk_offsets(path)[1][0]
+
+
+def test_corrupt_lz4_chunk_is_reported(tmp_path: Path) -> None:
+    # lz4 raises RuntimeError on bad data; found by the fuzz test.
+    t_s, p_ref_bar = _samples(400)
+    path = tmp_path / "lz4.mcap"
+    with open(path, "wb") as stream:
+        writer = Writer(stream, chunk_size=4096, compression=CompressionType.LZ4)
+        writer.start()
+        schema_id = writer.register_schema("bbw.LeverReference", "jsonschema", b"{}")
+        channel_id = writer.register_channel("/bbw/lever", "json", schema_id)
+        for k, data in enumerate(_rows(t_s, p_ref_bar)):
+            writer.add_message(channel_id, log_time=k * 5_000_000, data=data, publish_time=0)
+        writer.finish()
+    assert len(read_lever(path)) == len(t_s)
+    raw = bytearray(path.read_bytes())
+    start, _ = _chunk_offsets(path)[0]
+    frame = _chunk_data_offset(bytes(raw), start)
+    raw[frame : frame + 4] = b"\x00" * 4  # no lz4 frame magic
+    path.write_bytes(bytes(raw))
+    with pytest.raises(TruncatedFileError, match=r"corrupt Chunk record \(lz4 data"):
+        read_lever(path)
+
+
 # --- bad content ----------------------------------------------------------------------
 
 
@@ -420,6 +491,7 @@ def test_single_sample(tmp_path: Path) -> None:
         (b'{"t_s": true, "p_ref_bar": 1.0}', "message 3: t_s is True, not a number"),
         (b"[0.015, 1.0]", "message 3 is not a JSON object"),
         (b'{"t_s": 0.015, "p_ref_bar": 1.0, "bad": "\xff"}', "message 3 is not JSON"),
+        (b"[" * 100_000 + b"]" * 100_000, "message 3 is JSON nested too deeply"),
     ],
 )
 def test_malformed_lever_message(tmp_path: Path, data: bytes, expected: str) -> None:

@@ -1,0 +1,55 @@
+"""``bbw analyze faults``: every injectable fault against its fault-free run.
+
+``bbw analyze faults [--set NAME=VALUE]... [--json]``
+
+Prints the table of :func:`sessions.fault_report.fault_table` (Markdown, the README's)
+or, with ``--json``, ``{"bounds": {...}, "faults": [row, ...]}``. Exit status 0 when
+every fault meets every bound, 1 when one does not (the table says which), 2 on bad
+usage. Registered under ``bbw analyze`` by :func:`sessions.analyze_cli.add_parser`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import Any
+
+import sessions.cli as bbw_cli  # a module reference: works while sessions.cli is importing
+from core.errors import ParameterError
+from core.params import Params, with_overrides
+from sessions.fault_report import BOUNDS, fault_table, format_fault_table
+
+__all__ = ["add_parser", "cmd_faults"]
+
+
+def add_parser(subparsers: Any) -> argparse.ArgumentParser:
+    """Add ``faults`` to the subcommands of ``bbw analyze``."""
+    f = subparsers.add_parser(
+        "faults", help="fault injection: detection, safety and recovery per fault",
+        description="Run every fault-* scenario and its fault-free twin; report detection "
+                    "time, pressure over the request, finiteness and recovery.",
+    )
+    f.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                   help="override a parameter in every run, e.g. --set supervisor.enabled=false")
+    f.add_argument("--json", action="store_true", help="print one JSON document")
+    f.set_defaults(func=cmd_faults)
+    return f
+
+
+def cmd_faults(args: argparse.Namespace) -> int:
+    """``bbw analyze faults``."""
+    try:
+        overrides = bbw_cli.parse_overrides(args.set)
+        with_overrides(Params(), overrides)
+    except (bbw_cli.UsageError, ParameterError) as exc:
+        print(f"bbw analyze faults: {exc}", file=sys.stderr)
+        return bbw_cli.EXIT_USAGE
+    rows = fault_table(overrides)
+    if args.json:
+        print(bbw_cli.dumps({"bounds": BOUNDS, "faults": rows}))
+    else:
+        print(format_fault_table(rows))
+    failed = [r["kind"] for r in rows if not all(r["meets"].values())]
+    if failed and not args.json:
+        print(f"outside a bound: {', '.join(failed)}", file=sys.stderr)
+    return bbw_cli.EXIT_FAILED if failed else bbw_cli.EXIT_OK

@@ -1,0 +1,366 @@
+"""``bbw analyze robustness``: the Monte-Carlo robustness campaign of
+:mod:`sessions.robustness` on the batch engine.
+
+``bbw analyze robustness [--plants N] [--seed N] [--scenario NAME]... [--workers N]
+[--scheduler tcp://HOST:PORT] [--dask] [--out DIR] [--worst K] [--set NAME=VALUE]...
+[--json]``
+
+Draws ``N`` plants (default 1000) and runs every ``--scenario`` (default
+``sharp-braking`` and ``adaptation``) on each, one job per run through
+:func:`sessions.batch.run_batch` (a local pool, a Dask ``LocalCluster`` with ``--dask``
+or a running scheduler). ``--set`` changes the base tree the spreads start from (the
+map and ``K_damp`` are scaled from it; the lag, play and current limit are drawn and
+cannot be set). Per scenario it reports the runs inside and outside the sector the
+sampled-data certificate covers, the runs the continuous certificate covers, and the
+``K`` worst runs (``--worst``, default 5); with ``--out DIR`` those are run again and
+saved as session telemetry (``DIR/<scenario>__plant<NNNN>.mcap``, the parameter tree
+in the ``bbw.session`` metadata). A progress bar shows on a terminal.
+
+Exit status 0 when every job ran and every run inside the sampled certificate is
+bounded, 1 otherwise, 2 on bad usage (one line on stderr naming the option).
+Registered under ``bbw analyze`` by :func:`sessions.analyze_cli.add_parser`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import sys
+import time
+from collections import Counter
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import sessions.boundedness as bnd
+import sessions.cli as bbw_cli  # a module reference: works while sessions.cli is importing
+import sessions.robustness as rob
+from core.errors import ParameterError
+from core.params import Params, PlantParams, with_overrides
+from sessions.batch import LapJob, run_batch
+from sessions.replay_cli import ProgressBar, batch_mode, check_mode
+from sessions.scenarios import SCENARIOS, scenario_names
+
+__all__ = ["Plan", "add_parser", "campaign_document", "campaign_text", "cmd_robustness",
+           "plan_campaign", "session_name"]
+
+#: Defaults of ``--plants`` and ``--worst``.
+DEFAULT_PLANTS = 1000
+DEFAULT_WORST = 5
+
+
+def add_parser(subparsers: Any) -> argparse.ArgumentParser:
+    """Add ``robustness`` to the subcommands of ``bbw analyze``."""
+    r = subparsers.add_parser(
+        "robustness", help="Monte-Carlo campaign over plant spreads, against the certificates",
+        description="Run scenarios on random plants (map scale, lag, damping, play, current "
+                    "limit) and check that every run the sampled certificate covers is bounded.",
+    )
+    r.add_argument("--plants", default=str(DEFAULT_PLANTS), metavar="N",
+                   help=f"plants to draw (default {DEFAULT_PLANTS})")
+    r.add_argument("--seed", default="0", metavar="N", help="seed of the draw (default 0)")
+    r.add_argument("--scenario", action="append", metavar="NAME",
+                   help="scenario to run on every plant (repeatable; default "
+                        + " and ".join(rob.DEFAULT_SCENARIOS) + ")")
+    r.add_argument("--workers", metavar="N",
+                   help="worker processes (default: all cores); with --dask, LocalCluster size")
+    r.add_argument("--scheduler", metavar="tcp://HOST:PORT",
+                   help="run on the workers of this Dask scheduler (--out must be valid there)")
+    r.add_argument("--dask", action="store_true",
+                   help="run on a local Dask cluster (distributed.LocalCluster)")
+    r.add_argument("--out", type=Path, metavar="DIR",
+                   help="save the worst runs of each scenario here as telemetry MCAPs")
+    r.add_argument("--worst", default=str(DEFAULT_WORST), metavar="K",
+                   help=f"worst runs to list (and save) per scenario (default {DEFAULT_WORST})")
+    r.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                   help="override the base parameters, e.g. --set plant.x_dz_mm=2.2")
+    r.add_argument("--json", action="store_true", help="print one JSON document")
+    r.set_defaults(func=cmd_robustness)
+    return r
+
+
+# --- the plan -----------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Plan:
+    """Everything the campaign will run, checked before anything runs."""
+
+    plants: tuple[rob.PlantDraw, ...]
+    scenarios: tuple[str, ...]
+    overrides: dict[str, str]
+    base: PlantParams
+    seed: int
+    worst: int
+    out_dir: Path | None
+    mode: dict[str, Any]
+
+    def job(self, plant: rob.PlantDraw, scenario: str, out_path: str | None = None) -> LapJob:
+        """The job of ``plant`` in ``scenario``: the draw is its grid point."""
+        return LapJob(scenario=scenario, overrides=self.overrides,
+                      grid_point=plant.overrides(self.base), out_path=out_path)
+
+
+def _int_option(option: str, text: str, *, minimum: int) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise bbw_cli.UsageError(f"{option} {text!r}: expected an integer >= {minimum}") from None
+    if value < minimum:
+        raise bbw_cli.UsageError(f"{option} {value}: expected an integer >= {minimum}")
+    return value
+
+
+def _base(overrides: dict[str, str]) -> Params:
+    drawn = sorted(set(overrides) & set(rob.DRAWN_PARAMETERS))
+    if drawn:
+        raise bbw_cli.UsageError(f"--set {drawn[0]}: the campaign draws it; it cannot be set")
+    try:
+        params = with_overrides(Params(), overrides)
+    except ParameterError as exc:
+        raise bbw_cli.UsageError(f"--set {exc}") from None
+    if params.controller.strategy != "adaptive-cascade":
+        raise bbw_cli.UsageError(
+            f"--set controller.strategy={params.controller.strategy}: the certificates "
+            "cover the adaptive cascade only"
+        )
+    return params
+
+
+def plan_campaign(args: argparse.Namespace) -> Plan:
+    """The checked plan of the command; :class:`sessions.cli.UsageError` on bad usage."""
+    check_mode(args)
+    workers = None if args.workers is None else _int_option("--workers", args.workers, minimum=1)
+    mode = batch_mode(workers=workers, scheduler=args.scheduler, dask=args.dask)
+    n = _int_option("--plants", args.plants, minimum=1)
+    seed = _int_option("--seed", args.seed, minimum=0)
+    worst = _int_option("--worst", args.worst, minimum=0)
+    scenarios = tuple(dict.fromkeys(args.scenario or rob.DEFAULT_SCENARIOS))
+    for name in scenarios:
+        if name not in SCENARIOS:
+            raise bbw_cli.UsageError(
+                f"--scenario {name!r}: unknown; known: {', '.join(scenario_names())}")
+    overrides = bbw_cli.parse_overrides(args.set)
+    base = _base(overrides).plant
+    plants = rob.sample_plants(n, seed)
+    for plant in plants:  # a --set base may push a scaled map or damping off its bounds
+        try:
+            with_overrides(Params(), {**overrides, **plant.overrides(base)})
+        except ParameterError as exc:
+            raise bbw_cli.UsageError(
+                f"--set: plant {plant.index} of the draw has {exc}") from None
+    out_dir = None
+    if args.out is not None:
+        out_dir = args.out.expanduser().absolute()
+        try:
+            out_dir.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise bbw_cli.UsageError(f"--out {args.out}: cannot be created ({exc})") from None
+    return Plan(plants, scenarios, overrides, base, seed, worst, out_dir, mode)
+
+
+def session_name(scenario: str, plant: rob.PlantDraw) -> str:
+    """``sharp-braking__plant0042.mcap``."""
+    return f"{scenario}__plant{plant.index:04d}.mcap"
+
+
+# --- running ------------------------------------------------------------------------------
+
+
+def _save_worst(
+    plan: Plan, worst: dict[str, list[rob.RunRecord]]
+) -> tuple[dict[str, list[rob.RunRecord]], list[dict[str, Any]]]:
+    """Run the worst runs again (one batch) with ``--out`` files: the records with their
+    session files, and the failures of those runs."""
+    assert plan.out_dir is not None
+    picked = [r for records in worst.values() for r in records]
+    jobs = [plan.job(r.plant, r.scenario, str(plan.out_dir / session_name(r.scenario, r.plant)))
+            for r in picked]
+    saved: dict[str, list[rob.RunRecord]] = {name: [] for name in worst}
+    failures = []
+    for record, outcome in zip(picked, run_batch(jobs, **plan.mode), strict=True):
+        if outcome.ok:
+            record = dataclasses.replace(record, session=outcome.out_path)
+        else:
+            failures.append({"plant": record.plant.index, "scenario": record.scenario,
+                             "error": f"saving the session: {outcome.error}"})
+        saved[record.scenario].append(record)
+    return saved, failures
+
+
+def campaign_document(plan: Plan, records: list[rob.RunRecord], worst: dict[str, list],
+                      failures: list[dict[str, Any]], elapsed_s: float) -> dict[str, Any]:
+    """The ``--json`` document: per scenario :func:`sessions.robustness.scenario_summary`,
+    the ``worst`` runs and every run inside the sampled certificate that is not bounded
+    (``unbounded_inside``, which the target wants empty), as
+    :meth:`sessions.robustness.RunRecord.as_dict`."""
+    scenarios = {}
+    for name in plan.scenarios:
+        mine = [r for r in records if r.scenario == name]
+        scenarios[name] = {
+            **rob.scenario_summary(mine),
+            "worst": [r.as_dict(plan.base) for r in worst[name]],
+            "unbounded_inside": [r.as_dict(plan.base) for r in mine if r.inside and not r.bounded],
+        }
+    return {
+        "plants": len(plan.plants), "seed": plan.seed, "scenarios_run": list(plan.scenarios),
+        "set": plan.overrides, "runs": len(records), "elapsed_s": elapsed_s,
+        "spreads": [{"field": s.field, "lo": s.lo, "hi": s.hi, "unit": s.unit,
+                     "law": "log-uniform" if s.log else "uniform"} for s in rob.SPREADS],
+        "definitions": {
+            "pressure_margin_bar": bnd.PRESSURE_MARGIN_BAR,
+            "oscillation_bound_bar": bnd.OSCILLATION_BOUND_BAR,
+            "limit_fraction": bnd.LIMIT_FRACTION, "min_segment_s": bnd.MIN_SEGMENT_S,
+            "end_window_max_s": bnd.END_WINDOW_MAX_S,
+            "inside": "the sampled-data certificate holds on the smallest sector holding "
+                      "the run's k1, k2, k3 (and 1 with the estimator on)",
+        },
+        "target_met": rob.target_met(records) and not failures,
+        "scenarios": scenarios,
+        "failures": [{"plant": r.plant.index, "scenario": r.scenario, "error": r.error}
+                     for r in records if not r.ok] + failures,
+    }
+
+
+# --- text ---------------------------------------------------------------------------------
+
+
+def _g(value: Any, digits: int = 4) -> str:
+    if value is None or (isinstance(value, float) and not math.isfinite(value)):
+        return "-"
+    return f"{value:.{digits}g}"
+
+
+def _table(header: list[str], rows: list[list[str]]) -> list[str]:
+    widths = [max(len(r[k]) for r in [header, *rows]) for k in range(len(header))]
+    return ["  " + "  ".join(c.ljust(w) if k == 0 else c.rjust(w)
+                             for k, (c, w) in enumerate(zip(row, widths, strict=True))).rstrip()
+            for row in [header, *rows]]
+
+
+def _group_row(label: str, stats: dict[str, Any]) -> list[str]:
+    def worst(key: str) -> str:
+        w = stats[key]
+        return "-" if w["value"] is None else f"{_g(w['value'])} (#{w['plant']})"
+
+    fraction = stats["fraction_bounded"]
+    return [label, str(stats["runs"]), "-" if fraction is None else f"{100 * fraction:.1f}",
+            worst("worst_overshoot_pct"), worst("worst_mse_bar2"),
+            worst("worst_dead_zone_crossing_ms")]
+
+
+def _worst_rows(worst: list[dict[str, Any]]) -> list[str]:
+    header = ["plant", "k", "T_i [ms]", "K_damp [N s/m]", "play [mm]", "I_max [A]", "inside",
+              "bounded", "MSE [bar^2]", "overshoot [%]", "crossing [ms]", "faults detected",
+              "session"]
+    rows, why = [], []
+    for w in worst:
+        d, p, k = w["draw"], w["params"], w["kpis"]
+        rows.append([f"#{w['plant']}", _g(d["map_scale"], 3), _g(1e3 * d["pressure_lag_s"], 3),
+                     _g(p["plant.damping_n_s_per_m"]), _g(d["hysteresis_mm"], 2),
+                     _g(d["current_limit_a"], 3),
+                     "yes" if w["certificate"]["inside_sampled"] else "no",
+                     "yes" if w["bounded"] else "NO", _g(k["mse_bar2"]),
+                     _g(k["max_overshoot_pct"]), _g(k["max_dead_zone_crossing_ms"]),
+                     "+".join(w["faults_detected"]) or "-", w["session"] or "-"])
+        why += [f"    #{w['plant']}: {reason}" for reason in w["boundedness"]["reasons"]]
+    return _table(header, rows) + why
+
+
+def _unbounded_line(run: dict[str, Any]) -> str:
+    d, reasons = run["draw"], run["boundedness"]["reasons"]
+    more = f" (+{len(reasons) - 1} more)" if len(reasons) > 1 else ""
+    return (f"    #{run['plant']} k={_g(d['map_scale'], 3)} T_i={_g(1e3 * d['pressure_lag_s'], 3)}"
+            f" ms K_damp x{_g(d['damping_factor'], 3)}: {reasons[0]}{more}; faults detected: "
+            f"{'+'.join(run['faults_detected']) or 'none'}")
+
+
+def campaign_text(doc: dict[str, Any]) -> str:
+    """The human report of :func:`campaign_document`."""
+    spreads = ", ".join(
+        f"{s['field']} {s['lo']:g}-{s['hi']:g}{'' if s['unit'] == '1' else ' ' + s['unit']}"
+        f" ({s['law']})" for s in doc["spreads"])
+    d = doc["definitions"]
+    lines = [
+        f"robustness: {doc['plants']} plants x {len(doc['scenarios_run'])} scenarios = "
+        f"{doc['runs']} runs in {doc['elapsed_s']:.1f} s, seed {doc['seed']}",
+        f"spreads: {spreads}",
+        f"bounded: finite, p <= peak p_ref + {d['pressure_margin_bar']:g} bar, and at the end "
+        f"of every hold/rest no +-{100 * d['limit_fraction']:g} % current-limit cycle and an "
+        f"oscillation under {d['oscillation_bound_bar']:g} bar",
+        f"inside: {d['inside']}",
+    ]
+    header = ["group", "runs", "bounded [%]", "worst overshoot [%]", "worst MSE [bar^2]",
+              "worst crossing [ms]"]
+    for name, s in doc["scenarios"].items():
+        lines += [
+            "",
+            f"{name}: {s['runs']} runs, {s['failed']} failed; inside the sampled certificate "
+            f"{_pct(s['fraction_inside_sampled'])}, inside the continuous one "
+            f"{_pct(s['fraction_inside_continuous'])}",
+            *_table(header, [
+                _group_row("inside (sampled)", s["inside"]),
+                _group_row("outside (sampled)", s["outside"]),
+                _group_row("inside (continuous)", s["inside_continuous"]),
+            ]),
+        ]
+        failed = Counter(s["inside"]["failed_checks"]) + Counter(s["outside"]["failed_checks"])
+        if failed:
+            lines.append("  checks failed: " + ", ".join(
+                f"{check} in {n} runs" for check, n in failed.items()))
+        faults = Counter(s["inside"]["faults_detected"]) + Counter(s["outside"]["faults_detected"])
+        if faults:
+            lines.append("  faults the supervisor detected: " + ", ".join(
+                f"{fault} in {n} runs" for fault, n in faults.items()))
+        if s["unbounded_inside"]:
+            lines.append(f"  UNBOUNDED inside the sampled certificate: {len(s['unbounded_inside'])}"
+                         " runs")
+            lines += [_unbounded_line(r) for r in s["unbounded_inside"]]
+        if s["worst"]:
+            lines += ["", f"  worst {len(s['worst'])} (unbounded first, then by MSE)",
+                      *_worst_rows(s["worst"])]
+    if doc["failures"]:
+        lines += ["", "failures"]
+        lines += [f"  plant #{f['plant']} {f['scenario']}: {f['error']}" for f in doc["failures"]]
+    lines += ["", "target (every run inside the sampled certificate bounded, no job failed): "
+              + ("MET" if doc["target_met"] else "NOT MET")]
+    return "\n".join(lines)
+
+
+def _pct(fraction: float | None) -> str:
+    return "-" if fraction is None else f"{100 * fraction:.1f} %"
+
+
+# --- the command --------------------------------------------------------------------------
+
+
+def cmd_robustness(args: argparse.Namespace) -> int:
+    """``bbw analyze robustness``; returns the exit status."""
+    try:
+        plan = plan_campaign(args)
+    except (bbw_cli.UsageError, ParameterError) as exc:
+        print(f"bbw: error: {exc}", file=sys.stderr)
+        return bbw_cli.EXIT_USAGE
+    pairs = [(plant, name) for plant in plan.plants for name in plan.scenarios]
+    jobs = [plan.job(plant, name) for plant, name in pairs]
+    progress = ProgressBar(sys.stderr, len(jobs), unit="runs") if sys.stderr.isatty() else None
+    if progress is not None:
+        progress.draw(0)
+    start_s = time.perf_counter()
+    try:
+        outcomes = run_batch(jobs, progress=progress, _task=rob.campaign_task, **plan.mode)
+        records = [rob.run_record(plant, name, o)
+                   for (plant, name), o in zip(pairs, outcomes, strict=True)]
+        elapsed_s = time.perf_counter() - start_s
+        worst = {name: rob.worst_records([r for r in records if r.scenario == name], plan.worst)
+                 for name in plan.scenarios}
+        failures: list[dict[str, Any]] = []
+        if plan.out_dir is not None:
+            worst, failures = _save_worst(plan, worst)
+    except (OSError, TimeoutError) as exc:  # the Dask scheduler cannot be reached
+        print(f"bbw: error: cannot run the campaign: {exc}", file=sys.stderr)
+        return bbw_cli.EXIT_FAILED
+    doc = campaign_document(plan, records, worst, failures, elapsed_s)
+    print(bbw_cli.dumps(doc) if args.json else campaign_text(doc))
+    return bbw_cli.EXIT_OK if doc["target_met"] else bbw_cli.EXIT_FAILED
