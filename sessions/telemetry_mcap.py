@@ -25,6 +25,7 @@ import io
 import json
 import os
 import struct
+import sys
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -32,14 +33,14 @@ from typing import IO, Any
 
 import numpy as np
 from mcap.exceptions import EndOfFile, RecordLengthLimitExceeded
-from mcap.records import Message
+from mcap.records import Chunk, Message
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
 from core.supervisor import fault_intervals, fault_label
 from core.telemetry import ZONE_NAMES, BrakingEvent, Telemetry
 from sessions.errors import TelemetryFileError
-from sessions.mcap_scan import MCAP_MAGIC, MCAP_READ_ERRORS, McapScan
+from sessions.mcap_scan import MCAP_MAGIC, MCAP_READ_ERRORS, McapScan, chunk_records
 from sessions.message_schemas import (
     EVENT_SCHEMA,
     FAULT_EVENT_SCHEMA,
@@ -409,11 +410,22 @@ class TelemetryFile:
 
 
 def _read_records(raw: bytes) -> McapScan:
-    """All channels, messages (by topic, file order) and metadata; CRCs validated."""
+    """All channels, messages (by topic, file order) and metadata; CRCs validated.
+
+    Chunks are expanded by :func:`sessions.mcap_scan.chunk_records`, which checks the
+    size a chunk declares before allocating it (the mcap reader would allocate whatever
+    a damaged size field says). No limit on the whole file: long stints are big.
+    """
     out = McapScan()
-    reader = StreamReader(io.BytesIO(raw), validate_crcs=True, record_size_limit=len(raw))
+    reader = StreamReader(
+        io.BytesIO(raw), emit_chunks=True, validate_crcs=True, record_size_limit=len(raw)
+    )
     for record in reader.records:
-        out.add(record)
+        if isinstance(record, Chunk):
+            for inner in chunk_records(record, budget_bytes=sys.maxsize):
+                out.add(inner)
+        else:
+            out.add(record)
     return out
 
 

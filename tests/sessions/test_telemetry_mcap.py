@@ -449,3 +449,25 @@ def test_encode_json_rows() -> None:
 def test_exported_members() -> None:
     for name in telemetry_module.__all__:
         assert hasattr(telemetry_module, name), name
+
+
+def test_a_damaged_zstd_frame_size_is_an_error_not_an_allocation(tmp_path: Path) -> None:
+    """A chunk whose zstd frame header declares a terabyte must not be allocated (the
+    mcap library's one-shot decompression would try, and fail with MemoryError): the
+    reader decompresses in bounded steps and reports the file as corrupt."""
+    path = tmp_path / "run.mcap"
+    write_telemetry_mcap(path, _telemetry(), EVENTS, scenario="s", params=PARAMS, version="0")
+    raw = bytearray(path.read_bytes())
+    offset = 8  # after the magic: records are opcode (1 byte), length (8), content
+    while raw[offset] != 0x06:  # the first Chunk record
+        offset += 9 + int.from_bytes(raw[offset + 1 : offset + 9], "little")
+    # content: start and end time, uncompressed size, CRC, compression name, data length
+    name_at = offset + 9 + 8 + 8 + 8 + 4
+    frame = name_at + 4 + int.from_bytes(raw[name_at : name_at + 4], "little") + 8
+    assert raw[frame : frame + 4] == b"\x28\xb5\x2f\xfd"  # the zstd frame magic
+    # frame header: single segment with an 8-byte content size of 2**40 bytes
+    raw[frame + 4 : frame + 13] = b"\xe0" + (1 << 40).to_bytes(8, "little")
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(bytes(raw))
+    with pytest.raises(TelemetryFileError, match="corrupt"):
+        read_telemetry_mcap(bad)
