@@ -7,7 +7,8 @@ run over a pipe. Keeping it out of the server process keeps the pool's bookkeepi
 the unpickling of results) off the API's interpreter; stopping the server stops the batch
 process, and its pool workers follow it (:func:`server.worker.start_parent_watchdog`).
 
-The parent side (:class:`BatchProcess`) records each run in the store as it arrives.
+The parent side (:class:`BatchProcess`) starts the process from a thread of its own
+(never on the event loop) and records each run in the store as it arrives.
 """
 
 from __future__ import annotations
@@ -21,7 +22,14 @@ from multiprocessing.connection import Connection
 from typing import Any
 
 from server.store import Store
-from server.worker import batch_task, clean_json, start_parent_watchdog, watch_me
+from server.worker import (
+    batch_task,
+    clean_json,
+    exit_reason,
+    one_line,
+    start_parent_watchdog,
+    watch_me,
+)
 from sessions.batch import LapJob, LapOutcome, grid_label, run_batch, run_job
 
 __all__ = ["BatchProcess", "batch_main"]
@@ -112,44 +120,75 @@ class BatchProcess:
             target=batch_main, args=(child_conn, spec), name=f"bbw-batch-{batch_id[:8]}",
             daemon=False,
         )
-        store.set_batch_status(batch_id, "running")
-        self.process.start()
-        child_conn.close()
+        self._lock = threading.Lock()
+        self._stop_reason: str | None = None
         self._thread = threading.Thread(
-            target=self._pump, name=f"bbw-batch-pump-{batch_id[:8]}", daemon=True
+            target=self._pump, args=(child_conn,), name=f"bbw-batch-pump-{batch_id[:8]}",
+            daemon=True,
         )
         self._thread.start()
 
-    def _pump(self) -> None:
+    def _start(self, child_conn: Connection) -> str | None:
+        """Mark the batch running and start its process; None if it runs, else why not.
+
+        Called in the pump thread: ``Process.start`` waits until the forkserver has
+        forked the child, which under load takes long enough to stall the event loop.
+        """
+        with self._lock:
+            try:
+                if self._stop_reason is not None:
+                    return self._stop_reason
+                self.store.set_batch_status(self.batch_id, "running")
+                self.process.start()
+            except OSError as exc:
+                return f"the batch process could not start ({one_line(exc)})"
+            finally:
+                child_conn.close()
+        return None
+
+    def _pump(self, child_conn: Connection) -> None:
         status, error = "failed", None
         try:
-            while True:
-                try:
-                    kind, *payload = self._conn.recv()
-                except (EOFError, OSError):
-                    break
-                if kind == "run":
-                    index, result = payload
-                    self.store.set_run_result(
-                        self.batch_id, index, ok=result["ok"], kpis=result["kpis"],
-                        events=result["events"], error=result["error"],
-                    )
-                elif kind == "done":
-                    status = "done"
-                    break
-                elif kind == "failed":
-                    error = str(payload[0])
-                    break
+            error = self._start(child_conn)
+            if error is not None:
+                status = "interrupted" if self._stop_reason is not None else "failed"
+                self.store.end_batch(self.batch_id, status, error=error)
+                return
+            status, error = self._receive()
             self.process.join(timeout=30.0)
+            self.store.remove_partial_files("batch", self.batch_id)  # of a killed worker
             if status != "done" and error is None:
-                error = f"the batch process ended unexpectedly (exit code {self.process.exitcode})"
+                error = (f"the batch process ended unexpectedly"
+                         f" ({exit_reason(self.process.exitcode)})")
             self.store.end_batch(self.batch_id, status, error=error)
         finally:
             self._conn.close()
+            self.store.release_connection()  # this thread ends here
             self.finished.set_result(status)
+
+    def _receive(self) -> tuple[str, str | None]:
+        """Runs into the store as they finish; the final status and error."""
+        while True:
+            try:
+                kind, *payload = self._conn.recv()
+            except (EOFError, OSError):
+                return "failed", None
+            if kind == "run":
+                index, result = payload
+                self.store.set_run_result(
+                    self.batch_id, index, ok=result["ok"], kpis=result["kpis"],
+                    events=result["events"], error=result["error"],
+                )
+            elif kind == "done":
+                return "done", None
+            elif kind == "failed":
+                return "failed", str(payload[0])
 
     def terminate(self, reason: str) -> None:
         """Stop the batch now; the runs not finished are marked ``interrupted``."""
-        if self.process.is_alive():
+        with self._lock:
+            self._stop_reason = reason  # if it has not started yet, it will not
+            running = self.process.is_alive()
+        if running:
             self.store.end_batch(self.batch_id, "interrupted", error=reason)
             self.process.terminate()

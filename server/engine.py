@@ -10,8 +10,15 @@
   (:class:`server.batch_runner.BatchProcess`).
 - **Lap uploads** are checked in the session pool (:func:`server.worker.inspect_lap`).
 
-All processes come from one forkserver that has the simulation modules preloaded, so a
-process starts in milliseconds, and none of them is forked from the threaded server.
+A worker that dies (SIGKILL, the OOM killer, a crash in native code) breaks the whole
+session pool: every job in it fails with ``BrokenProcessPool``. The broken pool is
+replaced at once, and each job it took down is rerun alone in a fresh process, so only a
+job that kills its own worker again fails (with the reason); the others complete. A pool
+found broken when a job is submitted (a worker died while idle) is replaced first.
+
+All processes come from one forkserver that has the simulation modules and the kernel
+preloaded (:mod:`server.preload`), so a process starts in milliseconds, ready to
+simulate, and none of them is forked from the threaded server.
 Store writes that fsync are made from threads, not from the event loop.
 """
 
@@ -21,24 +28,29 @@ import asyncio
 import contextlib
 import logging
 import multiprocessing
-from concurrent.futures import ProcessPoolExecutor
+from collections.abc import Callable
+from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from typing import Any
 
 from server.batch_runner import BatchProcess
-from server.errors import CapacityError, ConflictError
+from server.errors import CapacityError, ConflictError, UnavailableError
 from server.live import LiveSession
 from server.settings import Settings
 from server.store import Store
 from server.viewer import ViewerSupervisor
-from server.worker import inspect_lap, run_session_job, warm_up, watch_me
+from server.worker import inspect_lap, one_line, run_session_job, warm_up, watch_me
 
-__all__ = ["Engine", "SHUTDOWN_REASON"]
+__all__ = ["Engine", "SHUTDOWN_REASON", "WORKER_DIED_REASON"]
 
 _log = logging.getLogger("bbw.engine")
 #: Reason recorded for work that a clean shutdown ended.
 SHUTDOWN_REASON = "server stopped before it finished"
-_PRELOAD = ["server.worker", "server.live", "server.batch_runner"]
+#: Reason recorded for a session whose worker died twice, the second time alone.
+WORKER_DIED_REASON = (
+    "the worker process died while running this session, and again when it was rerun alone"
+)
+_PRELOAD = ["server.worker", "server.live", "server.batch_runner", "server.preload"]
 
 
 def _context() -> multiprocessing.context.BaseContext:
@@ -88,6 +100,47 @@ class Engine:
 
     def _new_pool(self) -> ProcessPoolExecutor:
         return ProcessPoolExecutor(max_workers=self.settings.workers, mp_context=self._ctx)
+
+    def _replace_pool(self, broken: ProcessPoolExecutor) -> ProcessPoolExecutor:
+        """The session pool, a new one if it is still ``broken`` (a worker died)."""
+        if self._pool is broken:
+            _log.warning("a session worker process died: the pool is replaced")
+            broken.shutdown(wait=False, cancel_futures=True)  # its workers are gone already
+            self._pool = self._new_pool()
+        assert self._pool is not None, "engine not started"
+        return self._pool
+
+    def _submit(
+        self, fn: Callable[..., Any], *args: Any
+    ) -> tuple[ProcessPoolExecutor, Future[Any]]:
+        """Submit ``fn(*args)`` to the session pool (replaced first if found broken)."""
+        pool = self._pool
+        assert pool is not None, "engine not started"
+        try:
+            return pool, pool.submit(fn, *args)
+        except BrokenProcessPool:
+            pool = self._replace_pool(pool)
+            return pool, pool.submit(fn, *args)
+
+    async def _in_pool(self, fn: Callable[..., Any], *args: Any) -> Any:
+        """``fn(*args)`` in the session pool; rerun alone if a worker death breaks the pool.
+
+        A worker that dies fails every job in the pool, and which job killed it is
+        unknown: each is rerun on a fresh pool of one process, where only the culprit
+        dies again. Raises ``BrokenProcessPool`` then.
+        """
+        pool, future = self._submit(fn, *args)
+        try:
+            return await asyncio.wrap_future(future)
+        except BrokenProcessPool:
+            self._replace_pool(pool)
+        alone = ProcessPoolExecutor(max_workers=1, mp_context=self._ctx)
+        try:
+            # its first submit starts its process: a wait on the forkserver, off the loop
+            future = await asyncio.to_thread(alone.submit, fn, *args)
+            return await asyncio.wrap_future(future)
+        finally:
+            alone.shutdown(wait=False, cancel_futures=True)
 
     async def shutdown(self) -> None:
         """Stop cleanly: live sessions write their files, a batch is stopped, the whole
@@ -139,6 +192,7 @@ class Engine:
             "live_sessions": len(self._live),
             "batches_queued": self._batches.qsize(),
             "batch_running": self._batch.batch_id if self._batch is not None else None,
+            "db_connections": self.store.connection_count(),
         }
 
     def check_live_capacity(self) -> None:
@@ -201,20 +255,23 @@ class Engine:
                 self.store.finish_session, session_id, status="interrupted", error=reason
             )
             raise
+        except Exception as exc:  # a bug, not a bad input: the session must still end
+            _log.exception("session %s failed unexpectedly", session_id)
+            await asyncio.to_thread(
+                self.store.finish_session, session_id, status="failed",
+                error=f"the run failed unexpectedly: {type(exc).__name__}: {one_line(exc)}",
+            )
         finally:
             self._waiting.pop(session_id, None)
             self._running.pop(session_id, None)
 
     async def _execute(self, session_id: str, spec: dict[str, Any]) -> None:
-        loop = asyncio.get_running_loop()
-        pool = self._pool
-        assert pool is not None, "engine not started"
         try:
-            doc = await loop.run_in_executor(pool, run_session_job, spec)
+            doc = await self._in_pool(run_session_job, spec)
         except BrokenProcessPool:
-            if self._pool is pool:
-                self._pool = self._new_pool()
-            doc = {"ok": False, "error": "the worker process died while running this session"}
+            doc = {"ok": False, "error": WORKER_DIED_REASON}
+        # a worker killed while writing this session's files left a partial one
+        await asyncio.to_thread(self.store.remove_partial_files, "session", session_id)
         if doc["ok"]:
             await asyncio.to_thread(
                 self.store.finish_session, session_id, status="done", kpis=doc["kpis"],
@@ -245,10 +302,19 @@ class Engine:
     # --- laps -------------------------------------------------------------------------
 
     async def inspect_lap(self, path: str) -> dict[str, Any]:
-        """Check an uploaded lap file in a worker (never on the event loop)."""
-        pool = self._pool
-        assert pool is not None, "engine not started"
-        return await asyncio.get_running_loop().run_in_executor(pool, inspect_lap, path)
+        """Check an uploaded lap file in a worker (never on the event loop).
+
+        Raises
+        ------
+        UnavailableError
+            If the worker dies while reading the file, twice.
+        """
+        try:
+            return await self._in_pool(inspect_lap, path)
+        except BrokenProcessPool:
+            raise UnavailableError(
+                "the worker process died while checking the file, twice"
+            ) from None
 
     # --- batches ----------------------------------------------------------------------
 

@@ -10,8 +10,8 @@ viewer as it is computed (when one is running) and its end time to the parent as
 progress. At the end, or on ``stop``, the files are written and the result sent back.
 
 The parent side (:class:`LiveSession`) talks to it over a :func:`multiprocessing.Pipe`;
-a thread receives its messages and writes them to the store, so the event loop never
-blocks on the pipe.
+a thread starts the process, receives its messages and writes them to the store, so the
+event loop never blocks on the start or on the pipe.
 
 Messages, parent to child: ``("set", request_id, overrides)``, ``("stop", request_id)``.
 Child to parent: ``("started", info)``, ``("progress", t_s)``, ``("applied",
@@ -38,6 +38,7 @@ from server.errors import ConflictError, InvalidInputError, UnavailableError
 from server.store import Store
 from server.worker import (
     EXPECTED_ERRORS,
+    exit_reason,
     one_line,
     result_document,
     start_parent_watchdog,
@@ -214,60 +215,81 @@ class LiveSession:
             target=live_main, args=(child_conn, spec), name=f"bbw-live-{session_id[:8]}",
             daemon=True,
         )
-        self.process.start()
-        child_conn.close()
         self._thread = threading.Thread(
-            target=self._pump, name=f"bbw-live-pump-{session_id[:8]}", daemon=True
+            target=self._pump, args=(child_conn,), name=f"bbw-live-pump-{session_id[:8]}",
+            daemon=True,
         )
         self._thread.start()
 
     # --- messages from the child ------------------------------------------------------
 
-    def _pump(self) -> None:
-        status, last_write = "failed", 0.0
-        error: str | None = None
+    def _pump(self, child_conn: Connection) -> None:
+        """The thread: start the process, then record what it reports until it ends.
+
+        ``Process.start`` waits until the forkserver has forked the child, which took up
+        to 0.3 s each with 20 live sessions starting on 2 loaded cores: on the event loop
+        that stalled every request.
+        """
+        status = "failed"
         try:
-            while True:
-                try:
-                    message = self._conn.recv()
-                except (EOFError, OSError):
-                    break
-                kind = message[0]
-                if kind == "started":
-                    self.viewer = bool(message[1].get("viewer"))
-                    self.store.mark_session_running(self.session_id)
-                elif kind == "progress":
-                    self.t_s = float(message[1])
-                    now = time.monotonic()
-                    if now - last_write >= PROGRESS_WRITE_INTERVAL_S:
-                        self.store.set_session_progress(self.session_id, self.t_s)
-                        last_write = now
-                elif kind in ("applied", "rejected"):
-                    future = self._take(message[1])
-                    if future is not None:
-                        future.set_result((kind, message[2]))
-                elif kind == "done":
-                    doc = message[1]
-                    self.store.finish_session(
-                        self.session_id, status="done", kpis=doc["kpis"], events=doc["events"],
-                        parameter_changes=doc["parameter_changes"],
-                        duration_s=doc["duration_s"], stopped=doc["stopped"],
-                        viewer=doc["viewer"],
-                    )
-                    status = "done"
-                    break
-                elif kind == "failed":
-                    error = str(message[1])
-                    break
-            if status != "done":
-                self.process.join(timeout=5.0)
-                error = error or (
-                    f"the live-session process ended unexpectedly (exit code "
-                    f"{self.process.exitcode})"
+            try:
+                self.process.start()
+            except OSError as exc:
+                self.store.finish_session(
+                    self.session_id, status="failed",
+                    error=f"the live-session process could not start ({one_line(exc)})",
                 )
-                self.store.finish_session(self.session_id, status="failed", error=error)
+                return
+            finally:
+                child_conn.close()
+            status = self._receive()
         finally:
             self._end(status)
+
+    def _receive(self) -> str:
+        """Messages of the child into the store; the final status."""
+        status, last_write = "failed", 0.0
+        error: str | None = None
+        while True:
+            try:
+                message = self._conn.recv()
+            except (EOFError, OSError):
+                break
+            kind = message[0]
+            if kind == "started":
+                self.viewer = bool(message[1].get("viewer"))
+                self.store.mark_session_running(self.session_id)
+            elif kind == "progress":
+                self.t_s = float(message[1])
+                now = time.monotonic()
+                if now - last_write >= PROGRESS_WRITE_INTERVAL_S:
+                    self.store.set_session_progress(self.session_id, self.t_s)
+                    last_write = now
+            elif kind in ("applied", "rejected"):
+                future = self._take(message[1])
+                if future is not None:
+                    future.set_result((kind, message[2]))
+            elif kind == "done":
+                doc = message[1]
+                self.store.finish_session(
+                    self.session_id, status="done", kpis=doc["kpis"], events=doc["events"],
+                    parameter_changes=doc["parameter_changes"],
+                    duration_s=doc["duration_s"], stopped=doc["stopped"],
+                    viewer=doc["viewer"],
+                )
+                status = "done"
+                break
+            elif kind == "failed":
+                error = str(message[1])
+                break
+        if status != "done":
+            self.process.join(timeout=5.0)
+            error = error or (
+                "the live-session process ended unexpectedly"
+                f" ({exit_reason(self.process.exitcode)})"
+            )
+            self.store.finish_session(self.session_id, status="failed", error=error)
+        return status
 
     def _take(self, request_id: int) -> concurrent.futures.Future[Any] | None:
         with self._lock:
@@ -280,10 +302,12 @@ class LiveSession:
         for future in pending:
             future.set_exception(ConflictError("the live session ended before the change"))
         self._conn.close()
-        self.process.join(timeout=10.0)
+        if self.process.pid is not None:  # it started
+            self.process.join(timeout=10.0)
         if self.process.is_alive():  # pragma: no cover - it has reported; it is exiting
             self.process.kill()
             self.process.join(timeout=5.0)
+        self.store.release_connection()  # this thread ends here
         self.finished.set_result(status)
 
     # --- requests from the API --------------------------------------------------------

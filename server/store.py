@@ -13,7 +13,9 @@ Layout of the data directory::
 
 Ids are generated (``uuid4().hex``) and checked against :data:`ID_PATTERN` before any path
 is built from them, so no request can name a path. Each thread has its own connection
-(WAL lets readers run beside the writer); writes are serialised by one lock. Every write
+(WAL lets readers run beside the writer), closed once the thread has ended (threads come
+and go: one per live session or batch, and the server's thread pools retire idle ones);
+writes are serialised by one lock. Every write
 bumps :attr:`Store.version` and the :meth:`Store.table_version` of what it changed, which
 the API uses to cache responses.
 """
@@ -51,6 +53,10 @@ __all__ = [
     "new_id",
 ]
 
+#: Folder of the files of each kind of work.
+_FOLDERS = {"session": "sessions", "batch": "batches"}
+
+
 class Store:
     """The database and file layout of one data directory.
 
@@ -68,7 +74,7 @@ class Store:
         self.version = 0
         self._versions: dict[str, int] = {}
         self._local = threading.local()
-        self._connections: list[sqlite3.Connection] = []
+        self._connections: dict[threading.Thread, sqlite3.Connection] = {}
         self._lock = threading.Lock()
         self._write_lock = threading.RLock()
         with self._write_lock:
@@ -90,8 +96,24 @@ class Store:
             db.execute("PRAGMA foreign_keys = ON")
             self._local.db = db
             with self._lock:
-                self._connections.append(db)
+                ended = [t for t in self._connections if not t.is_alive()]
+                for thread in ended:
+                    self._connections.pop(thread).close()  # nobody else uses it
+                self._connections[threading.current_thread()] = db
         return db
+
+    def release_connection(self) -> None:
+        """Close the calling thread's connection (a thread that is about to end)."""
+        db = getattr(self._local, "db", None)
+        if db is not None:
+            self._local.db = None
+            with self._lock:
+                self._connections.pop(threading.current_thread(), None)
+            db.close()
+
+    def connection_count(self) -> int:
+        """Connections open now (one per thread that has used the store and not ended)."""
+        return len(self._connections)
 
     @contextmanager
     def write(self, *tables: str) -> Iterator[sqlite3.Connection]:
@@ -133,7 +155,7 @@ class Store:
     def close(self) -> None:
         """Close every connection (at shutdown)."""
         with self._lock:
-            for db in self._connections:
+            for db in self._connections.values():
                 db.close()
             self._connections.clear()
         self._local = threading.local()
@@ -167,6 +189,14 @@ class Store:
         folder = self.data_dir / "batches" / check_id("batch", batch_id)
         folder.mkdir(exist_ok=True)
         return folder / f"{int(index)}.mcap"
+
+    def remove_partial_files(self, kind: str, item_id: str = "*") -> None:
+        """Delete what killed writers left half-written (``.<name>.<pid>.<hex>.tmp`` beside
+        the final name, renamed into place once whole) in the folder of one session or
+        batch, or of all (``"*"``). Only while nothing writes there."""
+        folder = item_id if item_id == "*" else check_id(kind, item_id)
+        for partial in (self.data_dir / _FOLDERS[kind]).glob(f"{folder}/.*.tmp"):
+            partial.unlink(missing_ok=True)
 
     def tmp_path(self, suffix: str = "") -> Path:
         """A fresh name in ``tmp/`` (same file system as the data, for ``os.replace``)."""
@@ -443,8 +473,11 @@ class Store:
     def recover(self, reason: str = INTERRUPTED_REASON) -> dict[str, int]:
         """Mark work left ``queued``/``running`` by a previous process ``interrupted``.
 
+        Files it left half-written are deleted (nothing writes while the server starts).
         Returns the number of sessions, batches and batch runs marked.
         """
+        for kind in _FOLDERS:
+            self.remove_partial_files(kind)
         now = time.time()
         with self.write("sessions", "batches") as db:
             sessions = db.execute(

@@ -15,7 +15,9 @@ from __future__ import annotations
 
 import contextlib
 import json
+import logging
 import os
+import signal
 import threading
 import time
 import uuid
@@ -40,8 +42,10 @@ __all__ = [
     "WORKER_NICE",
     "batch_task",
     "clean_json",
+    "exit_reason",
     "init_worker",
     "inspect_lap",
+    "load_kernel",
     "one_line",
     "result_document",
     "run_session_job",
@@ -70,6 +74,16 @@ def one_line(exc: BaseException) -> str:
     """The exception's message on one line (its type if it has none)."""
     text = " ".join(str(exc).split())
     return text or type(exc).__name__
+
+
+def exit_reason(exitcode: int | None) -> str:
+    """How a child process ended, for an error message: ``"killed by SIGKILL"``..."""
+    if exitcode is None:
+        return "still running"
+    if exitcode < 0:
+        with contextlib.suppress(ValueError):
+            return f"killed by {signal.Signals(-exitcode).name}"
+    return f"exit code {exitcode}"
 
 
 def clean_json(document: Any) -> Any:
@@ -137,6 +151,22 @@ def init_worker() -> None:
     start_parent_watchdog()
 
 
+def load_kernel() -> None:
+    """Load the simulation kernel (numba's cache) in this process: one pressure-loop tick.
+
+    A process forked afterwards has it loaded; otherwise each process spends ~0.5 s of
+    CPU on it at its first tick. A failure costs only that time, so it is logged, never
+    raised (this runs in the forkserver, which an exception would bring down).
+    """
+    from sessions.runner import ChunkedRun
+
+    try:
+        ChunkedRun.for_scenario("step").step(1)
+    except Exception:  # see above: never raised
+        logging.getLogger("bbw.worker").warning("the kernel could not be preloaded",
+                                                exc_info=True)
+
+
 def warm_up() -> int:
     """A no-op job that makes the pool start its processes; returns the pid."""
     init_worker()
@@ -149,15 +179,30 @@ def batch_task(job: LapJob) -> LapOutcome:
     return run_job(job)
 
 
+def _fsync(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
 def write_atomically(path: Path, write: Callable[[Path], None]) -> None:
-    """Write through a temporary file in the same directory, then ``os.replace`` it."""
+    """Write through a temporary file in the same directory, then ``os.replace`` it.
+
+    The file's data and then the directory entry are flushed to disk before this returns,
+    so a session the store marks ``done`` afterwards (``synchronous=FULL``) has its files
+    even after a power cut, not only after a crash of the processes.
+    """
     tmp = path.with_name(f".{path.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.tmp")
     try:
         write(tmp)
+        _fsync(tmp)
         os.replace(tmp, path)
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
+    _fsync(path.parent)
 
 
 def write_session_files(

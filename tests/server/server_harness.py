@@ -9,6 +9,7 @@ is bounded in time.
 from __future__ import annotations
 
 import contextlib
+import csv
 import io
 import json
 import os
@@ -23,9 +24,14 @@ from pathlib import Path
 from typing import Any
 
 import httpx
+import numpy as np
 import psutil
 from mcap.reader import make_reader
 from mcap.stream_reader import StreamReader
+from rerun.chunk import RrdReader
+
+from sessions.message_schemas import TELEMETRY_FIELDS
+from sessions.rerun_viewer import rerun_executable
 
 ROOT = Path(__file__).resolve().parents[2]
 PYTHON = sys.executable
@@ -33,6 +39,7 @@ PYTHON = sys.executable
 DASHBOARD = (ROOT / "server" / "dashboard.py").exists()
 WINDOW_S = 10.0
 ACTIVE = ("queued", "running")
+TICK_S = 0.005  # the pressure loop runs at 200 Hz: one telemetry row per tick
 
 
 def free_port() -> int:
@@ -224,3 +231,32 @@ def mcap_topics(raw: bytes) -> dict[str, list[dict[str, Any]]]:
     for _, channel, message in reader.iter_messages(log_time_order=True):
         out.setdefault(channel.topic, []).append(json.loads(message.data))
     return out
+
+
+def check_session_files(folder: Path, session_id: str, duration_s: float) -> None:
+    """The three files of a ``done`` session read back whole from ``folder``.
+
+    ``telemetry.mcap``: every CRC valid, one ``/bbw/telemetry`` message per pressure-loop
+    tick of ``duration_s``; ``telemetry.csv``: the telemetry header and one row per tick,
+    its ``t_s`` column the tick times (none missing, none repeated); ``recording.rrd``:
+    ``rerun rrd verify`` passes and it holds the session's recording alone.
+    """
+    ticks = round(duration_s / TICK_S)
+    topics = mcap_topics((folder / "telemetry.mcap").read_bytes())
+    assert len(topics["/bbw/telemetry"]) == ticks, (session_id, len(topics["/bbw/telemetry"]))
+    with open(folder / "telemetry.csv", newline="") as file:
+        header, *rows = list(csv.reader(file))
+    assert tuple(header) == TELEMETRY_FIELDS
+    assert len(rows) == ticks and all(len(row) == len(header) for row in rows)
+    t_s = np.array([float(row[0]) for row in rows])
+    np.testing.assert_allclose(t_s, np.arange(ticks) * TICK_S, atol=1e-9)
+    rrd = folder / "recording.rrd"
+    verify = subprocess.run([rerun_executable(), "rrd", "verify", str(rrd)],
+                            capture_output=True, text=True, timeout=120)
+    assert verify.returncode == 0, verify.stdout + verify.stderr
+    assert [r.recording_id for r in RrdReader(rrd).recordings()] == [session_id]
+
+
+def partial_files(data_dir: Path) -> list[Path]:
+    """Files being written (``.<name>.<pid>.<hex>.tmp``) under sessions/ and batches/."""
+    return [p for sub in ("sessions", "batches") for p in (data_dir / sub).glob("*/.*.tmp")]
