@@ -38,6 +38,7 @@ from core.supervisor import (
     SUP_PFORCE,
     SUP_STATE_SIZE,
     SUP_XBAD,
+    SUP_XFILT,
     SupervisorConfig,
     check_consistency,
     check_current,
@@ -600,7 +601,9 @@ def advance(
                 else:
                     x_ref = target
                     i_ff = 0.0
-                i_ref = position_step(pid_coef, pid_mem, x_ref - x_meas, i_ff, limit)
+                # on a position-sensor fault the loop closes on the low-passed reading
+                x_loop = sup[SUP_XFILT] if faults & FAULT_POSITION else x_meas
+                i_ref = position_step(pid_coef, pid_mem, x_ref - x_loop, i_ff, limit)
             if sup[SUP_XBAD] > 0.0 or not np.isfinite(i_ref):
                 # no usable position: release (the return spring retracts the piston)
                 i_ref = 0.0

@@ -217,6 +217,9 @@ class SupervisorParams:
     position_noise_mm: float = _num(
         0.012, 0.001, 10.0, "mm", "RMS second difference of the position above this: noise"
     )
+    position_filter_hz: float = _num(
+        35.0, 5.0, 1000.0, "Hz", "low-pass of the position the loop uses on a position fault"
+    )
     current_error_a: float = _num(
         1.5, 0.1, 50.0, "A", "current short of its command by more than this ..."
     )

@@ -228,6 +228,8 @@ def supervisor_config(params: Params) -> SupervisorConfig:
         x_jump_m=sup.position_jump_mm * 1e-3,
         x_noise_m=sup.position_noise_mm * 1e-3,
         x_noise_alpha=0.05,
+        x_filter_alpha=1.0 - math.exp(-2 * math.pi * sup.position_filter_hz * PRESSURE_DT_S
+                                      / POSITION_SUBSTEPS),
         i_err_a=sup.current_error_a,
         i_flat_a=0.1,
         i_samples=float(sup.current_samples),

@@ -159,6 +159,7 @@ class SupervisorConfig(NamedTuple):
     x_jump_m: float
     x_noise_m: float
     x_noise_alpha: float
+    x_filter_alpha: float
     i_err_a: float
     i_flat_a: float
     i_samples: float
@@ -191,8 +192,9 @@ SUP_XBAD = SUP_READY + 1  # 1.0 while the position reading is rejected (not fini
 SUP_FTOL = SUP_XBAD + 1  # tolerance of the force balance for the model's uncertainty, Pa
 SUP_MAPSEEN = SUP_FTOL + 1  # 1.0 once a map change was seen in this braking event
 SUP_PRE_MAP = SUP_MAPSEEN + 1  # 2 slots: estimates b, a from before that change
+SUP_XFILT = SUP_PRE_MAP + 2  # low-passed position, what the position loop uses on noise, m
 #: Length of the supervisor state.
-SUP_STATE_SIZE = SUP_PRE_MAP + 2
+SUP_STATE_SIZE = SUP_XFILT + 1
 # Travel at which two maps are compared (which one is softer), mm.
 _COMPARE_TRAVEL_MM = 2.0
 # Ticks of the last-good-estimates pipeline (a candidate is promoted after a calm window).
@@ -313,6 +315,7 @@ def check_position(sup: np.ndarray, scfg: SupervisorConfig, raw_m: float) -> flo
     sup[SUP_X2] = sup[SUP_X1]
     sup[SUP_X1] = x
     sup[SUP_XACC] = x
+    sup[SUP_XFILT] += scfg.x_filter_alpha * (x - sup[SUP_XFILT])
     return x
 
 
