@@ -20,14 +20,13 @@ import os
 import signal
 import threading
 import time
-import uuid
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 from core.errors import CoreError
 from core.params import flatten
 from core.simulation import PRESSURE_RATE_HZ
+from sessions.atomic import write_atomically
 from sessions.batch import LapJob, LapOutcome, run_job
 from sessions.cli import dumps, package_version
 from sessions.errors import SessionsError, TruncatedFileError
@@ -53,7 +52,6 @@ __all__ = [
     "stream_to_viewer",
     "warm_up",
     "watch_me",
-    "write_atomically",
     "write_session_files",
 ]
 
@@ -177,32 +175,6 @@ def batch_task(job: LapJob) -> LapOutcome:
     """:func:`sessions.batch.run_job` in a niced, parent-watching process."""
     init_worker()
     return run_job(job)
-
-
-def _fsync(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def write_atomically(path: Path, write: Callable[[Path], None]) -> None:
-    """Write through a temporary file in the same directory, then ``os.replace`` it.
-
-    The file's data and then the directory entry are flushed to disk before this returns,
-    so a session the store marks ``done`` afterwards (``synchronous=FULL``) has its files
-    even after a power cut, not only after a crash of the processes.
-    """
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.tmp")
-    try:
-        write(tmp)
-        _fsync(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    _fsync(path.parent)
 
 
 def write_session_files(

@@ -20,7 +20,6 @@ import itertools
 import math
 import multiprocessing
 import os
-import uuid
 from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
@@ -34,6 +33,7 @@ from core.errors import CoreError
 from core.params import Params, flatten, with_overrides
 from core.simulation import PRESSURE_RATE_HZ
 from core.telemetry import BrakingEvent, Telemetry
+from sessions.atomic import write_atomically
 from sessions.errors import SessionsError
 from sessions.lever import read_lever, resample
 from sessions.runner import SessionResult, run_reference, run_scenario
@@ -251,18 +251,6 @@ def _version() -> str:
     return package_version()
 
 
-def _write_atomically(out_path: str, write: Callable[[str], None]) -> None:
-    """Write through a temporary file in the same directory, then rename over ``out_path``."""
-    out = Path(out_path)
-    tmp = out.with_name(f".{out.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.tmp")
-    try:
-        write(str(tmp))
-        os.replace(tmp, out)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-
-
 def _simulate(job: LapJob, overrides: dict[str, Any]) -> tuple[SessionResult, dict[str, Any]]:
     """Run the job's scenario or lever file; the result and its JSON document."""
     if job.scenario is not None:
@@ -311,14 +299,14 @@ def run_job(job: LapJob) -> LapOutcome:
         if job.out_path is not None:
             from sessions.telemetry_mcap import write_telemetry_mcap
 
-            def write(path: str) -> None:
+            def write(path: Path) -> None:
                 write_telemetry_mcap(
                     path, result.telemetry, result.events, scenario=result.scenario,
                     params=flatten(result.params), version=_version(),
                     parameter_changes=result.parameter_changes,
                 )
 
-            _write_atomically(job.out_path, write)
+            write_atomically(job.out_path, write)
     except (SessionsError, CoreError, ValueError, OSError) as exc:
         return LapOutcome(job.source, grid_point, ok=False, error=_one_line(exc))
     return LapOutcome(
