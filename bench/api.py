@@ -24,7 +24,6 @@ import asyncio
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -34,40 +33,10 @@ from typing import Any
 
 import httpx
 import numpy as np
+from server_process import start_server
 
-ROOT = Path(__file__).resolve().parents[1]
 TARGET_P99_MS = 50.0
 TARGET_LAG_MS = 100.0
-
-
-def _free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
-
-
-def _start_server(data_dir: Path, workers: int) -> tuple[subprocess.Popen[bytes], str]:
-    port = _free_port()
-    env = {k: v for k, v in os.environ.items() if not k.startswith("BBW_")}
-    env.update(BBW_DATA_DIR=str(data_dir), BBW_VIEWER="false", BBW_WORKERS=str(workers))
-    log = open(data_dir.parent / "server.log", "ab")  # noqa: SIM115 - the server keeps it
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "uvicorn", "server.app:create_app", "--factory", "--host",
-         "127.0.0.1", "--port", str(port), "--log-level", "warning"],
-        cwd=ROOT, env=env, stdout=log, stderr=log,
-    )
-    base = f"http://127.0.0.1:{port}"
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline:
-        if proc.poll() is not None:
-            raise RuntimeError(f"server exited with {proc.returncode}")
-        try:
-            if httpx.get(f"{base}/health", timeout=2).status_code == 200:
-                return proc, base
-        except httpx.TransportError:
-            pass
-        time.sleep(0.2)
-    raise TimeoutError("server did not start")
 
 
 def _make_laps(folder: Path, n: int) -> list[Path]:
@@ -233,7 +202,8 @@ async def run(args: argparse.Namespace) -> dict[str, Any]:
     with tempfile.TemporaryDirectory(prefix="bbw-bench-api-") as tmp:
         data_dir = Path(tmp) / "data"
         data_dir.mkdir()
-        proc, base = _start_server(data_dir, args.workers)
+        env = {"BBW_VIEWER": "false", "BBW_WORKERS": str(args.workers)}
+        proc, base = start_server(data_dir, env)
         try:
             limits = httpx.Limits(max_connections=max(args.clients, args.sessions))
             async with httpx.AsyncClient(base_url=base, timeout=120, limits=limits) as client:

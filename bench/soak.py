@@ -34,7 +34,6 @@ import json
 import math
 import os
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -46,43 +45,13 @@ from typing import Any
 import httpx
 import numpy as np
 import psutil
+from server_process import start_server
 
-ROOT = Path(__file__).resolve().parents[1]
 TARGET_PACING_PCT = 5.0
 MEMORY_BOUND_MB = 50.0
 LAP_S = 100.0  # a generated lap of the default track lasts ~103 s
 WINDOW_S = 10.0  # memory windows at the start and the end of the soak
 MB = 1e6
-
-
-def _free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
-
-
-def _start_server(data_dir: Path, env_extra: dict[str, str]) -> tuple[subprocess.Popen[bytes], str]:
-    port = _free_port()
-    env = {k: v for k, v in os.environ.items() if not k.startswith("BBW_")}
-    env.update(BBW_DATA_DIR=str(data_dir), **env_extra)
-    log = open(data_dir.parent / "server.log", "ab")  # noqa: SIM115 - the server keeps it
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "uvicorn", "server.app:create_app", "--factory", "--host",
-         "127.0.0.1", "--port", str(port), "--log-level", "warning"],
-        cwd=ROOT, env=env, stdout=log, stderr=log,
-    )
-    base = f"http://127.0.0.1:{port}"
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline:
-        if proc.poll() is not None:
-            raise RuntimeError(f"server exited with {proc.returncode}")
-        try:
-            if httpx.get(f"{base}/health", timeout=2).status_code == 200:
-                return proc, base
-        except httpx.TransportError:
-            pass
-        time.sleep(0.2)
-    raise TimeoutError("server did not start")
 
 
 def tree_memory_bytes(pid: int) -> tuple[int, int, int]:
@@ -247,7 +216,7 @@ async def run(args: argparse.Namespace) -> dict[str, Any]:
     with tempfile.TemporaryDirectory(prefix="bbw-bench-soak-") as tmp:
         data_dir = Path(tmp) / "data"
         data_dir.mkdir()
-        proc, base = _start_server(data_dir, {
+        proc, base = start_server(data_dir, {
             "BBW_VIEWER": "false", "BBW_WORKERS": str(args.workers),
             "BBW_MAX_LIVE_SESSIONS": str(args.sessions), "BBW_LIVE_PACE": str(args.pace),
         })

@@ -122,16 +122,6 @@ def _usage(message: str) -> int:
     return bbw_cli.EXIT_USAGE
 
 
-def _int_arg(name: str, text: str, *, minimum: int = 0) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise bbw_cli.UsageError(f"{name} {text!r} is not an integer") from None
-    if value < minimum:
-        raise bbw_cli.UsageError(f"{name} {value} must be >= {minimum}")
-    return value
-
-
 def _sector_arg(items: list[str] | None) -> tuple[float, float]:
     if items is None:
         return stab.DEFAULT_SECTOR
@@ -258,8 +248,8 @@ def cmd_stability(args: argparse.Namespace) -> int:
         if args.hold not in ("interpolate", "zoh"):
             raise bbw_cli.UsageError(f"--hold {args.hold!r}: expected interpolate or zoh")
         sector = _sector_arg(args.sector)
-        runs = _int_arg("--monte-carlo", args.monte_carlo)
-        seed = _int_arg("--seed", args.seed)
+        runs = bbw_cli.parse_int("--monte-carlo", args.monte_carlo)
+        seed = bbw_cli.parse_int("--seed", args.seed)
         params = _params(args.set)
         doc = stability_document(params, mode=args.mode, sector=sector,
                                  monte_carlo_runs=runs, hold=args.hold, seed=seed)
@@ -624,7 +614,7 @@ def cmd_identify(args: argparse.Namespace) -> int:
             raise bbw_cli.UsageError(
                 f"unknown part {args.part!r}; expected one of {', '.join(IDENTIFY_PARTS)}"
             )
-        seed = _int_arg("--seed", args.seed)
+        seed = bbw_cli.parse_int("--seed", args.seed)
         if args.source is None:
             doc = identify_simulated(_params(args.set), args.part, seed=seed)
         else:

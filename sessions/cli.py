@@ -22,7 +22,9 @@ from sessions.errors import SessionsError
 from sessions.runner import SessionResult, run_scenario
 from sessions.scenarios import SCENARIOS, UnknownScenarioError
 
-__all__ = ["build_parser", "main", "parse_overrides", "read_params_file", "run_command"]
+__all__ = [
+    "build_parser", "main", "parse_int", "parse_overrides", "read_params_file", "run_command",
+]
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
 
@@ -48,6 +50,18 @@ def parse_overrides(items: list[str]) -> dict[str, str]:
             raise UsageError(f"--set {item!r}: expected NAME=VALUE, e.g. plant.x_dz_mm=2.2")
         out[name.strip()] = value.strip()
     return out
+
+
+def parse_int(option: str, text: str, *, minimum: int = 0) -> int:
+    """The integer value ``text`` of ``option``; :class:`UsageError` naming the option if
+    it is not an integer or below ``minimum``."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise UsageError(f"{option} {text!r} is not an integer") from None
+    if value < minimum:
+        raise UsageError(f"{option} {value} must be >= {minimum}")
+    return value
 
 
 def read_params_file(path: Path | None) -> dict[str, Any]:

@@ -102,16 +102,6 @@ class Plan:
                       grid_point=plant.overrides(self.base), out_path=out_path)
 
 
-def _int_option(option: str, text: str, *, minimum: int) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise bbw_cli.UsageError(f"{option} {text!r}: expected an integer >= {minimum}") from None
-    if value < minimum:
-        raise bbw_cli.UsageError(f"{option} {value}: expected an integer >= {minimum}")
-    return value
-
-
 def _base(overrides: dict[str, str]) -> Params:
     drawn = sorted(set(overrides) & set(rob.DRAWN_PARAMETERS))
     if drawn:
@@ -131,11 +121,13 @@ def _base(overrides: dict[str, str]) -> Params:
 def plan_campaign(args: argparse.Namespace) -> Plan:
     """The checked plan of the command; :class:`sessions.cli.UsageError` on bad usage."""
     check_mode(args)
-    workers = None if args.workers is None else _int_option("--workers", args.workers, minimum=1)
+    workers = (
+        None if args.workers is None else bbw_cli.parse_int("--workers", args.workers, minimum=1)
+    )
     mode = batch_mode(workers=workers, scheduler=args.scheduler, dask=args.dask)
-    n = _int_option("--plants", args.plants, minimum=1)
-    seed = _int_option("--seed", args.seed, minimum=0)
-    worst = _int_option("--worst", args.worst, minimum=0)
+    n = bbw_cli.parse_int("--plants", args.plants, minimum=1)
+    seed = bbw_cli.parse_int("--seed", args.seed, minimum=0)
+    worst = bbw_cli.parse_int("--worst", args.worst, minimum=0)
     scenarios = tuple(dict.fromkeys(args.scenario or rob.DEFAULT_SCENARIOS))
     for name in scenarios:
         if name not in SCENARIOS:
