@@ -23,7 +23,6 @@ import argparse
 import asyncio
 import json
 import os
-import signal
 import subprocess
 import sys
 import tempfile
@@ -33,7 +32,7 @@ from typing import Any
 
 import httpx
 import numpy as np
-from server_process import start_server
+from server_process import start_server, stop_server
 
 TARGET_P99_MS = 50.0
 TARGET_LAG_MS = 100.0
@@ -242,11 +241,7 @@ async def run(args: argparse.Namespace) -> dict[str, Any]:
                 result["workers"] = args.workers
                 result["cpus"] = os.cpu_count()
         finally:
-            proc.send_signal(signal.SIGTERM)
-            try:
-                proc.wait(timeout=60)
-            except subprocess.TimeoutExpired:
-                proc.kill()
+            stop_server(proc)
     return result
 
 

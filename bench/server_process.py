@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -50,3 +51,12 @@ def start_server(data_dir: Path, env_extra: dict[str, str]) -> tuple[subprocess.
             pass
         time.sleep(0.2)
     raise TimeoutError("server did not start")
+
+
+def stop_server(proc: subprocess.Popen[bytes], timeout_s: float = 60.0) -> None:
+    """SIGTERM (the server's clean shutdown), then SIGKILL after ``timeout_s``."""
+    proc.send_signal(signal.SIGTERM)
+    try:
+        proc.wait(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        proc.kill()

@@ -33,8 +33,6 @@ import asyncio
 import json
 import math
 import os
-import signal
-import subprocess
 import sys
 import tempfile
 import time
@@ -45,7 +43,7 @@ from typing import Any
 import httpx
 import numpy as np
 import psutil
-from server_process import start_server
+from server_process import start_server, stop_server
 
 TARGET_PACING_PCT = 5.0
 MEMORY_BOUND_MB = 50.0
@@ -252,11 +250,7 @@ async def run(args: argparse.Namespace) -> dict[str, Any]:
                 mem.stop()
                 final = [r.json() for r in stopped]
         finally:
-            proc.send_signal(signal.SIGTERM)
-            try:
-                proc.wait(timeout=60)
-            except subprocess.TimeoutExpired:
-                proc.kill()
+            stop_server(proc)
 
     per_session = {sid: pacing(s, started.get(sid, math.nan), args.pace)
                    for sid, s in samples.items()}
