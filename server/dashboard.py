@@ -37,6 +37,7 @@ KPI_COLUMNS: tuple[tuple[str, str, str], ...] = (
     ("max_overshoot_pct", "Max overshoot", "%"),
     ("mean_delay_ms", "Mean delay", "ms"),
     ("max_dead_zone_crossing_ms", "Max dead-zone crossing", "ms"),
+    ("faults", "Faults", "-"),
 )
 #: Per-braking-event KPIs compared between two sessions: (key, header, unit).
 EVENT_KPI_COLUMNS: tuple[tuple[str, str, str], ...] = (

@@ -58,7 +58,7 @@ def fault_table(overrides: dict[str, Any] | None = None) -> list[dict[str, Any]]
         row = {
             "kind": kind,
             "scenario": scenario,
-            "faults_reported": faulty["faults_reported"],
+            "faults_reported": [] if faulty["faults"] == "none" else faulty["faults"].split("+"),
             "outputs_finite": faulty["outputs_finite"],
             "detection_ms": faulty["detection_ms"],
             "max_excess_over_peak_bar": faulty["max_excess_over_peak_bar"],

@@ -15,7 +15,7 @@ import numpy as np
 from core.metrics import braking_events
 from core.params import Params, flatten, with_overrides
 from core.simulation import PRESSURE_RATE_HZ, Inputs, Simulation
-from core.supervisor import fault_intervals
+from core.supervisor import fault_intervals, fault_label
 from core.telemetry import BrakingEvent, Telemetry
 from sessions.scenarios import get_scenario
 
@@ -75,6 +75,7 @@ def summary_kpis(telemetry: Telemetry, events: list[BrakingEvent]) -> dict[str, 
         "max_dead_zone_crossing_ms": max(crossing, default=float("nan")),
         "max_abs_current_a": float(np.max(np.abs(telemetry["i_a"]))),
         "current_saturated_pct": float(100 * np.mean(telemetry["current_saturated"])),
+        "faults": fault_label(int(np.bitwise_or.reduce(telemetry["fault"].astype(np.int64)))),
     }
 
 

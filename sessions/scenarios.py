@@ -18,7 +18,6 @@ from core.map_drift import dilated_map, stint_dilation
 from core.metrics import frequency_response, step_metrics
 from core.params import FAULT_KINDS, Params
 from core.simulation import PRESSURE_RATE_HZ, Inputs
-from core.supervisor import fault_names
 from core.telemetry import Telemetry
 
 __all__ = ["SCENARIOS", "Scenario", "UnknownScenarioError", "get_scenario", "scenario_names"]
@@ -373,7 +372,6 @@ def _kpis_fault(tel: Telemetry, inputs: Inputs) -> dict[str, Any]:
     return {
         "fault_detected": detection_ms is not None,
         "detection_ms": detection_ms,
-        "faults_reported": fault_names(int(np.bitwise_or.reduce(detected))),
         "outputs_finite": bool(all(np.all(np.isfinite(tel[name])) for name in outputs)),
         "max_excess_over_peak_bar": float(np.max(tel["p_true_bar"]) - np.max(inputs.p_ref_bar)),
         "event_true_mse_bar2": mse,

@@ -14,6 +14,7 @@ export const SESSION_KPIS = [
   ["max_overshoot_pct", "Max overshoot", "%"],
   ["mean_delay_ms", "Mean delay", "ms"],
   ["max_dead_zone_crossing_ms", "Max dead-zone crossing", "ms"],
+  ["faults", "Faults", "-"],
 ];
 export const EVENT_KPIS = [
   ["mse_bar2", "MSE", "bar²"],

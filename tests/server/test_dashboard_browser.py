@@ -219,6 +219,8 @@ def test_start_session_reaches_done_with_kpis(
         value = float(shown)
         assert value == pytest.approx(step_session["kpis"][key], rel=1e-3, abs=1e-3), key
     assert float(row.locator("td[data-kpi='max_dead_zone_crossing_ms']").inner_text()) > 0
+    # the supervisor reported nothing on a healthy step run (issue 6)
+    assert row.locator("td[data-kpi='faults']").inner_text() == "none"
     links = row.locator(".downloads a")
     hrefs = [links.nth(k).get_attribute("href") for k in range(links.count())]
     assert [h.rsplit("/", 1)[-1] for h in hrefs] == [
