@@ -377,6 +377,15 @@ def _position_on_map(
 
 
 @njit(cache=True)
+def _forget_information(rls: np.ndarray, information0: float) -> None:
+    """Restart the estimator's information matrix at ``information0 * I``: it then
+    re-learns the map at the rate of a fresh start."""
+    rls[2] = information0
+    rls[3] = 0.0
+    rls[4] = information0
+
+
+@njit(cache=True)
 def advance(
     state: np.ndarray,
     cfg: KernelConfig,
@@ -444,9 +453,7 @@ def advance(
         zone = _supervise(state, cfg, p_ref)
         operative = zone == ZONE_OPERATIVE
         if released and not operative and release_map_change(sup, rls):
-            rls[2] = cfg.est_information0
-            rls[3] = 0.0
-            rls[4] = cfg.est_information0
+            _forget_information(rls, cfg.est_information0)
         p_map = (rls[0] * state[S_PHI] + rls[1] * state[S_PHI + 1]) * 1e5
         check_consistency(sup, scfg, p_meas, p_map, operative and x_meas0 > cfg.m_x_dz_m)
         new_faults = update_faults(sup, scfg)
@@ -458,9 +465,7 @@ def advance(
         if new_faults & FAULT_MAP:
             # a map change beyond what the estimator follows: let it re-learn quickly
             note_map_change(sup)
-            rls[2] = cfg.est_information0
-            rls[3] = 0.0
-            rls[4] = cfg.est_information0
+            _forget_information(rls, cfg.est_information0)
         sensors_ok = (faults & (FAULT_PRESSURE | FAULT_POSITION)) == 0
         if not operative:
             sup[SUP_ILIM] = cfg.m_current_limit_a
