@@ -207,9 +207,9 @@ def steady_state(repeat: int) -> dict:
     t_tel = _best(lambda: Telemetry(np.empty((n, len(COLUMNS)))), repeat)
 
     # per-call overhead of advance on a 1-tick input (dispatch + argument unboxing)
-    cfg, coef, p_ref, i_ol, a_pa, b_pa, noise_p, noise_x, out = rest
-    one = (cfg, coef, p_ref[:1], i_ol[:1], a_pa[:1], b_pa[:1], noise_p[:1],
-           noise_x[:POSITION_SUBSTEPS], out[:1])  # fmt: skip
+    cfg, scfg, coef, p_ref, i_ol, a_pa, b_pa, noise_p, noise_x, p_off, p_stuck, i_lim, out = rest
+    one = (cfg, scfg, coef, p_ref[:1], i_ol[:1], a_pa[:1], b_pa[:1], noise_p[:1],
+           noise_x[:POSITION_SUBSTEPS], p_off[:1], p_stuck[:1], i_lim[:1], out[:1])  # fmt: skip
     t_one = _best(lambda: advance(state0.copy(), *one), max(repeat, 200))
     plant_steps = n * 50
 
@@ -287,7 +287,7 @@ def _time_plant_only(
         acc = 0.0
         for k in range(n):
             i_ref = 6.0 if (k // 2000) % 2 == 0 else i_low
-            _plant_substeps(state, cfg, i_ref, a, b)
+            _plant_substeps(state, cfg, i_ref, cfg.current_limit_a, a, b)
             acc += state[3]
         return acc
 

@@ -73,8 +73,9 @@ class FaultChunk:
         Error added to the pressure reading, Pa (NaN: no reading).
     p_stuck : ndarray, shape (n,)
         1.0 where the pressure sensor's output is frozen.
-    x_error_m : ndarray, shape (n * position ticks per tick,)
-        Error added to the position reading, m.
+    x_error_m : ndarray, shape (n * position ticks per tick,), or None
+        Error added to the position reading, m; None when there is none (it is the
+        largest array of a chunk).
     i_limit_a : ndarray, shape (n,)
         Current the drive delivers at most, A.
     map_factor : ndarray, shape (n,)
@@ -86,7 +87,7 @@ class FaultChunk:
     p_ref_pa: np.ndarray
     p_offset_pa: np.ndarray
     p_stuck: np.ndarray
-    x_error_m: np.ndarray
+    x_error_m: np.ndarray | None
     i_limit_a: np.ndarray
     map_factor: np.ndarray
     injected: np.ndarray
@@ -97,6 +98,7 @@ def inject(
     t_s: np.ndarray,
     p_ref_pa: np.ndarray,
     current_limit_a: float,
+    position_ticks: int,
     unit_noise_x: np.ndarray,
 ) -> FaultChunk:
     """The kernel inputs of the ticks at ``t_s`` with ``fault`` applied.
@@ -111,26 +113,26 @@ def inject(
         The clean lever reference, Pa.
     current_limit_a : float
         The drive's current limit without the fault, A.
-    unit_noise_x : ndarray, shape (n * m,)
-        Unit-variance noise per position tick (``m`` position ticks per tick), for
-        ``position-noise``.
+    position_ticks : int
+        Position-loop ticks per pressure-loop tick.
+    unit_noise_x : ndarray, shape (n * position_ticks,)
+        Unit-variance noise per position tick; only read for ``position-noise``.
 
     Returns
     -------
     FaultChunk
     """
     n = len(t_s)
-    per_tick = len(unit_noise_x) // max(n, 1)
+    per_tick = position_ticks
     tau = t_s - fault.start_s
     active = (tau >= 0.0) & (tau < fault.duration_s)
     kind = fault.kind
     p_ref = np.array(p_ref_pa, dtype=float)
     p_offset = np.zeros(n)
     p_stuck = np.zeros(n)
-    x_error = np.zeros(n * per_tick)
+    x_error = None
     i_limit = np.full(n, current_limit_a)
     map_factor = np.ones(n)
-    active_x = np.repeat(active, per_tick)
     dt_s = float(t_s[1] - t_s[0]) if n > 1 else 5e-3
     if kind == "pressure-stuck":
         p_stuck[active] = 1.0
@@ -142,9 +144,9 @@ def inject(
     elif kind == "pressure-drift":
         p_offset[active] = fault.pressure_drift_bar_per_s * tau[active] * 1e5
     elif kind == "position-noise":
-        x_error[active_x] = fault.position_noise_mm * 1e-3 * unit_noise_x[active_x]
+        x_error = np.repeat(active, per_tick) * (fault.position_noise_mm * 1e-3) * unit_noise_x
     elif kind == "position-offset":
-        x_error[active_x] = fault.position_offset_mm * 1e-3
+        x_error = np.repeat(active, per_tick) * (fault.position_offset_mm * 1e-3)
     elif kind == "current-limit":
         i_limit[active] = current_limit_a * fault.current_limit_factor
     elif kind == "lever-glitch":

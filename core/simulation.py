@@ -275,7 +275,9 @@ class Simulation:
         rng = np.random.default_rng(params.scenario.seed)
         self._unit_noise_p = rng.standard_normal(n)
         self._unit_noise_x = rng.standard_normal(n * POSITION_SUBSTEPS)
-        self._unit_noise_fault = rng.standard_normal(n * POSITION_SUBSTEPS)
+        # the noise of an injected position-noise fault, drawn when first needed
+        self._fault_noise_seed = params.scenario.seed
+        self._unit_noise_fault: np.ndarray | None = None
         self.state = initial_state(params)
         self.tick = 0
         self.params = params
@@ -299,6 +301,16 @@ class Simulation:
         self._cfg = cfg
         self._coef = coef
 
+    def _fault_unit_noise(self) -> np.ndarray:
+        """Unit-variance noise per position tick for ``fault.kind=position-noise``
+        (empty for any other fault: the largest array of a run is drawn only if used)."""
+        if self.params.fault.kind != "position-noise":
+            return np.zeros(0)
+        if self._unit_noise_fault is None:
+            rng = np.random.default_rng([self._fault_noise_seed, 1])
+            self._unit_noise_fault = rng.standard_normal(len(self.inputs) * POSITION_SUBSTEPS)
+        return self._unit_noise_fault
+
     @property
     def done(self) -> bool:
         """True once every tick of the input has been simulated."""
@@ -318,9 +330,10 @@ class Simulation:
         a_pa = np.full(n, plant.a_bar_per_mm2 * 1e11) if a is None else np.asarray(a[lo:hi]) * 1e11
         b_pa = np.full(n, plant.b_bar_per_mm * 1e8) if b is None else np.asarray(b[lo:hi]) * 1e8
         sub = slice(lo * POSITION_SUBSTEPS, hi * POSITION_SUBSTEPS)
+        noise_x = self._unit_noise_x[sub] * (plant.position_noise_mm * 1e-3)
         fault = inject(
             self.params.fault, np.arange(lo, hi) * PRESSURE_DT_S, self._p_ref_pa[lo:hi],
-            plant.current_limit_a, self._unit_noise_fault[sub],
+            plant.current_limit_a, POSITION_SUBSTEPS, self._fault_unit_noise()[sub],
         )
         advance(
             self.state,
@@ -332,7 +345,7 @@ class Simulation:
             a_pa * fault.map_factor,
             b_pa * fault.map_factor,
             self._unit_noise_p[lo:hi] * (plant.pressure_noise_bar * 1e5),
-            self._unit_noise_x[sub] * (plant.position_noise_mm * 1e-3) + fault.x_error_m,
+            noise_x if fault.x_error_m is None else noise_x + fault.x_error_m,
             fault.p_offset_pa,
             fault.p_stuck,
             fault.i_limit_a,
