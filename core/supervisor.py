@@ -37,8 +37,9 @@ independent view of the same quantity:
 
 Each fault stays active ``hold_ticks`` after its last evidence. The fallbacks (in the
 kernel): a pressure-sensor fault runs position control on the last good map estimate
-with the estimator frozen; a position-sensor fault freezes the estimator, and a reading
-outside the stroke releases (zero current); a lever fault holds then releases.
+with the estimator frozen; a position-sensor fault freezes the estimator and closes the
+position loop on the reading low-passed at ``x_filter_alpha`` (``SUP_XFILT``), and a
+reading outside the stroke releases (zero current); a lever fault holds then releases.
 
 State: a float slice of the kernel state, laid out by the ``SUP_*`` indices.
 """
