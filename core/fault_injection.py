@@ -68,7 +68,8 @@ class FaultChunk:
     Attributes
     ----------
     p_ref_pa : ndarray, shape (n,)
-        Lever reference as it reaches the controller, Pa (NaN: no sample).
+        Lever reference as it reaches the controller, Pa (NaN: no sample); the clean
+        reference itself unless the lever is faulty.
     p_offset_pa : ndarray, shape (n,)
         Error added to the pressure reading, Pa (NaN: no reading).
     p_stuck : ndarray, shape (n,)
@@ -78,8 +79,8 @@ class FaultChunk:
         largest array of a chunk).
     i_limit_a : ndarray, shape (n,)
         Current the drive delivers at most, A.
-    map_factor : ndarray, shape (n,)
-        Factor on the plant's a and b.
+    map_factor : ndarray, shape (n,), or None
+        Factor on the plant's a and b; None when the map is left alone.
     injected : ndarray, shape (n,)
         Fault bit of the injected fault where it acts, else 0.
     """
@@ -89,7 +90,7 @@ class FaultChunk:
     p_stuck: np.ndarray
     x_error_m: np.ndarray | None
     i_limit_a: np.ndarray
-    map_factor: np.ndarray
+    map_factor: np.ndarray | None
     injected: np.ndarray
 
 
@@ -127,15 +128,17 @@ def inject(
     tau = t_s - fault.start_s
     active = (tau >= 0.0) & (tau < fault.duration_s)
     kind = fault.kind
-    p_ref = np.array(p_ref_pa, dtype=float)
-    p_offset = np.zeros(n)
-    p_stuck = np.zeros(n)
-    x_error = None
+    # arrays a fault leaves alone are shared or None: the kernel only reads them
+    zeros = np.zeros(n)
+    p_ref = p_ref_pa
+    p_offset = p_stuck = zeros
+    x_error = map_factor = None
     i_limit = np.full(n, current_limit_a)
-    map_factor = np.ones(n)
     dt_s = float(t_s[1] - t_s[0]) if n > 1 else 5e-3
+    if kind in ("pressure-dropout", "pressure-spike", "pressure-drift"):
+        p_offset = np.zeros(n)
     if kind == "pressure-stuck":
-        p_stuck[active] = 1.0
+        p_stuck = active.astype(float)
     elif kind == "pressure-dropout":
         p_offset[active] = np.nan
     elif kind == "pressure-spike":
@@ -150,11 +153,12 @@ def inject(
     elif kind == "current-limit":
         i_limit[active] = current_limit_a * fault.current_limit_factor
     elif kind == "lever-glitch":
+        p_ref = np.array(p_ref_pa, dtype=float)
         for lo_s, hi_s, value_bar in _LEVER_GLITCHES:
             p_ref[active & (tau >= lo_s) & (tau < hi_s)] = value_bar * 1e5
         at_spike = active & (tau >= _LEVER_SPIKE_AT_S) & (tau < _LEVER_SPIKE_AT_S + dt_s - 1e-12)
         p_ref[at_spike] = fault.lever_spike_bar * 1e5
     elif kind == "map-jump":
-        map_factor[active] = fault.map_factor
-    injected = np.where(active, float(FAULT_OF_KIND[kind]), 0.0)
+        map_factor = np.where(active, fault.map_factor, 1.0)
+    injected = zeros if kind == "none" else np.where(active, float(FAULT_OF_KIND[kind]), 0.0)
     return FaultChunk(p_ref, p_offset, p_stuck, x_error, i_limit, map_factor, injected)

@@ -449,10 +449,10 @@ def advance(
             sup, state[S_P], noise_p_pa[k], p_offset_pa[k], p_stuck[k], cfg.p_quantum_pa
         )
         p_meas = check_pressure(sup, scfg, p_raw, x_meas0, cfg.m_x_dz_m)
-        released = state[S_ZONE] == ZONE_OPERATIVE
+        was_operative = state[S_ZONE] == ZONE_OPERATIVE
         zone = _supervise(state, cfg, p_ref)
         operative = zone == ZONE_OPERATIVE
-        if released and not operative and release_map_change(sup, rls):
+        if was_operative and not operative and release_map_change(sup, rls):
             _forget_information(rls, cfg.est_information0)
         p_map = (rls[0] * state[S_PHI] + rls[1] * state[S_PHI + 1]) * 1e5
         check_consistency(sup, scfg, p_meas, p_map, operative and x_meas0 > cfg.m_x_dz_m)

@@ -214,6 +214,12 @@ def initial_supervisor_state(
 
 
 @njit(cache=True)
+def _evidence(sup: np.ndarray, bit: int) -> None:
+    """Record evidence of fault ``bit`` for this pressure tick."""
+    sup[SUP_EVID] = float(int(sup[SUP_EVID]) | bit)
+
+
+@njit(cache=True)
 def check_reference(sup: np.ndarray, scfg: SupervisorConfig, p_ref_raw_pa: float) -> float:
     """The request to act on, Pa; sets ``FAULT_LEVER`` evidence for a bad sample."""
     if scfg.enabled == 0.0:
@@ -223,7 +229,7 @@ def check_reference(sup: np.ndarray, scfg: SupervisorConfig, p_ref_raw_pa: float
         sup[SUP_PREF_GOOD] = p_ref
         sup[SUP_REF_BAD] = 0.0
         return p_ref
-    sup[SUP_EVID] = float(int(sup[SUP_EVID]) | FAULT_LEVER)
+    _evidence(sup, FAULT_LEVER)
     sup[SUP_REF_BAD] += 1.0
     if sup[SUP_REF_BAD] > scfg.ref_timeout_ticks:
         sup[SUP_PREF_GOOD] = max(sup[SUP_PREF_GOOD] - scfg.ref_release_pa_per_tick, 0.0)
@@ -275,7 +281,7 @@ def check_pressure(
         sup[SUP_STUCK_N] = 0.0
         sup[SUP_STUCK_X] = x_m
     if evidence:
-        sup[SUP_EVID] = float(int(sup[SUP_EVID]) | FAULT_PRESSURE)
+        _evidence(sup, FAULT_PRESSURE)
     sup[SUP_PRAW] = raw_pa
     sup[SUP_PACC] = accepted
     return accepted
@@ -287,7 +293,7 @@ def check_position(sup: np.ndarray, scfg: SupervisorConfig, raw_m: float) -> flo
     if scfg.enabled == 0.0:
         return raw_m
     if not (np.isfinite(raw_m) and scfg.x_min_m <= raw_m - sup[SUP_XOFF] <= scfg.x_max_m):
-        sup[SUP_EVID] = float(int(sup[SUP_EVID]) | FAULT_POSITION)
+        _evidence(sup, FAULT_POSITION)
         sup[SUP_XBAD] = 1.0
         return sup[SUP_XACC]
     sup[SUP_XBAD] = 0.0
@@ -304,11 +310,11 @@ def check_position(sup: np.ndarray, scfg: SupervisorConfig, raw_m: float) -> flo
         sup[SUP_XOFF] += innovation
         x -= innovation
         innovation = 0.0
-        sup[SUP_EVID] = float(int(sup[SUP_EVID]) | FAULT_POSITION)
+        _evidence(sup, FAULT_POSITION)
     a = scfg.x_noise_alpha
     sup[SUP_XNOISE] = (1.0 - a) * sup[SUP_XNOISE] + a * innovation * innovation
     if sup[SUP_XNOISE] > scfg.x_noise_m * scfg.x_noise_m:
-        sup[SUP_EVID] = float(int(sup[SUP_EVID]) | FAULT_POSITION)
+        _evidence(sup, FAULT_POSITION)
         if sup[SUP_XOFF] != sup[SUP_XOFF_CALM]:
             # the "offset steps" since the last calm sample were the onset of noise
             x += sup[SUP_XOFF] - sup[SUP_XOFF_CALM]
@@ -364,7 +370,7 @@ def check_current(sup: np.ndarray, scfg: SupervisorConfig, i_ref_a: float, i_mea
         sup[SUP_ICOUNT] += 1.0
         if sup[SUP_ICOUNT] >= scfg.i_samples:
             sup[SUP_ILIM] = abs(i_meas_a)
-            sup[SUP_EVID] = float(int(sup[SUP_EVID]) | FAULT_CURRENT)
+            _evidence(sup, FAULT_CURRENT)
     else:
         sup[SUP_ICOUNT] = 0.0
 
@@ -383,7 +389,7 @@ def check_consistency(
     position_doubtful = (int(sup[SUP_EVID]) | int(sup[SUP_FAULT])) & FAULT_POSITION
     if operative and position_doubtful == 0 and abs(p_filtered - sup[SUP_PFORCE]) > tolerance:
         # (a bad position reading spoils the observer: it says nothing about the pressure)
-        sup[SUP_EVID] = float(int(sup[SUP_EVID]) | FAULT_PRESSURE)
+        _evidence(sup, FAULT_PRESSURE)
     sensors = (int(sup[SUP_EVID]) | int(sup[SUP_FAULT])) & (FAULT_PRESSURE | FAULT_POSITION)
     if (
         operative
@@ -392,7 +398,7 @@ def check_consistency(
     ):
         sup[SUP_MAPN] += 1.0
         if sup[SUP_MAPN] >= scfg.map_ticks:
-            sup[SUP_EVID] = float(int(sup[SUP_EVID]) | FAULT_MAP)
+            _evidence(sup, FAULT_MAP)
     else:
         sup[SUP_MAPN] = 0.0
 

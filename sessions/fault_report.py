@@ -18,6 +18,7 @@ from __future__ import annotations
 from typing import Any
 
 from core.params import FAULT_KINDS
+from core.supervisor import fault_mask, fault_names
 from sessions.runner import run_scenario
 from sessions.scenarios import FAULT_EVENT, RECOVERY_EVENT
 
@@ -58,7 +59,7 @@ def fault_table(overrides: dict[str, Any] | None = None) -> list[dict[str, Any]]
         row = {
             "kind": kind,
             "scenario": scenario,
-            "faults_reported": [] if faulty["faults"] == "none" else faulty["faults"].split("+"),
+            "faults_reported": fault_names(fault_mask(faulty["faults"])),
             "outputs_finite": faulty["outputs_finite"],
             "detection_ms": faulty["detection_ms"],
             "max_excess_over_peak_bar": faulty["max_excess_over_peak_bar"],
