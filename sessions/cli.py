@@ -96,9 +96,12 @@ def kpi_table(result: SessionResult) -> str:
         if isinstance(value, dict):
             flat.extend((f"{key}.{k}", v) for k, v in value.items())
         elif isinstance(value, list):
-            for row in value:
-                label = f"{key}[{row.get('event', '')}]"
-                flat.append((label, ", ".join(f"{k}={_fmt(v)}" for k, v in row.items())))
+            for index, row in enumerate(value):
+                if isinstance(row, dict):
+                    label = f"{key}[{row.get('event', index)}]"
+                    flat.append((label, ", ".join(f"{k}={_fmt(v)}" for k, v in row.items())))
+                else:
+                    flat.append((f"{key}[{index}]", row))
         else:
             flat.append((key, value))
     width = max((len(k) for k, _ in flat), default=0)

@@ -168,8 +168,18 @@ def test_continuous_plant_matches_eq4(model) -> None:
     g = position_plant(model, slope, dt_s=None)
     stiffness = model.spring_n_per_m + model.master_cylinder_area_m2 * slope * 1e8
     assert g.dcgain() == pytest.approx(model.force_per_amp_n_per_a / stiffness, rel=1e-12)
-    # ZOH discretisation keeps the DC gain
-    assert position_plant(model, slope).dcgain() == pytest.approx(g.dcgain(), rel=1e-9)
+    # ZOH discretisation keeps the DC gain. In state space that holds to the rounding of
+    # (I - A_d)^-1, i.e. cond(I - A_d) * eps (about 6e-12 here).
+    sd = control.c2d(control.ss(g), POSITION_DT_S, method="zoh")
+    cond = np.linalg.cond(np.eye(sd.nstates) - sd.A)
+    assert sd.dcgain() == pytest.approx(g.dcgain(), rel=cond * np.finfo(float).eps)
+    # The transfer function evaluates num(1)/den(1): its coefficients (rounded to about
+    # 1e-13 relative by the tf <-> ss round trip) cancel with a loss of
+    # sum|c| / |sum c| (about 1.7e4 here), which bounds the error of the z-domain gain.
+    gz = position_plant(model, slope)
+    num, den = (np.asarray(c[0][0], dtype=float) for c in (gz.num, gz.den))
+    loss = np.abs(num).sum() / abs(num.sum()) + np.abs(den).sum() / abs(den.sum())
+    assert gz.dcgain() == pytest.approx(g.dcgain(), rel=loss * 1e-12)
 
 
 def test_margins_hold_for_a_heavier_model() -> None:
