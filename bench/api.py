@@ -39,8 +39,8 @@ TARGET_LAG_MS = 100.0
 
 
 def _make_laps(folder: Path, n: int) -> list[Path]:
-    from sessions.lapgen import generate_stint, riders
-    from sessions.lever import write_lever_mcap
+    from bbw.sessions.io.lever import write_lever_mcap
+    from bbw.sessions.lapgen import generate_stint, riders
 
     paths = []
     for trace in generate_stint("valle", laps=n, rider=riders()[0], seed=3):

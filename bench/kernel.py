@@ -67,9 +67,9 @@ def _first_call_child() -> None:
     t0 = time.perf_counter()
     import numpy as np
 
-    from core.params import Params
-    from core.simulation import Inputs, simulate
-    from sessions.scenarios import get_scenario
+    from bbw.core.params import Params
+    from bbw.core.simulation import Inputs, simulate
+    from bbw.sessions.scenarios import get_scenario
 
     t_import = time.perf_counter() - t0
     params, inputs = get_scenario("lap").build(Params())
@@ -80,7 +80,7 @@ def _first_call_child() -> None:
     t2 = time.perf_counter()
     simulate(params, short)
     second = time.perf_counter() - t2
-    from core.kernel import advance
+    from bbw.core.kernel import advance
 
     stats = advance.stats
     print(
@@ -136,9 +136,9 @@ def _best(fn, repeat: int) -> float:
 def lap_60s():
     import numpy as np
 
-    from core.params import Params
-    from core.simulation import Inputs
-    from sessions.scenarios import get_scenario
+    from bbw.core.params import Params
+    from bbw.core.simulation import Inputs
+    from bbw.sessions.scenarios import get_scenario
 
     params, inputs = get_scenario("lap").build(Params())
     p = np.asarray(inputs.p_ref_bar, dtype=float)
@@ -150,10 +150,10 @@ def lap_60s():
 
 
 def capture_advance_args(params, inputs) -> tuple:
-    """The arguments ``Simulation.run`` hands to ``core.kernel.advance`` (with the state
+    """The arguments ``Simulation.run`` hands to ``bbw.core.kernel.advance`` (with the state
     as it was before the call), captured by wrapping the kernel for one run. This keeps
     the advance-only timings independent of ``Simulation``'s private attributes."""
-    import core.simulation as simulation_mod
+    import bbw.core.simulation as simulation_mod
 
     original = simulation_mod.advance
     captured = []
@@ -175,11 +175,11 @@ def capture_advance_args(params, inputs) -> tuple:
 def steady_state(repeat: int) -> dict:
     import numpy as np
 
-    from core.kernel import POSITION_SUBSTEPS, advance
-    from core.params import with_overrides
-    from core.position_loop import design_position_controller
-    from core.simulation import Inputs, Simulation, kernel_config, simulate
-    from core.telemetry import COLUMNS, Telemetry
+    from bbw.core.kernel import POSITION_SUBSTEPS, advance
+    from bbw.core.params import with_overrides
+    from bbw.core.position_loop import design_position_controller
+    from bbw.core.simulation import Inputs, Simulation, kernel_config, simulate
+    from bbw.core.telemetry import COLUMNS, Telemetry
 
     params, inputs, lap_ticks = lap_60s()
     duration = len(inputs) / 200.0
@@ -273,14 +273,14 @@ def steady_state(repeat: int) -> dict:
 def _time_plant_only(
     state0, cfg, a_pa: float, b_pa: float, n_ticks: int, repeat: int, i_low_a: float
 ) -> float:
-    """``core.kernel._plant_substeps`` alone, called as often as in ``n_ticks`` ticks
+    """``bbw.core.kernel._plant_substeps`` alone, called as often as in ``n_ticks`` ticks
     (5 position ticks x 10 substeps each), driven by a 6 A / ``i_low_a`` square wave of
     2 s period. With ``i_low_a = 0`` the piston returns into the dead zone and the
     hydraulic lag decays the pressure geometrically into subnormal numbers; with 3 A
     the piston stays in the operative zone and every number stays normal."""
     from numba import njit
 
-    from core.kernel import POSITION_SUBSTEPS, _plant_substeps
+    from bbw.core.kernel import POSITION_SUBSTEPS, _plant_substeps
 
     @njit(cache=False)
     def loop(state, cfg, n, a, b, i_low):
@@ -304,8 +304,8 @@ def subnormal_profile(params, inputs, repeat: int) -> dict:
     1e-200 cannot decay to a subnormal within one chunk, so no subnormal is computed)."""
     import numpy as np
 
-    import core.kernel as kernel_mod
-    from core.simulation import Simulation
+    import bbw.core.kernel as kernel_mod
+    from bbw.core.simulation import Simulation
 
     names = {
         getattr(kernel_mod, n): n
@@ -360,7 +360,7 @@ def subnormal_profile(params, inputs, repeat: int) -> dict:
 
 def peer_constants(params) -> dict:
     """Plant and controller numbers from the parameter tree (SI)."""
-    from core.position_loop import design_position_controller
+    from bbw.core.position_loop import design_position_controller
 
     plant, ctrl, model = params.plant, params.controller, params.controller.model
     dt_sub = 1e-4
@@ -470,7 +470,7 @@ def make_peer(params):
                 x_target, pi_int = 0.0, 0.0
         # first-order hold of the 200 Hz target over the 1 kHz ticks
         x_ref = target_prev + (x_target - target_prev) * (j + 1) / 5
-        # position PID at 1 kHz (core.position_loop.position_step)
+        # position PID at 1 kHz (bbw.core.position_loop.position_step)
         err = x_ref - x_meas
         f1 = f1b0 * err + f1b1 * e1 - f1a1 * f1m
         f2 = f2b0 * f1 + f2b1 * f1m - f2a1 * f2m
@@ -544,8 +544,8 @@ def step_reference_2s():
     """The first 2 s of the ``step`` scenario, p_ref in bar at 200 Hz (0->10->5 bar)."""
     import numpy as np
 
-    from core.params import Params
-    from sessions.scenarios import get_scenario
+    from bbw.core.params import Params
+    from bbw.sessions.scenarios import get_scenario
 
     _, inputs = get_scenario("step").build(Params())
     return np.asarray(inputs.p_ref_bar[:400], dtype=float)
@@ -555,8 +555,8 @@ def peer_bench(repeat: int, kernel_x_rt: float, peer_cfg_x_rt: float) -> dict:
     import control
     import numpy as np
 
-    from core.params import Params, with_overrides
-    from core.simulation import Inputs, simulate
+    from bbw.core.params import Params, with_overrides
+    from bbw.core.simulation import Inputs, simulate
 
     params = with_overrides(Params(), {"controller.preset": "paper", "estimator.enabled": False})
     loop, plant, ctrl, controller_step, plant_update = make_peer(params)

@@ -7,7 +7,7 @@ Run from the repository root::
     .venv/bin/python bench/memory.py --laps 50 --tracemalloc --cold
 
 The child process imports the packages, records its RSS, then calls
-``sessions.runner.run_scenario("stint", {"scenario.laps": LAPS})`` once and reports
+``bbw.sessions.runner.run_scenario("stint", {"scenario.laps": LAPS})`` once and reports
 its peak resident set (``resource.getrusage(RUSAGE_SELF).ru_maxrss``), the wall time
 of the call and the size of the telemetry it returned. The parent cross-checks the
 peak with ``RUSAGE_CHILDREN``. ``--tracemalloc`` runs a second child under
@@ -53,7 +53,7 @@ def _child(laps: int, trace: bool) -> None:
 
         tracemalloc.start()
     t0 = time.perf_counter()
-    from sessions.runner import run_scenario
+    from bbw.sessions.runner import run_scenario
 
     import_s = time.perf_counter() - t0
     rss_after_import = _rss_mb()
@@ -81,7 +81,7 @@ def _child(laps: int, trace: bool) -> None:
     if trace:
         out["tracemalloc_peak_mb"] = tracemalloc.get_traced_memory()[1] / 2**20
         out["tracemalloc_before_run_mb"] = traced_before
-    from core.kernel import advance
+    from bbw.core.kernel import advance
 
     # a miss means this process compiled the kernel (LLVM), which costs time and memory
     out["advance_cache_hits"] = sum(advance.stats.cache_hits.values())
@@ -149,7 +149,7 @@ def main(argv: list[str] | None = None) -> int:
         "simulated",
         f"{rep['sim_s']:.1f} s ({rep['ticks']} ticks, {rep['braking_events']} braking events)",
     )
-    row("import sessions.runner", f"{rep['import_s']:.2f} s")
+    row("import bbw.sessions.runner", f"{rep['import_s']:.2f} s")
     row(
         "run_scenario wall time",
         f"{rep['run_s']:.2f} s = {rep['sim_s'] / rep['run_s']:.0f}x real time",

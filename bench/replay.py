@@ -2,7 +2,7 @@
 
 Generates ``--laps`` laps of the valle track (first rider, cut to ``--lap-s`` seconds)
 once into a temporary directory, then replays the same batch three times with
-:func:`sessions.batch.run_batch`, each lap writing its telemetry MCAP as
+:func:`bbw.sessions.batch.run_batch`, each lap writing its telemetry MCAP as
 ``bbw replay --out`` does. Wall times include starting the pool or the cluster; the
 steady rate is measured from the first to the last finished lap. Also times writing the
 telemetry MCAP of one lap.
@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sessions.batch import LapJob, LapOutcome, run_batch
+from bbw.sessions.batch import LapJob, LapOutcome, run_batch
 
 TARGET_SPEEDUP = 1.7
 TARGET_DASK_RATIO = 1.3
@@ -36,14 +36,14 @@ TARGET_WRITE_S = 0.5
 
 def _write_lap(args: tuple[int, int, float, str]) -> str:
     """Lap ``index`` of the stint ``seed`` cut to ``lap_s`` seconds, as a lever MCAP."""
-    from sessions.circuit import load_track
-    from sessions.lapgen import generate_lap, riders
+    from bbw.sessions.circuit import load_track
+    from bbw.sessions.lapgen import generate_lap, riders
 
     index, seed, lap_s, directory = args
     rng = np.random.default_rng(np.random.SeedSequence([seed, index]))
     trace = generate_lap(load_track("valle"), lap_index=index, rider=riders()[0], rng=rng)
     keep = trace.t_s < lap_s
-    from sessions.lever import write_lever_mcap
+    from bbw.sessions.io.lever import write_lever_mcap
 
     path = Path(directory) / f"valle_lap{index:04d}.mcap"
     write_lever_mcap(path, trace.t_s[keep], trace.p_ref_bar[keep], metadata=trace.metadata())
@@ -98,12 +98,12 @@ def timed_batch(label: str, jobs: list[LapJob], **mode: object) -> dict[str, flo
 def time_write(path: str) -> tuple[float, float, float]:
     """Best of three: writing the telemetry MCAP and the Rerun recording of the lap in
     ``path``; its duration."""
-    from core.params import flatten
-    from core.simulation import PRESSURE_RATE_HZ
-    from sessions.lever import read_lever, resample
-    from sessions.rerun_output import write_rrd
-    from sessions.runner import run_reference
-    from sessions.telemetry_mcap import write_telemetry_mcap
+    from bbw.core.params import flatten
+    from bbw.core.simulation import PRESSURE_RATE_HZ
+    from bbw.sessions.io.lever import read_lever, resample
+    from bbw.sessions.io.rerun_output import write_rrd
+    from bbw.sessions.io.telemetry_mcap import write_telemetry_mcap
+    from bbw.sessions.runner import run_reference
 
     _, p_ref = resample(read_lever(path), PRESSURE_RATE_HZ)
     result = run_reference(p_ref, source=Path(path).name)

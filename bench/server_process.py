@@ -35,7 +35,7 @@ def start_server(data_dir: Path, env_extra: dict[str, str]) -> tuple[subprocess.
     env.update(BBW_DATA_DIR=str(data_dir), **env_extra)
     log = open(data_dir.parent / "server.log", "ab")  # noqa: SIM115 - the server keeps it
     proc = subprocess.Popen(
-        [sys.executable, "-m", "uvicorn", "server.app:create_app", "--factory", "--host",
+        [sys.executable, "-m", "uvicorn", "bbw.server.app:create_app", "--factory", "--host",
          "127.0.0.1", "--port", str(port), "--log-level", "warning"],
         cwd=ROOT, env=env, stdout=log, stderr=log,
     )

@@ -208,8 +208,8 @@ def _scenario(duration_s: float) -> dict[str, Any]:
 
 
 async def run(args: argparse.Namespace) -> dict[str, Any]:
-    from core.simulation import PRESSURE_RATE_HZ
-    from core.telemetry import COLUMNS
+    from bbw.core.simulation import PRESSURE_RATE_HZ
+    from bbw.core.telemetry import COLUMNS
 
     with tempfile.TemporaryDirectory(prefix="bbw-bench-soak-") as tmp:
         data_dir = Path(tmp) / "data"

@@ -1,7 +1,7 @@
 """Design of the baseline strategies the paper argues against (its Section I).
 
 ``controller.strategy`` selects the architecture the kernel runs (see
-:data:`core.kernel.STRATEGY_CODES`):
+:data:`bbw.core.kernel.STRATEGY_CODES`):
 
 ``adaptive-cascade``
     the paper's design: pressure loop (200 Hz) -> position target -> position loop
@@ -68,9 +68,9 @@ from functools import lru_cache
 import control
 import numpy as np
 
-from core.kernel import PRESSURE_DT_S
-from core.params import PlantParams
-from core.pressure_map import invert_map_m
+from bbw.core.kernel import PRESSURE_DT_S
+from bbw.core.params import PlantParams
+from bbw.core.pressure_map import invert_map_m
 
 __all__ = [
     "DirectPid",

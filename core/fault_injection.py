@@ -1,6 +1,6 @@
 """Faults injected into the simulated plant, its sensors and the lever reference.
 
-:func:`inject` turns :class:`core.params.FaultParams` into the per-tick arrays the
+:func:`inject` turns :class:`bbw.core.params.FaultParams` into the per-tick arrays the
 kernel consumes for a chunk of pressure-loop ticks. The fault acts on the ticks whose
 time lies in ``[start_s, start_s + duration_s)``:
 
@@ -26,8 +26,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from core.params import FaultParams
-from core.supervisor import (
+from bbw.core.params import FaultParams
+from bbw.core.supervisor import (
     FAULT_CURRENT,
     FAULT_LEVER,
     FAULT_MAP,
@@ -37,7 +37,7 @@ from core.supervisor import (
 
 __all__ = ["FAULT_OF_KIND", "FaultChunk", "inject"]
 
-#: ``fault.kind`` -> the fault bit (:data:`core.supervisor.FAULT_BITS`) it should raise.
+#: ``fault.kind`` -> the fault bit (:data:`bbw.core.supervisor.FAULT_BITS`) it should raise.
 FAULT_OF_KIND: dict[str, int] = {
     "none": 0,
     "pressure-stuck": FAULT_PRESSURE,

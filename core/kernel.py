@@ -8,10 +8,10 @@ for chunks that add up to N gives the same telemetry, which is what live session
 parameter changes mid-run are built on.
 
 Units are SI inside (m, m/s, A, Pa, s); the telemetry rows it writes use the units of
-:data:`core.telemetry.COLUMNS` (mm, bar, A, s).
+:data:`bbw.core.telemetry.COLUMNS` (mm, bar, A, s).
 
 ``KernelConfig.strategy`` selects the architecture (:data:`STRATEGY_CODES`, designs in
-:mod:`core.baselines`): the adaptive cascade, or one of the baselines the paper argues
+:mod:`bbw.core.baselines`): the adaptive cascade, or one of the baselines the paper argues
 against, branched inside the 200 Hz and 1 kHz loops. The cascade's path is untouched by
 the branches: the same operations in the same order, bit for bit.
 """
@@ -23,11 +23,11 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
-from core.estimator import RLS_STATE_SIZE, rls_update
-from core.planner import plan_step
-from core.position_loop import position_step
-from core.pressure_map import invert_map_m, static_pressure_pa
-from core.supervisor import (
+from bbw.core.estimator import RLS_STATE_SIZE, rls_update
+from bbw.core.planner import plan_step
+from bbw.core.position_loop import position_step
+from bbw.core.pressure_map import invert_map_m, static_pressure_pa
+from bbw.core.supervisor import (
     FAULT_MAP,
     FAULT_POSITION,
     FAULT_PRESSURE,
@@ -52,7 +52,7 @@ from core.supervisor import (
     track_good_estimates,
     update_faults,
 )
-from core.telemetry import COLUMN_INDEX, ZONE_DEAD, ZONE_OPERATIVE
+from bbw.core.telemetry import COLUMN_INDEX, ZONE_DEAD, ZONE_OPERATIVE
 
 __all__ = [
     "PLANT_SUBSTEPS",
@@ -111,7 +111,7 @@ S_DPID_I = S_XH_MODEL + 1
 S_DPID_D, S_DPID_E = S_DPID_I + 1, S_DPID_I + 2
 S_DPID_U, S_DPID_SAT = S_DPID_I + 3, S_DPID_I + 4
 S_MODE = S_DPID_SAT + 1
-S_SUP = S_MODE + 1  # SUP_STATE_SIZE slots: the fault supervisor (core.supervisor)
+S_SUP = S_MODE + 1  # SUP_STATE_SIZE slots: the fault supervisor (bbw.core.supervisor)
 #: Length of the state vector.
 STATE_SIZE = S_SUP + SUP_STATE_SIZE
 # Telemetry columns written beyond the first fourteen.
@@ -121,7 +121,7 @@ _C_FAULT = COLUMN_INDEX["fault"]
 
 
 class KernelConfig(NamedTuple):
-    """Numbers the kernel needs, derived from :class:`core.params.Params` (SI units).
+    """Numbers the kernel needs, derived from :class:`bbw.core.params.Params` (SI units).
 
     Fields prefixed ``m_`` belong to the controller's model of the plant; the others
     are the plant's truth.
@@ -411,9 +411,9 @@ def advance(
     cfg : KernelConfig
         Plant truth, controller model and gains.
     scfg : SupervisorConfig
-        Thresholds of the fault supervisor (:mod:`core.supervisor`).
+        Thresholds of the fault supervisor (:mod:`bbw.core.supervisor`).
     pid_coef : ndarray
-        :meth:`core.position_loop.PositionController.coefficients`.
+        :meth:`bbw.core.position_loop.PositionController.coefficients`.
     p_ref_pa : ndarray, shape (n,)
         Lever pressure reference per tick, Pa.
     i_open_loop_a : ndarray, shape (n,)
@@ -431,7 +431,7 @@ def advance(
     i_limit_a : ndarray, shape (n,)
         The drive's current limit per pressure tick, A (the plant's, or a fault's).
     out : ndarray, shape (n, len(COLUMNS))
-        Telemetry rows, written in the units of :data:`core.telemetry.COLUMNS`.
+        Telemetry rows, written in the units of :data:`bbw.core.telemetry.COLUMNS`.
     """
     n = p_ref_pa.shape[0]
     plan = state[S_PLAN : S_PLAN + 3]

@@ -12,7 +12,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 from scipy import signal
 
-from core.telemetry import BrakingEvent, Telemetry
+from bbw.core.telemetry import BrakingEvent, Telemetry
 
 __all__ = [
     "FrequencyResponse",
@@ -218,7 +218,7 @@ def _delay_ms(p_ref: np.ndarray, p: np.ndarray, dt_s: float, max_ms: float = 100
 
 
 def braking_events(telemetry: Telemetry) -> list[BrakingEvent]:
-    """KPIs of every braking event in a run (see :class:`core.telemetry.BrakingEvent`)."""
+    """KPIs of every braking event in a run (see :class:`bbw.core.telemetry.BrakingEvent`)."""
     t = telemetry["t_s"]
     if len(t) < 2:
         return []

@@ -4,7 +4,7 @@ scenario.
 Every leaf carries its unit in its name and its bounds in the field metadata. The tree
 is immutable; :func:`with_overrides` returns a new tree from dotted names such as
 ``{"plant.x_dz_mm": 2.2}`` and rejects unknown names, wrong types, NaN and values out
-of bounds with a :class:`~core.errors.ParameterError` that names the parameter, the
+of bounds with a :class:`~bbw.core.errors.ParameterError` that names the parameter, the
 value and what is allowed.
 """
 
@@ -15,7 +15,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
-from core.errors import ParameterError
+from bbw.core.errors import ParameterError
 
 __all__ = [
     "ControllerParams",
@@ -47,7 +47,7 @@ def _flag(default: bool, doc: str) -> Any:
 
 @dataclass(frozen=True)
 class PlantParams:
-    """Physical parameters of the actuator (Table II of the paper, DESIGN.md §3).
+    """Physical parameters of the actuator (Table II of the paper, docs/design.md §3).
 
     The equivalent mass and force per ampere are derived, never stored:
     ``M_eq = M_pist + J_mot / K**2`` and ``Q_eq = K_T / K``.
@@ -97,7 +97,7 @@ class ControllerParams:
 
     ``strategy`` selects the architecture: the paper's ``adaptive-cascade`` or one of the
     baselines it argues against, ``direct-pid`` (ref. [19]), ``hybrid`` (refs. [18],
-    [19]) and ``no-retract`` (ref. [17]); see :mod:`core.baselines`. The ``direct_pid_*``,
+    [19]) and ``no-retract`` (ref. [17]); see :mod:`bbw.core.baselines`. The ``direct_pid_*``,
     ``hybrid_*`` and ``no_retract_*`` leaves only act under their strategy.
     """
 
@@ -167,7 +167,7 @@ class EstimatorParams:
 
 @dataclass(frozen=True)
 class SupervisorParams:
-    """Plausibility checks of the fault supervisor (see :mod:`core.supervisor`).
+    """Plausibility checks of the fault supervisor (see :mod:`bbw.core.supervisor`).
 
     The defaults are set from physics with margin: the hydraulics change the pressure
     by at most ~7 bar per 5 ms (a map four times stiffer than nominal), the piston

@@ -26,7 +26,7 @@ import control
 import numpy as np
 from numba import njit
 
-from core.params import PlantParams
+from bbw.core.params import PlantParams
 
 __all__ = [
     "POSITION_DT_S",

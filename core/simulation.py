@@ -13,11 +13,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from core.baselines import design_direct_pid, preload_travel_m
-from core.errors import ParameterError, SimulationError
-from core.estimator import rls_init
-from core.fault_injection import inject
-from core.kernel import (
+from bbw.core.baselines import design_direct_pid, preload_travel_m
+from bbw.core.errors import ParameterError, SimulationError
+from bbw.core.estimator import rls_init
+from bbw.core.fault_injection import inject
+from bbw.core.kernel import (
     PLANT_SUBSTEPS,
     POSITION_SUBSTEPS,
     PRESSURE_DT_S,
@@ -29,10 +29,10 @@ from core.kernel import (
     KernelConfig,
     advance,
 )
-from core.params import Params
-from core.position_loop import design_position_controller
-from core.supervisor import SUP_STATE_SIZE, SupervisorConfig, initial_supervisor_state
-from core.telemetry import COLUMN_INDEX, COLUMNS, ZONE_DEAD, Telemetry
+from bbw.core.params import Params
+from bbw.core.position_loop import design_position_controller
+from bbw.core.supervisor import SUP_STATE_SIZE, SupervisorConfig, initial_supervisor_state
+from bbw.core.telemetry import COLUMN_INDEX, COLUMNS, ZONE_DEAD, Telemetry
 
 __all__ = [
     "PRESSURE_RATE_HZ",
@@ -48,7 +48,7 @@ PRESSURE_RATE_HZ = 1.0 / PRESSURE_DT_S
 
 # Initial information of the estimator (bar, mm units): little trust in the model map.
 _RLS_INFORMATION0 = 0.01
-# Information floor of the regularised forgetting (see core.estimator).
+# Information floor of the regularised forgetting (see bbw.core.estimator).
 _RLS_INFORMATION_FLOOR = 2.0
 # Fraction of the pressure correction integrator kept at each estimator update.
 _CORRECTION_HANDOVER = 0.9
@@ -204,7 +204,7 @@ def kernel_config(params: Params) -> tuple[KernelConfig, np.ndarray]:
 
 
 def supervisor_config(params: Params) -> SupervisorConfig:
-    """The fault supervisor's thresholds in SI units and ticks (:mod:`core.supervisor`)."""
+    """The fault supervisor's thresholds in SI units and ticks (:mod:`bbw.core.supervisor`)."""
     sup, model = params.supervisor, params.controller.model
     return SupervisorConfig(
         enabled=1.0 if sup.enabled else 0.0,

@@ -2,7 +2,7 @@
 pressure and position sensors, the current and the map, and the fault state they set.
 
 The finite-state machine of Fig. 8 (DEAD ZONE / OPERATIVE ZONE) lives in
-:mod:`core.kernel`; this module adds what a brake-by-wire supervisor needs to fail safe.
+:mod:`bbw.core.kernel`; this module adds what a brake-by-wire supervisor needs to fail safe.
 Every check compares a measurement with what physics allows or with a second,
 independent view of the same quantity:
 

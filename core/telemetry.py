@@ -63,7 +63,7 @@ class Telemetry:
         pressure (``p_bar`` is what the controller accepted from the sensor),
         ``force_residual_bar`` the supervisor's low-passed reading minus the pressure it
         infers from the force balance (motor current and piston motion);
-        ``fault`` and ``fault_injected`` are masks of :data:`core.supervisor.FAULT_BITS`
+        ``fault`` and ``fault_injected`` are masks of :data:`bbw.core.supervisor.FAULT_BITS`
         (detected, and injected by the simulation).
     """
 

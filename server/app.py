@@ -1,7 +1,7 @@
 """The FastAPI application of ``bbw serve``.
 
-:func:`create_app` builds the app from a :class:`~server.settings.Settings` (the
-environment's by default, so ``uvicorn --factory server.app:create_app`` works). Its
+:func:`create_app` builds the app from a :class:`~bbw.server.settings.Settings` (the
+environment's by default, so ``uvicorn --factory bbw.server.app:create_app`` works). Its
 lifespan opens the store (marking work a previous process left unfinished as
 ``interrupted``), starts the Rerun viewer, the worker pool and the loop-lag monitor, and
 stops them in reverse order at shutdown; live sessions are stopped cleanly (files
@@ -18,17 +18,17 @@ from contextlib import asynccontextmanager
 
 from fastapi import FastAPI
 
-from server.deps import AppState, ResponseCache
-from server.docs import install_docs, local_swagger_dir
-from server.engine import Engine
-from server.errors import install_error_handlers
-from server.monitor import LoopLagMonitor
-from server.routes import ROUTERS
-from server.security import install_security
-from server.settings import Settings, get_settings
-from server.store import Store
-from server.viewer import ViewerSupervisor
-from sessions.cli import package_version
+from bbw.server.deps import AppState, ResponseCache
+from bbw.server.docs import install_docs, local_swagger_dir
+from bbw.server.engine import Engine
+from bbw.server.errors import install_error_handlers
+from bbw.server.monitor import LoopLagMonitor
+from bbw.server.routes import ROUTERS
+from bbw.server.security import install_security
+from bbw.server.settings import Settings, get_settings
+from bbw.server.store import Store
+from bbw.server.viewer import ViewerSupervisor
+from bbw.sessions.version import package_version
 
 __all__ = ["DESCRIPTION", "create_app"]
 
@@ -36,7 +36,7 @@ _log = logging.getLogger("bbw.server")
 _TMP_MAX_AGE_S = 0.0  # nothing in tmp/ survives a restart: no upload is in progress then
 
 DESCRIPTION = """\
-REST API of bbw, the brake-by-wire controller simulator (DESIGN.md §4.7).
+REST API of bbw, the brake-by-wire controller simulator (docs/design.md §4.7).
 
 * Runs execute in worker processes; `POST /sessions` and `POST /batches` answer at once
   (202) and the work shows its status: `queued`, `running`, `done`, `failed`, or
@@ -71,13 +71,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     Parameters
     ----------
     settings : Settings, optional
-        With ``settings.dashboard`` the dashboard router of :mod:`server.dashboard` is
+        With ``settings.dashboard`` the dashboard router of :mod:`bbw.server.dashboard` is
         mounted at ``/``.
 
     Returns
     -------
     FastAPI
-        The service state is at ``app.state.bbw`` (:class:`server.deps.AppState`) while
+        The service state is at ``app.state.bbw`` (:class:`bbw.server.deps.AppState`) while
         the app runs.
     """
     settings = settings or get_settings()
@@ -129,7 +129,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     for router in ROUTERS:
         app.include_router(router)
     if settings.dashboard:
-        from server.dashboard import router as dashboard_router
+        from bbw.server.dashboard import router as dashboard_router
 
         app.include_router(dashboard_router)
     return app

@@ -1,11 +1,11 @@
-"""Batches: :func:`sessions.batch.run_batch` (the engine of ``bbw replay``) in a process
+"""Batches: :func:`bbw.sessions.batch.run_batch` (the engine of ``bbw replay``) in a process
 of its own.
 
 A batch runs in a dedicated process (:func:`batch_main`) that calls ``run_batch`` on the
 local process pool, or on the Dask scheduler of the settings, and reports every finished
 run over a pipe. Keeping it out of the server process keeps the pool's bookkeeping (and
 the unpickling of results) off the API's interpreter; stopping the server stops the batch
-process, and its pool workers follow it (:func:`server.worker.start_parent_watchdog`).
+process, and its pool workers follow it (:func:`bbw.server.worker.start_parent_watchdog`).
 
 The parent side (:class:`BatchProcess`) starts the process from a thread of its own
 (never on the event loop) and records each run in the store as it arrives.
@@ -21,8 +21,8 @@ from collections import defaultdict, deque
 from multiprocessing.connection import Connection
 from typing import Any
 
-from server.store import Store
-from server.worker import (
+from bbw.server.store import Store
+from bbw.server.worker import (
     batch_task,
     clean_json,
     exit_reason,
@@ -30,7 +30,7 @@ from server.worker import (
     start_parent_watchdog,
     watch_me,
 )
-from sessions.batch import LapJob, LapOutcome, grid_label, run_batch, run_job
+from bbw.sessions.batch import LapJob, LapOutcome, grid_label, run_batch, run_job
 
 __all__ = ["BatchProcess", "batch_main"]
 

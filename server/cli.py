@@ -1,4 +1,4 @@
-"""The ``bbw`` console script: the commands of :mod:`sessions.cli` plus ``bbw serve``.
+"""The ``bbw`` console script: the commands of :mod:`bbw.sessions.cli.main` plus ``bbw serve``.
 
 It lives here, not in ``sessions``, because ``sessions`` must not import ``server``.
 """
@@ -7,8 +7,8 @@ from __future__ import annotations
 
 import sys
 
-from server.serve_cli import add_parser as add_serve_parser
-from sessions.cli import build_parser, run_command
+from bbw.server.serve_cli import add_parser as add_serve_parser
+from bbw.sessions.cli.main import build_parser, run_command
 
 __all__ = ["main"]
 

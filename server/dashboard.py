@@ -3,10 +3,10 @@
 The page (``templates/dashboard.html``) is rendered with Jinja2 and carries what does not
 change while the server runs: the layout, the table headers with their units, and a first
 copy of the scenario list and of the parameter rows (names, units, bounds) from
-:mod:`sessions.scenarios` and :func:`core.params.describe`, so that the form is usable as
+:mod:`bbw.sessions.scenarios` and :func:`bbw.core.params.describe`, so that the form is usable as
 soon as it is shown. Its plain script (ES modules in ``static/``, no build step: the entry
 ``dashboard.js`` with ``lib.js``, ``params.js``, ``compare.js`` and ``batches.js``) then
-talks to the REST API of DESIGN.md §4.7 on the same origin: it replaces those lists with
+talks to the REST API of docs/design.md §4.7 on the same origin: it replaces those lists with
 the server's current ones (``GET /scenarios``, ``GET /parameters``, ``GET /laps``), lists
 sessions, laps and batches, refreshes them every 1.5 s while anything runs, submits
 sessions, lap uploads, batches and live parameter changes, compares two sessions event by
@@ -26,8 +26,8 @@ from fastapi import APIRouter, HTTPException, Request
 from fastapi.responses import HTMLResponse, Response
 from fastapi.templating import Jinja2Templates
 
-from core.params import describe
-from sessions.scenarios import SCENARIOS
+from bbw.core.params import describe
+from bbw.sessions.scenarios import SCENARIOS
 
 __all__ = ["KPI_COLUMNS", "EVENT_KPI_COLUMNS", "router"]
 

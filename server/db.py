@@ -12,7 +12,7 @@ import sqlite3
 import uuid
 from typing import Any
 
-from server.errors import NotFoundError
+from bbw.server.errors import NotFoundError
 
 __all__ = [
     "ACTIVE_STATUSES",

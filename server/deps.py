@@ -1,7 +1,7 @@
 """What the routes get injected: the service state opened by the app's lifespan.
 
 :class:`AppState` holds the settings, the store, the engine, the viewer supervisor and the
-loop-lag monitor; :func:`create_app <server.app.create_app>` keeps it at
+loop-lag monitor; :func:`create_app <bbw.server.app.create_app>` keeps it at
 ``app.state.bbw``. Routes take it with ``Depends(get_state)`` (or the settings alone with
 ``Depends(app_settings)``), which tests can replace through ``app.dependency_overrides``.
 """
@@ -15,12 +15,12 @@ from typing import Annotated, Any
 
 from fastapi import Depends, Request
 
-from server.engine import Engine
-from server.errors import UnavailableError
-from server.monitor import LoopLagMonitor
-from server.settings import Settings
-from server.store import Store
-from server.viewer import ViewerSupervisor
+from bbw.server.engine import Engine
+from bbw.server.errors import UnavailableError
+from bbw.server.monitor import LoopLagMonitor
+from bbw.server.settings import Settings
+from bbw.server.store import Store
+from bbw.server.viewer import ViewerSupervisor
 
 __all__ = ["AppState", "ResponseCache", "State", "app_settings", "get_state"]
 
@@ -30,7 +30,7 @@ class ResponseCache:
 
     Keys are tuples chosen by the route, the first item naming the table (``"sessions"``,
     ``"batches"``...); an entry is reused while that table's
-    :meth:`~server.store.Store.table_version` (and the ``extra`` value given) is unchanged.
+    :meth:`~bbw.server.store.Store.table_version` (and the ``extra`` value given) is unchanged.
     """
 
     def __init__(self, store: Store, *, max_entries: int = 256) -> None:

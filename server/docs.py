@@ -33,7 +33,7 @@ def install_docs(app: FastAPI) -> bool:
     """Serve ``/docs`` from local files if there are any; True if it did.
 
     Call it on an app created with ``docs_url=None`` only when this returns True; see
-    :func:`server.app.create_app`.
+    :func:`bbw.server.app.create_app`.
     """
     folder = local_swagger_dir()
     if folder is None:

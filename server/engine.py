@@ -1,14 +1,14 @@
 """The engine: where sessions and batches run, never on the event loop.
 
 - **Whole sessions** go to a :class:`~concurrent.futures.ProcessPoolExecutor` of
-  ``settings.workers`` processes (:func:`server.worker.run_session_job`). At most that
+  ``settings.workers`` processes (:func:`bbw.server.worker.run_session_job`). At most that
   many are submitted at a time, so ``running`` means a worker has it; the others wait,
   ``queued``, in arrival order.
-- **Live sessions** each get a process of their own (:class:`server.live.LiveSession`).
+- **Live sessions** each get a process of their own (:class:`bbw.server.live.LiveSession`).
 - **Batches** run one after the other, each in a process of its own that calls
-  :func:`sessions.batch.run_batch` on the local pool or on ``settings.dask_scheduler``
-  (:class:`server.batch_runner.BatchProcess`).
-- **Lap uploads** are checked in the session pool (:func:`server.worker.inspect_lap`).
+  :func:`bbw.sessions.batch.run_batch` on the local pool or on ``settings.dask_scheduler``
+  (:class:`bbw.server.batch_runner.BatchProcess`).
+- **Lap uploads** are checked in the session pool (:func:`bbw.server.worker.inspect_lap`).
 
 A worker that dies (SIGKILL, the OOM killer, a crash in native code) breaks the whole
 session pool: every job in it fails with ``BrokenProcessPool``. The broken pool is
@@ -17,7 +17,7 @@ job that kills its own worker again fails (with the reason); the others complete
 found broken when a job is submitted (a worker died while idle) is replaced first.
 
 All processes come from one forkserver that has the simulation modules and the kernel
-preloaded (:mod:`server.preload`), so a process starts in milliseconds, ready to
+preloaded (:mod:`bbw.server.preload`), so a process starts in milliseconds, ready to
 simulate, and none of them is forked from the threaded server.
 Store writes that fsync are made from threads, not from the event loop.
 """
@@ -33,13 +33,13 @@ from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from typing import Any
 
-from server.batch_runner import BatchProcess
-from server.errors import CapacityError, ConflictError, UnavailableError
-from server.live import LiveSession
-from server.settings import Settings
-from server.store import Store
-from server.viewer import ViewerSupervisor
-from server.worker import inspect_lap, one_line, run_session_job, warm_up, watch_me
+from bbw.server.batch_runner import BatchProcess
+from bbw.server.errors import CapacityError, ConflictError, UnavailableError
+from bbw.server.live import LiveSession
+from bbw.server.settings import Settings
+from bbw.server.store import Store
+from bbw.server.viewer import ViewerSupervisor
+from bbw.server.worker import inspect_lap, one_line, run_session_job, warm_up, watch_me
 
 __all__ = ["Engine", "SHUTDOWN_REASON", "WORKER_DIED_REASON"]
 
@@ -50,7 +50,7 @@ SHUTDOWN_REASON = "server stopped before it finished"
 WORKER_DIED_REASON = (
     "the worker process died while running this session, and again when it was rerun alone"
 )
-_PRELOAD = ["server.worker", "server.live", "server.batch_runner", "server.preload"]
+_PRELOAD = ["bbw.server.worker", "bbw.server.live", "bbw.server.batch_runner", "bbw.server.preload"]
 
 
 def _context() -> multiprocessing.context.BaseContext:

@@ -5,9 +5,9 @@ Everything a request can get wrong ends as a 4xx with a message that names the f
 ==================================================  ======
 exception                                           status
 ==================================================  ======
-:class:`core.errors.ParameterError`                 422 (``loc`` = the parameter name)
-:class:`sessions.scenarios.UnknownScenarioError`    422 (``loc`` = ``scenario``)
-:class:`sessions.errors.SessionsError`              422
+:class:`bbw.core.errors.ParameterError`                 422 (``loc`` = the parameter name)
+:class:`bbw.sessions.scenarios.UnknownScenarioError`    422 (``loc`` = ``scenario``)
+:class:`bbw.sessions.errors.SessionsError`              422
 :class:`InvalidInputError`                          422
 pydantic's ``RequestValidationError``               422
 a body that cannot be parsed (HTTP 400 of FastAPI)  422 (``loc`` = ``body``)
@@ -38,9 +38,9 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
 from starlette.exceptions import HTTPException
 
-from core.errors import ParameterError
-from sessions.errors import SessionsError
-from sessions.scenarios import UnknownScenarioError
+from bbw.core.errors import ParameterError
+from bbw.sessions.errors import SessionsError
+from bbw.sessions.scenarios import UnknownScenarioError
 
 __all__ = [
     "CapacityError",

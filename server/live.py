@@ -1,6 +1,6 @@
 """Live sessions: a dedicated process runs the closed loop at wall-clock pace.
 
-The process (:func:`live_main`) advances a :class:`sessions.runner.ChunkedRun` one chunk
+The process (:func:`live_main`) advances a :class:`bbw.sessions.runner.ChunkedRun` one chunk
 (``chunk_ticks`` pressure-loop ticks, 50 ms by default) at a time. Before each chunk it
 waits until the wall clock reaches the chunk's start (``t_s / pace`` after the start),
 serving commands meanwhile, so a chunk is computed when its first tick is due and a
@@ -31,12 +31,12 @@ from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import Any
 
-from core.errors import ParameterError
-from core.params import Params, with_overrides
-from core.simulation import PRESSURE_RATE_HZ, Inputs
-from server.errors import ConflictError, InvalidInputError, UnavailableError
-from server.store import Store
-from server.worker import (
+from bbw.core.errors import ParameterError
+from bbw.core.params import Params, with_overrides
+from bbw.core.simulation import PRESSURE_RATE_HZ, Inputs
+from bbw.server.errors import ConflictError, InvalidInputError, UnavailableError
+from bbw.server.store import Store
+from bbw.server.worker import (
     EXPECTED_ERRORS,
     exit_reason,
     one_line,
@@ -44,8 +44,8 @@ from server.worker import (
     start_parent_watchdog,
     write_session_files,
 )
-from sessions.lever import read_lever, resample
-from sessions.runner import ChunkedRun
+from bbw.sessions.io.lever import read_lever, resample
+from bbw.sessions.runner import ChunkedRun
 
 __all__ = ["LiveSession", "live_main"]
 
@@ -71,7 +71,7 @@ def _open_viewer(spec: dict[str, Any]) -> tuple[Any, str | None]:
     url = spec.get("viewer_url")
     if not url:
         return None, None
-    from sessions.rerun_output import LiveRecording
+    from bbw.sessions.io.rerun_output import LiveRecording
 
     try:
         return LiveRecording(session_id=spec["session_id"], url=url, flush_timeout_s=5.0), None

@@ -6,7 +6,7 @@ instead of spending ~0.5 s of CPU loading it at its first tick: 20 live sessions
 at once spent ~10 s of CPU on it on 2 cores, starving each other and the API.
 """
 
-from server.worker import load_kernel
+from bbw.server.worker import load_kernel
 
 __all__: list[str] = []
 

@@ -1,6 +1,6 @@
 """Request and response schemas of the REST API, split by role (Create / Update / Public).
 
-The parameter sets are built from :func:`core.params.describe`, one optional field per
+The parameter sets are built from :func:`bbw.core.params.describe`, one optional field per
 leaf of the parameter tree named by its dotted name, with its unit in the description and
 its bounds (or choices) in the schema, so ``/docs`` shows every parameter and a request
 is checked field by field: an unknown name, a value out of bounds, NaN or infinity, or a
@@ -27,9 +27,9 @@ from pydantic import (
     model_validator,
 )
 
-from core.params import describe
-from server.errors import InvalidInputError
-from sessions.scenarios import SCENARIOS
+from bbw.core.params import describe
+from bbw.server.errors import InvalidInputError
+from bbw.sessions.scenarios import SCENARIOS
 
 __all__ = [
     "ID_REGEX",
@@ -78,7 +78,7 @@ Offset = Annotated[
 ]
 
 
-#: What the API adds to the bounds of a parameter (see ``server.routes.meta.check_laps``).
+#: What the API adds to the bounds of a parameter (see ``bbw.server.routes.meta.check_laps``).
 _API_NOTES = {"scenario.laps": "at most BBW_MAX_SESSION_LAPS (default 20) through this API"}
 
 
@@ -329,7 +329,7 @@ class ParametersPublic(BaseModel):
 
 
 class BrakingEventPublic(BaseModel):
-    """KPIs of one braking event (DESIGN §4.4)."""
+    """KPIs of one braking event (docs/design.md §4.4)."""
 
     model_config = ConfigDict(extra="allow")
     event: int = Field(ge=0, description="index from 0")
@@ -436,7 +436,7 @@ class BatchSummary(BaseModel):
 
 
 class BatchPublic(BatchSummary):
-    """A batch with its per-run results and the summary of :func:`sessions.batch.summarize`."""
+    """A batch with its per-run results and the summary of :func:`bbw.sessions.batch.summarize`."""
 
     results: list[BatchRunPublic]
     summary: dict[str, Any] = Field(

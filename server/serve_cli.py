@@ -2,10 +2,10 @@
 
 ``bbw serve [--host 127.0.0.1] [--port 8000] [--data-dir DIR] [--no-viewer] [--demo]``
 
-Options override the ``BBW_*`` environment (:class:`server.settings.Settings`). With
+Options override the ``BBW_*`` environment (:class:`bbw.server.settings.Settings`). With
 ``--demo`` a demo session (scenario ``lap``, live when the viewer runs) is submitted once
 the server answers, and the dashboard and viewer URLs are printed. Wired into the ``bbw``
-parser through :func:`add_parser`; ``python -m server.serve_cli`` runs it alone.
+parser through :func:`add_parser`; ``python -m bbw.server.serve_cli`` runs it alone.
 """
 
 from __future__ import annotations
@@ -47,7 +47,7 @@ def _add_options(p: argparse.ArgumentParser) -> None:
 
 
 def _settings(args: argparse.Namespace) -> Any:
-    from server.settings import Settings
+    from bbw.server.settings import Settings
 
     given = {
         "host": args.host, "port": args.port, "data_dir": args.data_dir,
@@ -95,7 +95,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
     """Run the server until interrupted; exit status 0."""
     import uvicorn
 
-    from server.app import create_app
+    from bbw.server.app import create_app
 
     settings = _settings(args)
     app = create_app(settings)
@@ -118,7 +118,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m server.serve_cli [options]``."""
+    """``python -m bbw.server.serve_cli [options]``."""
     parser = argparse.ArgumentParser(prog="bbw serve", description="Run the bbw service.")
     _add_options(parser)
     return cmd_serve(parser.parse_args(argv))

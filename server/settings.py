@@ -2,7 +2,7 @@
 
 Every field can be set from the environment (``BBW_PORT=8080``, ``BBW_API_TOKEN=...``,
 ``BBW_CORS_ORIGINS=http://a.example,http://b.example``) or given to
-:func:`server.app.create_app` as a :class:`Settings` object (tests, ``bbw serve``).
+:func:`bbw.server.app.create_app` as a :class:`Settings` object (tests, ``bbw serve``).
 """
 
 from __future__ import annotations

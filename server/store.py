@@ -4,7 +4,7 @@ session files beside it.
 Layout of the data directory::
 
     bbw.sqlite3                     the database (WAL mode, synchronous=FULL)
-    sessions/<id>/telemetry.mcap    session telemetry (DESIGN §4.4)
+    sessions/<id>/telemetry.mcap    session telemetry (docs/design.md §4.4)
     sessions/<id>/telemetry.csv     the same as CSV
     sessions/<id>/recording.rrd     the Rerun recording
     laps/<id>.mcap | laps/<id>.csv  uploaded lever references (format told by content)
@@ -31,7 +31,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-from server.db import (
+from bbw.server.db import (
     ACTIVE_STATUSES,
     ID_PATTERN,
     INTERRUPTED_REASON,
@@ -42,7 +42,7 @@ from server.db import (
     new_id,
     row_dict,
 )
-from server.errors import NotFoundError
+from bbw.server.errors import NotFoundError
 
 __all__ = [
     "ACTIVE_STATUSES",

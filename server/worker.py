@@ -23,17 +23,18 @@ import time
 from pathlib import Path
 from typing import Any
 
-from core.errors import CoreError
-from core.params import flatten
-from core.simulation import PRESSURE_RATE_HZ
-from sessions.atomic import write_atomically
-from sessions.batch import LapJob, LapOutcome, run_job
-from sessions.cli import dumps, package_version
-from sessions.errors import SessionsError, TruncatedFileError
-from sessions.lever import read_lever, resample
-from sessions.mcap_scan import MCAP_MAGIC
-from sessions.runner import SessionResult, run_reference, run_scenario
-from sessions.scenarios import UnknownScenarioError
+from bbw.core.errors import CoreError
+from bbw.core.params import flatten
+from bbw.core.simulation import PRESSURE_RATE_HZ
+from bbw.sessions.batch import LapJob, LapOutcome, run_job
+from bbw.sessions.errors import SessionsError, TruncatedFileError
+from bbw.sessions.io.atomic import write_atomically
+from bbw.sessions.io.json_safe import dumps
+from bbw.sessions.io.lever import read_lever, resample
+from bbw.sessions.io.mcap_scan import MCAP_MAGIC
+from bbw.sessions.runner import SessionResult, run_reference, run_scenario
+from bbw.sessions.scenarios import UnknownScenarioError
+from bbw.sessions.version import package_version
 
 __all__ = [
     "EXPECTED_ERRORS",
@@ -156,7 +157,7 @@ def load_kernel() -> None:
     CPU on it at its first tick. A failure costs only that time, so it is logged, never
     raised (this runs in the forkserver, which an exception would bring down).
     """
-    from sessions.runner import ChunkedRun
+    from bbw.sessions.runner import ChunkedRun
 
     try:
         ChunkedRun.for_scenario("step").step(1)
@@ -172,7 +173,7 @@ def warm_up() -> int:
 
 
 def batch_task(job: LapJob) -> LapOutcome:
-    """:func:`sessions.batch.run_job` in a niced, parent-watching process."""
+    """:func:`bbw.sessions.batch.run_job` in a niced, parent-watching process."""
     init_worker()
     return run_job(job)
 
@@ -181,8 +182,8 @@ def write_session_files(
     result: SessionResult, out_dir: Path, *, session_id: str, version: str | None = None
 ) -> None:
     """``telemetry.mcap``, ``telemetry.csv`` and ``recording.rrd`` of a finished run."""
-    from sessions.rerun_output import write_rrd
-    from sessions.telemetry_mcap import telemetry_csv, write_telemetry_mcap
+    from bbw.sessions.io.rerun_output import write_rrd
+    from bbw.sessions.io.telemetry_mcap import telemetry_csv, write_telemetry_mcap
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -209,7 +210,7 @@ def write_session_files(
 
 def stream_to_viewer(result: SessionResult, *, session_id: str, url: str) -> dict[str, Any]:
     """Send a whole run to the viewer's gRPC proxy; ``{"streamed", "error"}``."""
-    from sessions.rerun_output import LiveRecording
+    from bbw.sessions.io.rerun_output import LiveRecording
 
     try:
         live = LiveRecording(session_id=session_id, url=url, flush_timeout_s=5.0)

@@ -1,7 +1,7 @@
 """Batch replay of logged laps: the engine behind ``bbw replay``, the server's batches and
 ``bbw analyze robustness``.
 
-A :class:`LapJob` names one lever-reference file (DESIGN §4.3) or one built-in scenario
+A :class:`LapJob` names one lever-reference file (docs/design.md §4.3) or one built-in scenario
 (§4.5), the parameter overrides to run it with and where to write its session telemetry
 (§4.4). :func:`run_job` runs one job and never raises for a bad input: the outcome says
 ``ok=False`` with a one-line reason. :func:`run_batch` runs many jobs on all local cores
@@ -29,15 +29,16 @@ from typing import Any
 
 import numpy as np
 
-from core.errors import CoreError
-from core.params import Params, flatten, with_overrides
-from core.simulation import PRESSURE_RATE_HZ
-from core.telemetry import BrakingEvent, Telemetry
-from sessions.atomic import write_atomically
-from sessions.errors import SessionsError
-from sessions.lever import read_lever, resample
-from sessions.runner import SessionResult, run_reference, run_scenario
-from sessions.scenarios import get_scenario
+from bbw.core.errors import CoreError
+from bbw.core.params import Params, flatten, with_overrides
+from bbw.core.simulation import PRESSURE_RATE_HZ
+from bbw.core.telemetry import BrakingEvent, Telemetry
+from bbw.sessions.errors import SessionsError
+from bbw.sessions.io.atomic import write_atomically
+from bbw.sessions.io.lever import read_lever, resample
+from bbw.sessions.runner import SessionResult, run_reference, run_scenario
+from bbw.sessions.scenarios import get_scenario
+from bbw.sessions.version import package_version
 
 __all__ = [
     "RUN_KPIS",
@@ -94,7 +95,7 @@ class LapJob:
     ValueError
         If both or neither of ``path`` and ``scenario`` are given, or ``salvage`` is
         asked of a scenario job.
-    sessions.scenarios.UnknownScenarioError
+    bbw.sessions.scenarios.UnknownScenarioError
         For a scenario that is not built in.
     """
 
@@ -152,7 +153,7 @@ class LapOutcome:
     out_path : str or None
         The telemetry file written, or None.
     telemetry : ndarray or None
-        The :class:`core.telemetry.Telemetry` data when the job asked to keep it.
+        The :class:`bbw.core.telemetry.Telemetry` data when the job asked to keep it.
     """
 
     path: str
@@ -245,12 +246,6 @@ def compare_measured(
     }
 
 
-def _version() -> str:
-    from sessions.cli import package_version  # late: sessions.cli imports this package
-
-    return package_version()
-
-
 def _simulate(job: LapJob, overrides: dict[str, Any]) -> tuple[SessionResult, dict[str, Any]]:
     """Run the job's scenario or lever file; the result and its JSON document."""
     if job.scenario is not None:
@@ -277,7 +272,7 @@ def run_job(job: LapJob) -> LapOutcome:
 
     The overrides are validated before the file is read. A lever reference is
     resampled to the pressure-loop rate and run from rest with the overridden defaults;
-    a scenario is built from them (:func:`sessions.runner.run_scenario`). The telemetry
+    a scenario is built from them (:func:`bbw.sessions.runner.run_scenario`). The telemetry
     MCAP, with the parameter tree the run started with in its metadata, is written to
     ``job.out_path`` only if everything else worked.
 
@@ -297,12 +292,12 @@ def run_job(job: LapJob) -> LapOutcome:
         with_overrides(Params(), overrides)  # a bad parameter fails before the file is read
         result, document = _simulate(job, overrides)
         if job.out_path is not None:
-            from sessions.telemetry_mcap import write_telemetry_mcap
+            from bbw.sessions.io.telemetry_mcap import write_telemetry_mcap
 
             def write(path: Path) -> None:
                 write_telemetry_mcap(
                     path, result.telemetry, result.events, scenario=result.scenario,
-                    params=flatten(result.params), version=_version(),
+                    params=flatten(result.params), version=package_version(),
                     parameter_changes=result.parameter_changes,
                 )
 
@@ -369,7 +364,7 @@ def _pool_context() -> multiprocessing.context.BaseContext:
     """Forkserver (cheap workers with the engine preloaded) where available, else spawn."""
     if "forkserver" in multiprocessing.get_all_start_methods():
         ctx = multiprocessing.get_context("forkserver")
-        ctx.set_forkserver_preload(["sessions.batch"])
+        ctx.set_forkserver_preload(["bbw.sessions.batch"])
         return ctx
     return multiprocessing.get_context("spawn")
 

@@ -12,7 +12,7 @@ hold:
    the 2 % overshoot target stays within 0.3 bar of a 13.5 bar stop, and the worst
    excess measured on the nominal plant (the event after a knock-off, 1.1 bar over
    10 bar) stays inside. The hardest stop of ``sharp-braking`` (13.5 bar) plus 2 bar
-   is past the top of the 0-15 bar range of a racing front brake (DESIGN §3): beyond
+   is past the top of the 0-15 bar range of a racing front brake (docs/design.md §3): beyond
    it the caliper brakes harder than the rider asked by more than any tracking error,
    whatever the cause (an instability or a badly damped transient);
 3. no sustained oscillation at the end of a hold or rest. The windows are the last
@@ -45,8 +45,8 @@ from typing import Any
 
 import numpy as np
 
-from core.simulation import PRESSURE_RATE_HZ
-from core.telemetry import COLUMNS, Telemetry
+from bbw.core.simulation import PRESSURE_RATE_HZ
+from bbw.core.telemetry import COLUMNS, Telemetry
 
 __all__ = [
     "END_WINDOW_MAX_S",
@@ -201,7 +201,7 @@ def classify(
 
 
 def detected_faults(telemetry: Telemetry) -> int:
-    """The mask (:data:`core.supervisor.FAULT_BITS`) of every fault the supervisor
+    """The mask (:data:`bbw.core.supervisor.FAULT_BITS`) of every fault the supervisor
     flagged during the run (0 for none; non-finite entries are skipped)."""
     fault = telemetry["fault"]
     return int(np.bitwise_or.reduce(fault[np.isfinite(fault)].astype(np.int64), initial=0))

@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from sessions.errors import SessionsError
+from bbw.sessions.errors import SessionsError
 
 __all__ = [
     "CORNER_KINDS",

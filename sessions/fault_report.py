@@ -1,6 +1,6 @@
 """The fault table: every ``fault-*`` scenario against its fault-free twin.
 
-For each injectable fault (:data:`core.params.FAULT_KINDS`) :func:`fault_table` runs the
+For each injectable fault (:data:`bbw.core.params.FAULT_KINDS`) :func:`fault_table` runs the
 ``fault-<kind>`` scenario and the same scenario with the fault lasting 0 s, and reports
 what the reliability issue asks of the supervisor:
 
@@ -17,10 +17,10 @@ from __future__ import annotations
 
 from typing import Any
 
-from core.params import FAULT_KINDS
-from core.supervisor import fault_mask, fault_names
-from sessions.runner import run_scenario
-from sessions.scenarios import FAULT_EVENT, RECOVERY_EVENT
+from bbw.core.params import FAULT_KINDS
+from bbw.core.supervisor import fault_mask, fault_names
+from bbw.sessions.runner import run_scenario
+from bbw.sessions.scenarios import FAULT_EVENT, RECOVERY_EVENT
 
 __all__ = ["BOUNDS", "fault_table", "format_fault_table"]
 

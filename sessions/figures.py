@@ -1,10 +1,11 @@
 """The paper's figures from our own runs (``bbw figures``).
 
 Each ``fig*`` function runs what its figure needs (scenarios, the experiments of
-:mod:`core.id_experiments`, the loop models of :mod:`core.stability`), draws it on a bare
+:mod:`bbw.core.analysis.experiments`, the loop models of
+:mod:`bbw.core.analysis.stability`), draws it on a bare
 matplotlib :class:`Figure` (the Agg canvas, no pyplot state) and returns the numbers the
 report puts beside the paper's claims; :data:`FIGURES` lists them (``figNN_<name>.png``;
-:func:`sessions.figures_cli.make_figures` writes them).
+:func:`bbw.sessions.cli.figures.make_figures` writes them).
 Runs use the default parameters (the ``tuned`` preset) unless a figure says otherwise.
 """
 
@@ -20,18 +21,18 @@ import numpy as np
 from matplotlib.figure import Figure
 from scipy import signal
 
-import core.id_experiments as exps
-import core.identification as ident
-import core.stability as stab
-from core.kernel import S_I
-from core.metrics import step_metrics
-from core.params import Params, with_overrides
-from core.position_loop import design_position_controller, position_step
-from core.simulation import PRESSURE_RATE_HZ, kernel_config
-from sessions.runner import SessionResult, run_reference
+import bbw.core.analysis.experiments as exps
+import bbw.core.analysis.identification as ident
+import bbw.core.analysis.stability as stab
+from bbw.core.kernel import S_I
+from bbw.core.metrics import step_metrics
+from bbw.core.params import Params, with_overrides
+from bbw.core.position_loop import design_position_controller, position_step
+from bbw.core.simulation import PRESSURE_RATE_HZ, kernel_config
+from bbw.sessions.runner import SessionResult, run_reference
 
 if TYPE_CHECKING:
-    from sessions.figures_cli import FigureContext
+    from bbw.sessions.cli.figures import FigureContext
 
 __all__ = ["DPI", "FIGURES", "FigureSpec"]
 
@@ -463,8 +464,8 @@ _STEPS = ((0.2, 0.0, 10.0), (1.2, 10.0, 5.0), (2.2, 5.0, 10.0))
 
 
 def fig13(ctx: FigureContext) -> tuple[Figure, dict[str, Any]]:
-    from core.autotune import TuneTarget
-    from sessions.tune_cli import run_tune
+    from bbw.core.analysis.autotune import TuneTarget
+    from bbw.sessions.cli.tune import run_tune
 
     tuned15 = run_tune(TuneTarget(15.0, 1.0), overrides=ctx.overrides)
     variants = {
@@ -603,7 +604,7 @@ def fig15(ctx: FigureContext) -> tuple[Figure, dict[str, Any]]:
 
 
 def fig16(ctx: FigureContext) -> tuple[Figure, dict[str, Any]]:
-    from sessions.scenarios import KNOCK_OFF_DILATION
+    from bbw.sessions.scenarios import KNOCK_OFF_DILATION
 
     r = ctx.run("knock-off")
     tel = r.telemetry

@@ -1,6 +1,6 @@
 """Synthetic brake-lever pressure references for laps and stints of a circuit.
 
-Each braking zone of the track's speed profile (:func:`sessions.circuit.speed_profile`)
+Each braking zone of the track's speed profile (:func:`bbw.sessions.circuit.speed_profile`)
 becomes one lever application:
 
 - a **hard** stop at the end of a straight: the lever is pulled to 10–14 bar in
@@ -26,8 +26,8 @@ from typing import Any, NamedTuple
 import numpy as np
 from scipy.signal import lfilter
 
-from sessions.circuit import BikeLimits, BrakingZone, Track, load_track, speed_profile
-from sessions.errors import SessionsError
+from bbw.sessions.circuit import BikeLimits, BrakingZone, Track, load_track, speed_profile
+from bbw.sessions.errors import SessionsError
 
 __all__ = [
     "HARD_PEAK_NOMINAL_BAR",

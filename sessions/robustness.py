@@ -11,14 +11,14 @@ Each draw changes the plant (``plant.*``) only; the controller's model
 - play (half-width of the map's hysteresis), 0-0.05 mm, uniform;
 - current limit, 6-10 A, uniform.
 
-Every plant runs every scenario once, as one scenario job of :mod:`sessions.batch`
+Every plant runs every scenario once, as one scenario job of :mod:`bbw.sessions.batch`
 (the engine of ``bbw replay``). :func:`campaign_task` runs in the worker and condenses
 the run into two verdicts and the faults the supervisor detected (with no fault
 injected, the default, each one is a false alarm or a plant outside the controller's
 model, as a current limit below the model's), so that only a few numbers come back per
 run.
 
-**Bounded**: :func:`sessions.boundedness.classify`, on the plant's pressure: finite,
+**Bounded**: :func:`bbw.sessions.boundedness.classify`, on the plant's pressure: finite,
 never 2 bar above the highest reference, no ±limit current cycle and no oscillation of
 0.5 bar or more at the end of any hold or rest.
 
@@ -30,10 +30,10 @@ plant whatever ``k``, so there ``k1 = 0.4`` and ``k2 = 2.5``. With the estimator
 ``a*`` and ``b*`` move from their initial values toward the plant's, so the factors
 travel toward 1: the sector to certify is the smallest ``[lo, hi]`` holding ``k1, k2,
 k3`` and (estimator on) 1. A run is *inside* when
-:func:`core.stability.sampled_certificate` certifies that sector for the run's
+:func:`bbw.core.analysis.stability.sampled_certificate` certifies that sector for the run's
 parameters (its plant's lag, damping, current loop and working points: every ``k_i``
 in ``[lo, hi]``, ``k3`` included). ``inside_continuous`` asks Proposition 1 as the
-paper states it (:func:`core.stability.continuous_certificate`) the same question.
+paper states it (:func:`bbw.core.analysis.stability.continuous_certificate`) the same question.
 Neither models the play, the current saturation, the supervisor's fallbacks or
 transients of the estimator outside ``[lo, hi]``: a run inside that is not bounded is
 a finding, not a bug of the classification. A sampled certificate costs 0.1-0.2 s,
@@ -55,13 +55,13 @@ from typing import Any
 
 import numpy as np
 
-import core.stability as stab
-from core.params import Params, PlantParams, with_overrides
-from core.supervisor import fault_names
-from core.telemetry import Telemetry
-from sessions.batch import LapJob, LapOutcome, run_job
-from sessions.boundedness import Boundedness, classify, detected_faults
-from sessions.scenarios import get_scenario
+import bbw.core.analysis.stability as stab
+from bbw.core.params import Params, PlantParams, with_overrides
+from bbw.core.supervisor import fault_names
+from bbw.core.telemetry import Telemetry
+from bbw.sessions.batch import LapJob, LapOutcome, run_job
+from bbw.sessions.boundedness import Boundedness, classify, detected_faults
+from bbw.sessions.scenarios import get_scenario
 
 __all__ = [
     "DEFAULT_SCENARIOS",
@@ -244,7 +244,7 @@ def covering_sector(params: Params) -> tuple[float, float]:
 
 
 def certify_run(params: Params) -> CertificateVerdict:
-    """Both certificates of :mod:`core.stability` on :func:`covering_sector` of the run
+    """Both certificates of :mod:`bbw.core.analysis.stability` on :func:`covering_sector` of the run
     whose parameter tree (after the scenario built it) is ``params``."""
     sector = covering_sector(params)
     sampled = stab.sampled_certificate(params, sector)
@@ -268,7 +268,7 @@ def run_params(job: LapJob) -> Params:
 
 
 def campaign_task(job: LapJob) -> LapOutcome:
-    """:func:`sessions.batch.run_job` condensed in the worker: the task of the campaign.
+    """:func:`bbw.sessions.batch.run_job` condensed in the worker: the task of the campaign.
 
     Runs the scenario job, then adds ``result_json["robustness"]``:
     ``{"boundedness": Boundedness.as_dict(), "certificate": CertificateVerdict.as_dict(),
@@ -384,7 +384,7 @@ def group_stats(records: Sequence[RunRecord]) -> dict[str, Any]:
     dict
         ``runs``, ``bounded``, ``fraction_bounded`` (None without runs),
         ``unbounded_plants`` (indices), ``failed_checks``: per check of
-        :attr:`sessions.boundedness.Boundedness.failed_checks` the runs that failed it,
+        :attr:`bbw.sessions.boundedness.Boundedness.failed_checks` the runs that failed it,
         ``faults_detected``: per fault name the runs in which the supervisor flagged it,
         and for each KPI of :data:`CAMPAIGN_KPIS` its
         worst ``{"value", "plant"}`` (NaN values, e.g. a dead zone never crossed, left out).

@@ -12,12 +12,12 @@ from typing import Any
 
 import numpy as np
 
-from core.metrics import braking_events
-from core.params import Params, flatten, with_overrides
-from core.simulation import PRESSURE_RATE_HZ, Inputs, Simulation
-from core.supervisor import fault_intervals, fault_label
-from core.telemetry import BrakingEvent, Telemetry
-from sessions.scenarios import get_scenario
+from bbw.core.metrics import braking_events
+from bbw.core.params import Params, flatten, with_overrides
+from bbw.core.simulation import PRESSURE_RATE_HZ, Inputs, Simulation
+from bbw.core.supervisor import fault_intervals, fault_label
+from bbw.core.telemetry import BrakingEvent, Telemetry
+from bbw.sessions.scenarios import get_scenario
 
 __all__ = ["ChunkedRun", "SessionResult", "run_reference", "run_scenario", "summary_kpis"]
 
@@ -50,7 +50,7 @@ class SessionResult:
     parameter_changes: list[dict[str, Any]] = field(default_factory=list)
 
     def as_json(self) -> dict[str, Any]:
-        """The ``--json`` document of ``bbw run`` (DESIGN.md §4.6), with ``faults``: the
+        """The ``--json`` document of ``bbw run`` (docs/design.md §4.6), with ``faults``: the
         intervals the supervisor reported a fault (``bbw.FaultEvent``, issue 6)."""
         return {
             "scenario": self.scenario,
@@ -152,7 +152,7 @@ class ChunkedRun:
         """Apply dotted-name changes from the next pressure-loop tick on.
 
         Returns the change records ``{"t_s", "name", "old", "new"}``; raises
-        :class:`core.errors.ParameterError` (and changes nothing) on a bad name or value.
+        :class:`bbw.core.errors.ParameterError` (and changes nothing) on a bad name or value.
         """
         new = with_overrides(self._sim.params, overrides)
         old_flat, new_flat = flatten(self._sim.params), flatten(new)

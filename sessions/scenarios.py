@@ -1,7 +1,7 @@
-"""The built-in scenarios (DESIGN.md §4.5): lever references, map schedules and the
+"""The built-in scenarios (docs/design.md §4.5): lever references, map schedules and the
 scenario-specific KPIs.
 
-Each scenario turns the parameter tree into :class:`core.simulation.Inputs` (one value
+Each scenario turns the parameter tree into :class:`bbw.core.simulation.Inputs` (one value
 per 200 Hz tick) and knows which figures describe its run (:meth:`Scenario.kpis`).
 """
 
@@ -14,11 +14,11 @@ from typing import Any
 
 import numpy as np
 
-from core.map_drift import dilated_map, stint_dilation
-from core.metrics import frequency_response, step_metrics
-from core.params import FAULT_KINDS, Params
-from core.simulation import PRESSURE_RATE_HZ, Inputs
-from core.telemetry import Telemetry
+from bbw.core.map_drift import dilated_map, stint_dilation
+from bbw.core.metrics import frequency_response, step_metrics
+from bbw.core.params import FAULT_KINDS, Params
+from bbw.core.simulation import PRESSURE_RATE_HZ, Inputs
+from bbw.core.telemetry import Telemetry
 
 __all__ = ["SCENARIOS", "Scenario", "UnknownScenarioError", "get_scenario", "scenario_names"]
 
@@ -379,8 +379,8 @@ def _kpis_fault(tel: Telemetry, inputs: Inputs) -> dict[str, Any]:
 
 
 def _laps_reference(params: Params, *, laps: int) -> tuple[np.ndarray, list[tuple[int, int]]]:
-    from sessions.circuit import load_track
-    from sessions.lapgen import generate_stint, riders
+    from bbw.sessions.circuit import load_track
+    from bbw.sessions.lapgen import generate_stint, riders
 
     track = load_track(params.scenario.track)
     traces = generate_stint(track, laps=laps, rider=riders()[0], seed=params.scenario.seed)

@@ -1,6 +1,6 @@
-"""The routes of the REST API (DESIGN §4.7), one module per resource."""
+"""The routes of the REST API (docs/design.md §4.7), one module per resource."""
 
-from server.routes import batches, laps, meta, sessions
+from bbw.server.routes import batches, laps, meta, sessions
 
 __all__ = ["ROUTERS"]
 

@@ -3,7 +3,7 @@
 Every lap runs once per grid point (the cartesian product of the ``grid`` values, first
 name slowest, on top of ``set`` and the stored defaults). Everything is checked before
 anything runs. ``GET /batches/{id}`` shows the progress, the result of every run as it
-ends, and :func:`sessions.batch.summarize` over the runs so far (mean and worst KPIs per
+ends, and :func:`bbw.sessions.batch.summarize` over the runs so far (mean and worst KPIs per
 grid point, the worst braking events, the failures).
 """
 
@@ -17,12 +17,12 @@ from fastapi import APIRouter, Response
 from fastapi.responses import FileResponse
 from starlette.concurrency import run_in_threadpool
 
-from core.errors import ParameterError
-from core.params import with_overrides
-from server.deps import State
-from server.errors import ConflictError, InvalidInputError, NotFoundError, parameter_error
-from server.routes.meta import LAPS_PARAMETER, check_laps, checked_overrides
-from server.schemas import (
+from bbw.core.errors import ParameterError
+from bbw.core.params import with_overrides
+from bbw.server.deps import State
+from bbw.server.errors import ConflictError, InvalidInputError, NotFoundError, parameter_error
+from bbw.server.routes.meta import LAPS_PARAMETER, check_laps, checked_overrides
+from bbw.server.schemas import (
     BatchCreate,
     BatchPublic,
     BatchSummary,
@@ -33,7 +33,7 @@ from server.schemas import (
     file_response,
     overrides_of,
 )
-from sessions.batch import LapOutcome, expand_grid, summarize
+from bbw.sessions.batch import LapOutcome, expand_grid, summarize
 
 __all__ = ["MAX_RUNS", "router"]
 

@@ -1,7 +1,7 @@
 """``/laps``: upload a lever reference (MCAP or CSV), list, show.
 
 An upload is copied to ``tmp/``, read and checked in a worker process
-(:func:`sessions.lever.read_lever`: CRCs, truncation, samples), and only then moved to
+(:func:`bbw.sessions.io.lever.read_lever`: CRCs, truncation, samples), and only then moved to
 ``laps/<id>.<format>`` and recorded. A rejected file leaves nothing behind: 413 over the
 size limit, 422 with the reason for a corrupt, truncated or invalid file.
 """
@@ -17,10 +17,10 @@ from typing import Annotated, Any, BinaryIO
 from fastapi import APIRouter, File, UploadFile
 from starlette.concurrency import run_in_threadpool
 
-from server.deps import State
-from server.errors import InvalidInputError, PayloadTooLargeError
-from server.schemas import LapPublic, Limit, Offset, error_responses
-from server.store import new_id
+from bbw.server.deps import State
+from bbw.server.errors import InvalidInputError, PayloadTooLargeError
+from bbw.server.schemas import LapPublic, Limit, Offset, error_responses
+from bbw.server.store import new_id
 
 __all__ = ["lap_public", "router"]
 
@@ -61,8 +61,8 @@ def _copy(source: BinaryIO, dest: Path, limit: int) -> int:
              responses=error_responses(401, 413))
 async def upload_lap(
     state: State,
-    file: Annotated[UploadFile, File(description="lever reference: MCAP (DESIGN §4.3) or CSV "
-                                                 "with header t_s,p_ref_bar")],
+    file: Annotated[UploadFile, File(description="lever reference: MCAP (docs/design.md "
+                                                 "§4.3) or CSV with header t_s,p_ref_bar")],
 ) -> LapPublic:
     """Store a logged lap's lever reference for sessions and batches.
 

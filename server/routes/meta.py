@@ -8,11 +8,11 @@ from typing import Any
 from fastapi import APIRouter
 from starlette.concurrency import run_in_threadpool
 
-from core.errors import ParameterError
-from core.params import Params, describe, with_overrides
-from server.deps import State
-from server.errors import InvalidInputError, parameter_error
-from server.schemas import (
+from bbw.core.errors import ParameterError
+from bbw.core.params import Params, describe, with_overrides
+from bbw.server.deps import State
+from bbw.server.errors import InvalidInputError, parameter_error
+from bbw.server.schemas import (
     Health,
     ParametersPatch,
     ParametersPublic,
@@ -21,8 +21,8 @@ from server.schemas import (
     error_responses,
     overrides_of,
 )
-from sessions.cli import package_version
-from sessions.scenarios import SCENARIOS
+from bbw.sessions.scenarios import SCENARIOS
+from bbw.sessions.version import package_version
 
 __all__ = ["LAPS_PARAMETER", "check_laps", "checked_overrides", "router"]
 
@@ -108,7 +108,7 @@ async def health(state: State) -> Health:
 
 @router.get("/scenarios", response_model=list[ScenarioPublic], summary="Built-in scenarios")
 async def scenarios() -> list[ScenarioPublic]:
-    """The scenarios a session can run (DESIGN §4.5)."""
+    """The scenarios a session can run (docs/design.md §4.5)."""
     return [ScenarioPublic(name=s.name, description=s.description) for s in SCENARIOS.values()]
 
 

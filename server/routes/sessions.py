@@ -16,10 +16,10 @@ from fastapi.responses import FileResponse
 from pydantic import TypeAdapter
 from starlette.concurrency import run_in_threadpool
 
-from server.deps import AppState, State
-from server.errors import ConflictError, InvalidInputError, NotFoundError
-from server.routes.meta import checked_overrides
-from server.schemas import (
+from bbw.server.deps import AppState, State
+from bbw.server.errors import ConflictError, InvalidInputError, NotFoundError
+from bbw.server.routes.meta import checked_overrides
+from bbw.server.schemas import (
     Limit,
     LiveParameterChange,
     Offset,
@@ -32,7 +32,7 @@ from server.schemas import (
     file_response,
     overrides_of,
 )
-from server.store import check_id
+from bbw.server.store import check_id
 
 __all__ = ["router", "session_public"]
 
@@ -166,7 +166,7 @@ def _file(state: AppState, session_id: str, name: str, request: Request) -> File
 @router.get("/{session_id}/telemetry.mcap", summary="Telemetry (MCAP)",
             response_class=FileResponse, responses=_FILE_RESPONSES["telemetry.mcap"])
 async def telemetry_mcap(session_id: str, request: Request, state: State) -> FileResponse:
-    """The session telemetry MCAP (DESIGN §4.4), once done."""
+    """The session telemetry MCAP (docs/design.md §4.4), once done."""
     return _file(state, session_id, "telemetry.mcap", request)
 
 

@@ -1,5 +1,5 @@
 // bbw dashboard: plain JavaScript (ES modules, no framework, no build step) against the
-// REST API of DESIGN.md §4.7 on the same origin. Every value from the server is put in the
+// REST API of docs/design.md §4.7 on the same origin. Every value from the server is put in the
 // page as text (textContent / attributes), never as HTML.
 
 import { BASE, TOKEN_KEY, FAST_MS, SLOW_MS, ACTIVE, WITH_FILES, RESUBMITTABLE, SESSION_KPIS, $, state, el, fmt, fmtTime, shortId, asList, statusBadge, setMsg, showGlobalError, api, num } from "./lib.js";

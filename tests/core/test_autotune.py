@@ -1,4 +1,4 @@
-"""The autotuner's search, objective, bookkeeping and stability check (core.autotune).
+"""The autotuner's search, objective, bookkeeping and stability check (bbw.core.analysis.autotune).
 
 The search is driven here by synthetic evaluations (a known bandwidth/overshoot
 surface), so that what it finds can be checked exactly and fast; the runs through the
@@ -11,7 +11,7 @@ import math
 
 import pytest
 
-from core.autotune import (
+from bbw.core.analysis.autotune import (
     DEFAULT_SECTOR,
     KNOBS,
     Measurement,
@@ -22,7 +22,7 @@ from core.autotune import (
     stability_check,
     tune,
 )
-from core.params import Params, flatten, with_overrides
+from bbw.core.params import Params, flatten, with_overrides
 
 _STEPS = ("step_0_to_10_bar", "step_10_to_5_bar", "step_5_to_10_bar")
 

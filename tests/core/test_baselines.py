@@ -32,13 +32,13 @@ import control
 import numpy as np
 import pytest
 
-from core.baselines import design_direct_pid, preload_travel_m, pressure_plant
-from core.errors import ParameterError
-from core.kernel import S_DPID_I, S_MODE, STATE_SIZE, _direct_pid
-from core.params import Params, with_overrides
-from core.simulation import Inputs, kernel_config, simulate
-from sessions.runner import run_scenario
-from sessions.scenarios import scenario_names
+from bbw.core.baselines import design_direct_pid, preload_travel_m, pressure_plant
+from bbw.core.errors import ParameterError
+from bbw.core.kernel import S_DPID_I, S_MODE, STATE_SIZE, _direct_pid
+from bbw.core.params import Params, with_overrides
+from bbw.core.simulation import Inputs, kernel_config, simulate
+from bbw.sessions.runner import run_scenario
+from bbw.sessions.scenarios import scenario_names
 
 STRATEGIES = ("adaptive-cascade", "direct-pid", "hybrid", "no-retract")
 BASELINES = STRATEGIES[1:]
@@ -175,7 +175,7 @@ def test_every_strategy_runs_every_scenario(scenario: str) -> None:
 
 @pytest.mark.parametrize("strategy", BASELINES)
 def test_chunked_stepping_equals_one_call(strategy: str) -> None:
-    from core.simulation import Simulation
+    from bbw.core.simulation import Simulation
 
     params = with_overrides(Params(), {"controller.strategy": strategy,
                                        "plant.pressure_noise_bar": 0.02, "scenario.seed": 4})

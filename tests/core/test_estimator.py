@@ -1,7 +1,7 @@
 """The RLS of the map coefficients, eq. (15)-(17), with regularised forgetting.
 
-Units as in core.estimator: d in mm, pressure in bar, theta = [b, a] in bar/mm and
-bar/mm^2; the truth is the design map a* = b* = 2 (DESIGN §3).
+Units as in bbw.core.estimator: d in mm, pressure in bar, theta = [b, a] in bar/mm and
+bar/mm^2; the truth is the design map a* = b* = 2 (docs/design.md §3).
 
 Measured with the seeds below (for the report): under collinear excitation
 d = 1.56 +- 0.06 mm with a 0.05 bar bias and 0.05 bar sensor noise, the largest
@@ -16,11 +16,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from core.estimator import RLS_STATE_SIZE, rls_init, rls_update
+from bbw.core.estimator import RLS_STATE_SIZE, rls_init, rls_update
 
 A_TRUE, B_TRUE = 2.0, 2.0
 MU = 0.995  # estimator.forgetting default
-FLOOR = 2.0  # core.simulation._RLS_INFORMATION_FLOOR
+FLOOR = 2.0  # bbw.core.simulation._RLS_INFORMATION_FLOOR
 CLAMPS = (0.05, 20.0, 0.05, 20.0)  # b_min, b_max, a_min, a_max (estimator defaults)
 
 

@@ -27,14 +27,14 @@ import control
 import numpy as np
 import pytest
 
-from core.id_experiments import (
+from bbw.core.analysis.experiments import (
     DEFAULT_WORKING_POINTS_MM,
     current_position_experiment,
     equilibrium_current_a,
     position_pressure_experiment,
     ramp_experiment,
 )
-from core.identification import (
+from bbw.core.analysis.identification import (
     IdentificationError,
     WorkingPointFrf,
     design_from_identification,
@@ -46,9 +46,9 @@ from core.identification import (
     frf_spread_db,
     identified_plant,
 )
-from core.params import Params, with_overrides
-from core.simulation import simulate
-from sessions.scenarios import get_scenario
+from bbw.core.params import Params, with_overrides
+from bbw.core.simulation import simulate
+from bbw.sessions.scenarios import get_scenario
 
 NOISY = {"plant.position_noise_mm": 0.003, "plant.pressure_noise_bar": 0.05}
 #: A plant unlike the defaults, to show the fits do not just return the defaults. (With
@@ -231,7 +231,7 @@ def test_design_from_identified_models():
     assert len(report.position) == 3
     for m in report.position:
         assert 35 < m.crossover_hz < 45
-        assert m.phase_margin_deg > 65  # DESIGN §3: ~73 deg at 1 kHz is the ceiling
+        assert m.phase_margin_deg > 65  # docs/design.md §3: ~73 deg at 1 kHz is the ceiling
         assert m.gain_margin_db > 10
     # the paper's PI on the Hammerstein model: L = k_p / s, 15 Hz, 90 deg, GM inf
     assert report.pressure_bandwidth_hz == pytest.approx(15.0, rel=0.01)

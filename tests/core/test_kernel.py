@@ -13,10 +13,10 @@ import math
 import numpy as np
 import pytest
 
-from core.errors import SimulationError
-from core.params import Params, with_overrides
-from core.simulation import PRESSURE_RATE_HZ, Inputs, Simulation, simulate
-from core.telemetry import COLUMNS, ZONE_DEAD, ZONE_OPERATIVE, Telemetry
+from bbw.core.errors import SimulationError
+from bbw.core.params import Params, with_overrides
+from bbw.core.simulation import PRESSURE_RATE_HZ, Inputs, Simulation, simulate
+from bbw.core.telemetry import COLUMNS, ZONE_DEAD, ZONE_OPERATIVE, Telemetry
 
 DT_S = 1.0 / PRESSURE_RATE_HZ  # 5 ms pressure-loop tick
 
@@ -162,7 +162,7 @@ def test_open_loop_ramp_traces_the_static_map() -> None:
     i_ol = np.concatenate([np.linspace(0.0, 10.0, n), np.linspace(10.0, 0.0, n)])
     tel = simulate(params, Inputs(np.zeros(2 * n), i_open_loop_a=i_ol))
     p = tel["p_bar"]
-    # DESIGN §3: "10 A reaches ~47 bar statically"; the brief's band is 40-50 bar
+    # docs/design.md §3: "10 A reaches ~47 bar statically"; the brief's band is 40-50 bar
     p_at_10a = p[n - 1]
     assert 40.0 <= p_at_10a <= 50.0, f"{p_at_10a:.2f} bar at 10 A"
     assert p_at_10a == pytest.approx(_static_pressure_bar(params, np.array([10.0]))[0], abs=0.3)

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from scipy import signal
 
-from core.metrics import (
+from bbw.core.metrics import (
     DEAD_ZONE_CROSSED_BAR,
     braking_events,
     crossing_time_s,
@@ -20,7 +20,7 @@ from core.metrics import (
     frequency_response,
     step_metrics,
 )
-from core.telemetry import COLUMN_INDEX, COLUMNS, ZONE_DEAD, ZONE_OPERATIVE, Telemetry
+from bbw.core.telemetry import COLUMN_INDEX, COLUMNS, ZONE_DEAD, ZONE_OPERATIVE, Telemetry
 
 FS_HZ = 200.0
 DT_S = 1.0 / FS_HZ
@@ -91,7 +91,7 @@ def _second_order(zeta: float, f_n_hz: float, p0: float, p1: float, t_step_s: fl
 def test_step_metrics_of_an_overshooting_second_order_response(
     zeta: float, p0: float, p1: float
 ) -> None:
-    # 4.4 Hz, zeta = 0.37 is the bare plant around 10 bar (DESIGN §3: ~40 % overshoot)
+    # 4.4 Hz, zeta = 0.37 is the bare plant around 10 bar (docs/design.md §3: ~40 % overshoot)
     t, y = _second_order(zeta, 4.4, p0, p1)
     m = step_metrics(t, y, t_step_s=0.1, t_end_s=2.0, p0_bar=p0, p1_bar=p1)
     expected = 100 * math.exp(-math.pi * zeta / math.sqrt(1 - zeta**2))
@@ -157,7 +157,7 @@ def test_frequency_response_of_a_periodic_multisine() -> None:
     alpha = math.exp(-2 * math.pi * 15.0 / FS_HZ)
     period_s = 2.0
     n_per = int(period_s * FS_HZ)
-    lines = np.arange(1, 81)  # 0.5 .. 40 Hz every 0.5 Hz (DESIGN §4.5 sweep: 1-40 Hz)
+    lines = np.arange(1, 81)  # 0.5 .. 40 Hz every 0.5 Hz (docs/design.md §4.5 sweep: 1-40 Hz)
     phases = np.random.default_rng(2).uniform(0, 2 * np.pi, len(lines))  # random phases
     k = np.arange(n_per * 11)
     u = np.sum(np.cos(2 * np.pi * np.outer(k, lines) / n_per + phases), axis=1)

@@ -1,7 +1,7 @@
-"""The parameter tree: DESIGN.md §3 defaults, dotted overrides and their validation,
+"""The parameter tree: docs/design.md §3 defaults, dotted overrides and their validation,
 independence of the plant and the controller's model of it, flat listings with units.
 
-Tolerances: the derived M_eq and Q_eq are compared at the precision DESIGN.md prints
+Tolerances: the derived M_eq and Q_eq are compared at the precision docs/design.md prints
 them (148.6 kg, 55.34 N/A); stored defaults are compared exactly (they are literals).
 """
 
@@ -13,8 +13,8 @@ import math
 
 import pytest
 
-from core.errors import CoreError, ParameterError
-from core.params import (
+from bbw.core.errors import CoreError, ParameterError
+from bbw.core.params import (
     ControllerParams,
     EstimatorParams,
     Params,
@@ -27,7 +27,7 @@ from core.params import (
 
 
 def _leaf_names(node: object, prefix: str = "") -> set[str]:
-    """Every leaf of the tree, walked independently of core.params' own walker."""
+    """Every leaf of the tree, walked independently of bbw.core.params' own walker."""
     names: set[str] = set()
     for f in dataclasses.fields(node):
         value = getattr(node, f.name)
@@ -46,7 +46,7 @@ def test_derived_mass_and_force_per_amp_match_design() -> None:
     plant = Params().plant
     # K = 0.3036e-3 m/rad (1.91 mm/rev screw): J/K^2 dominates the equivalent mass
     assert plant.equivalent_mass_kg == pytest.approx(148.6, abs=0.1), (
-        "M_eq = M_pist + J_mot/K^2 must be 148.6 kg (DESIGN §3 reading of Table II)"
+        "M_eq = M_pist + J_mot/K^2 must be 148.6 kg (docs/design.md §3 reading of Table II)"
     )
     assert plant.force_per_amp_n_per_a == pytest.approx(55.34, abs=0.01), (
         "Q_eq = K_T/K must be 55.34 N/A"
@@ -74,7 +74,7 @@ def test_stored_defaults_match_design_table() -> None:
     # p(4 mm) = a*d^2 + b*d at d = 2 mm beyond the dead zone: 12 bar (racing range)
     d = 4.0 - plant.x_dz_mm
     assert plant.a_bar_per_mm2 * d**2 + plant.b_bar_per_mm * d == pytest.approx(12.0)
-    assert p.controller.preset == "tuned", "DESIGN §3: tuned is the default preset"
+    assert p.controller.preset == "tuned", "docs/design.md §3: tuned is the default preset"
     assert p.controller.strategy == "adaptive-cascade"
     assert p.estimator.forgetting == 0.995
     assert p.estimator.enabled is True
@@ -124,7 +124,7 @@ def test_string_and_typed_values_are_accepted_and_converted() -> None:
 
 
 def test_bounds_are_closed() -> None:
-    # DESIGN §4.2 "bounds": the documented limits themselves are admissible
+    # docs/design.md §4.2 "bounds": the documented limits themselves are admissible
     p = with_overrides(Params(), {"plant.x_dz_mm": 0, "estimator.forgetting": 1.0})
     assert p.plant.x_dz_mm == 0.0 and p.estimator.forgetting == 1.0
     with_overrides(Params(), {"plant.x_dz_mm": "10", "plant.stroke_mm": 50})
@@ -274,7 +274,7 @@ def test_flatten_and_describe_cover_every_leaf_with_units() -> None:
             continue
         assert row.get("unit"), f"{name} has no unit"
         assert row["min"] <= row["max"], name
-        # DESIGN §4.1: every public number carries its unit in its name
+        # docs/design.md §4.1: every public number carries its unit in its name
         if row["unit"] not in _DIMENSIONLESS:
             suffix = _UNIT_SUFFIX[row["unit"]]
             assert name.endswith(suffix), f"{name} ({row['unit']}) should end in {suffix}"

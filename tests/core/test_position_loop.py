@@ -2,7 +2,7 @@
 margins of the sampled loop at three working points of the map, anti-windup.
 
 Margins are measured on the discretised loop ``C(z) * G_zoh(z)`` (1 kHz), which is what
-runs; DESIGN §3 says a PID at 1 kHz reaches ~40 Hz crossover with ~73 deg of phase
+runs; docs/design.md §3 says a PID at 1 kHz reaches ~40 Hz crossover with ~73 deg of phase
 margin, so the spec here is crossover 35-45 Hz, PM >= 70 deg, GM >= 10 dB.
 Measured at the defaults (this file's numbers, for the report):
 
@@ -21,14 +21,14 @@ import numpy as np
 import pytest
 from scipy import signal
 
-from core.params import Params, with_overrides
-from core.position_loop import (
+from bbw.core.params import Params, with_overrides
+from bbw.core.position_loop import (
     POSITION_DT_S,
     design_position_controller,
     position_plant,
     position_step,
 )
-from core.pressure_map import invert_map_m
+from bbw.core.pressure_map import invert_map_m
 
 
 @pytest.fixture(scope="module")

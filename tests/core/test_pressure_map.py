@@ -13,13 +13,13 @@ import math
 import numpy as np
 import pytest
 
-from core.pressure_map import invert_map_m, map_slope_pa_per_m, static_pressure_pa
+from bbw.core.pressure_map import invert_map_m, map_slope_pa_per_m, static_pressure_pa
 
 BAR_PER_MM2 = 1e11  # Pa/m^2
 BAR_PER_MM = 1e8  # Pa/m
 RTOL = 1e-12
 
-# Curvatures and slopes over the parameter ranges of core.params (0.01 .. 100)
+# Curvatures and slopes over the parameter ranges of bbw.core.params (0.01 .. 100)
 A_GRID = [0.01 * BAR_PER_MM2, 0.5 * BAR_PER_MM2, 2.0 * BAR_PER_MM2, 20.0 * BAR_PER_MM2,
           100.0 * BAR_PER_MM2]
 B_GRID = [0.01 * BAR_PER_MM, 0.5 * BAR_PER_MM, 2.0 * BAR_PER_MM, 20.0 * BAR_PER_MM,
@@ -46,7 +46,7 @@ def test_map_of_invert_is_identity(a: float, b: float) -> None:
 
 def test_defaults_give_the_design_pressures() -> None:
     a, b = 2.0 * BAR_PER_MM2, 2.0 * BAR_PER_MM
-    # p(d = 2 mm) = 2*4 + 2*2 = 12 bar (DESIGN §3); 5 bar at d = (sqrt(11) - 1)/2 mm
+    # p(d = 2 mm) = 2*4 + 2*2 = 12 bar (docs/design.md §3); 5 bar at d = (sqrt(11) - 1)/2 mm
     assert static_pressure_pa(2e-3, a, b) == pytest.approx(12e5, rel=RTOL)
     assert invert_map_m(12e5, a, b) == pytest.approx(2e-3, rel=RTOL)
     assert invert_map_m(5e5, a, b) == pytest.approx((math.sqrt(11.0) - 1.0) / 2 * 1e-3, rel=RTOL)

@@ -21,10 +21,7 @@ import control
 import numpy as np
 import pytest
 
-from core.params import Params, with_overrides
-from core.position_loop import design_position_controller
-from core.simulation import Inputs, simulate
-from core.stability import (
+from bbw.core.analysis.stability import (
     DEFAULT_SECTOR,
     StabilityError,
     check_sector,
@@ -40,6 +37,9 @@ from core.stability import (
     sector_bounds,
     spread_plants,
 )
+from bbw.core.params import Params, with_overrides
+from bbw.core.position_loop import design_position_controller
+from bbw.core.simulation import Inputs, simulate
 
 
 @pytest.fixture(scope="module")
@@ -123,7 +123,7 @@ def test_continuous_certificate_flips_for_a_wide_sector():
 
 
 def test_continuous_proof_needs_a_short_hydraulic_lag():
-    """DESIGN §3 says the proof holds only while T_i stays below ~8 ms: with k_p fixed,
+    """docs/design.md §3 says the proof holds only while T_i stays below ~8 ms: with k_p fixed,
     a longer lag moves L(j w) towards the disc."""
     lag_max = largest_certified_lag_s(Params(), DEFAULT_SECTOR)
     assert 0.006 < lag_max < 0.012

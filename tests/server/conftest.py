@@ -1,7 +1,7 @@
 """Fixtures of the service tests: a real uvicorn server in a subprocess, real laps.
 
-Every server runs as ``python -m uvicorn --factory server.app:create_app`` (or
-``python -m server.serve_cli``) on a free port with its own temporary data directory and
+Every server runs as ``python -m uvicorn --factory bbw.server.app:create_app`` (or
+``python -m bbw.server.serve_cli``) on a free port with its own temporary data directory and
 is reached over HTTP with httpx (:mod:`server_harness`). The viewer is off unless a test
 turns it on.
 """
@@ -17,9 +17,9 @@ import numpy as np
 import pytest
 from server_harness import PYTHON, WINDOW_S, ServerProcess, free_port, server_env
 
-from sessions.circuit import load_track
-from sessions.lapgen import generate_stint, riders
-from sessions.lever import write_lever_csv, write_lever_mcap
+from bbw.sessions.circuit import load_track
+from bbw.sessions.io.lever import write_lever_csv, write_lever_mcap
+from bbw.sessions.lapgen import generate_stint, riders
 
 
 @pytest.fixture(scope="session")
@@ -32,13 +32,13 @@ def make_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Callable[.
         data_dir = data_dir or tmp_path_factory.mktemp("data")
         port = free_port()
         if cli:
-            argv = [PYTHON, "-m", "server.serve_cli", "--port", str(port), "--data-dir",
+            argv = [PYTHON, "-m", "bbw.server.serve_cli", "--port", str(port), "--data-dir",
                     str(data_dir), "--log-level", "warning"]
             if not settings.get("viewer", False):
                 argv.append("--no-viewer")
             argv += list(cli_args)
         else:
-            argv = [PYTHON, "-m", "uvicorn", "server.app:create_app", "--factory", "--host",
+            argv = [PYTHON, "-m", "uvicorn", "bbw.server.app:create_app", "--factory", "--host",
                     "127.0.0.1", "--port", str(port), "--log-level", "warning"]
         server = ServerProcess(
             data_dir=data_dir, port=port, env=server_env(data_dir, **settings), argv=argv,

@@ -1,7 +1,7 @@
 """Harness of the service tests: a real uvicorn server in a subprocess, polling helpers.
 
-Every server runs as ``python -m uvicorn --factory server.app:create_app`` (or
-``python -m server.serve_cli``) on a free port with its own temporary data directory and
+Every server runs as ``python -m uvicorn --factory bbw.server.app:create_app`` (or
+``python -m bbw.server.serve_cli``) on a free port with its own temporary data directory and
 is reached over HTTP with httpx. The viewer is off unless a test turns it on. Every wait
 is bounded in time.
 """
@@ -30,8 +30,8 @@ from mcap.reader import make_reader
 from mcap.stream_reader import StreamReader
 from rerun.chunk import RrdReader
 
-from sessions.message_schemas import TELEMETRY_FIELDS
-from sessions.rerun_viewer import rerun_executable
+from bbw.sessions.io.message_schemas import TELEMETRY_FIELDS
+from bbw.sessions.io.rerun_viewer import rerun_executable
 
 ROOT = Path(__file__).resolve().parents[2]
 PYTHON = sys.executable

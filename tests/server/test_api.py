@@ -25,8 +25,8 @@ from server_harness import (
     wait_session,
 )
 
-from sessions.message_schemas import TELEMETRY_FIELDS
-from sessions.telemetry_mcap import read_telemetry_mcap
+from bbw.sessions.io.message_schemas import TELEMETRY_FIELDS
+from bbw.sessions.io.telemetry_mcap import read_telemetry_mcap
 
 API_PATHS = {
     "/health", "/scenarios", "/parameters", "/sessions", "/sessions/{session_id}",

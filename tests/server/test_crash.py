@@ -4,7 +4,7 @@ A worker can die of things no input explains (the OOM killer, an operator's ``ki
 crash in a native library). The service contract is that this loses nothing:
 
 * **batch**: the laps in flight in the dead worker's pool are rerun one by one on a fresh
-  pool (:func:`sessions.batch.run_batch`), so every lap of the batch gets an outcome,
+  pool (:func:`bbw.sessions.batch.run_batch`), so every lap of the batch gets an outcome,
   ``done``, or ``failed`` with a reason naming the worker's death;
 * **whole sessions**: a session whose pool broke under it is rerun alone on a fresh
   process; the broken pool is replaced, so later sessions and lap uploads (checked in
@@ -36,9 +36,12 @@ from server_harness import (
     wait_until,
 )
 
-from sessions.circuit import load_track
-from sessions.lapgen import generate_stint, riders
-from sessions.lever import write_lever_mcap
+from bbw.sessions.circuit import load_track
+from bbw.sessions.io.lever import write_lever_mcap
+from bbw.sessions.lapgen import generate_stint, riders
+
+#: long-running: `make test-slow` (and CI) runs it, not the quick `make test`
+pytestmark = pytest.mark.slow
 
 N_LAPS = 8  # ~0.5 s of compute each: the batch runs a few seconds on 2 workers
 

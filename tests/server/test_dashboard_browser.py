@@ -1,6 +1,6 @@
 """The dashboard in a real browser: Debian's chromium, headless, driven by playwright-python.
 
-The real service (:func:`server.app.create_app`) runs under uvicorn in a subprocess on a
+The real service (:func:`bbw.server.app.create_app`) runs under uvicorn in a subprocess on a
 free port of 127.0.0.1, with a temporary data directory and the supervised Rerun viewer
 (the ``make_server`` fixture of ``conftest.py``).
 The browser loads the dashboard, starts a ``step`` session from the form and sees it reach
@@ -8,7 +8,7 @@ The browser loads the dashboard, starts a ``step`` session from the form and see
 and a generated one (it is listed), replays it as a batch and sees the batch finish,
 then follows the session's link into the Rerun web viewer and waits until the pressure
 plot is drawn: the software rasteriser (SwiftShader) renders the viewer's WebGL canvas
-headless (DESIGN.md §4.8).
+headless (docs/design.md §4.8).
 
 Screenshots are saved under ``artifacts/dashboard/`` at the repository root (gitignored;
 ``BBW_ARTIFACTS_DIR`` chooses another folder) and their paths are printed (``pytest -s``).
@@ -30,10 +30,12 @@ from typing import Any
 
 import numpy as np
 import pytest
+from playwright.sync_api import Browser, Page, sync_playwright
+from playwright.sync_api import expect as pw_expect
 from server_harness import ServerProcess
 
-from sessions.lapgen import generate_lap, get_rider, riders
-from sessions.lever import write_lever_mcap
+from bbw.sessions.io.lever import write_lever_mcap
+from bbw.sessions.lapgen import generate_lap, get_rider, riders
 
 CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = [
@@ -49,28 +51,21 @@ CHROMIUM_ARGS = [
 REPO = Path(__file__).resolve().parents[2]
 WAIT_MS = 60_000  # the longest any single wait may take
 VIEWPORT = {"width": 1400, "height": 900}
-# Okabe-Ito colours of the pressure series (sessions.rerun_output): reference, measured.
+# Okabe-Ito colours of the pressure series (bbw.sessions.io.rerun_output): reference, measured.
 P_REF_RGB = (230, 159, 0)
 P_RGB = (0, 114, 178)
 MIN_REF_PIXELS = 300  # a line across the plot is > 1000 px; its legend dot ~ 50
 MIN_MEASURED_PIXELS = 100
 
-if not Path(CHROMIUM).exists():
-    pytest.skip(
-        f"{CHROMIUM} is missing: run .ci/install-browser.sh (apt-get install chromium)",
-        allow_module_level=True,
-    )
-try:
-    from playwright.sync_api import Browser, Page, sync_playwright
-    from playwright.sync_api import expect as pw_expect
-except ImportError:  # pragma: no cover - depends on the machine
-    pytest.skip(
-        "playwright-python is not installed: run .ci/install-browser.sh "
-        "(pip install playwright; never `playwright install`)",
-        allow_module_level=True,
-    )
-
 pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _chromium_is_installed() -> None:
+    # a hard dependency of this test: .ci/install-browser.sh installs it (never a skip)
+    assert Path(CHROMIUM).exists(), (
+        f"{CHROMIUM} is missing: run .ci/install-browser.sh (apt-get install chromium)"
+    )
 
 
 # --------------------------------------------------------------------------- helpers

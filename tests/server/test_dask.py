@@ -7,10 +7,13 @@ from __future__ import annotations
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
+import distributed
 import pytest
 from server_harness import ServerProcess, mcap_topics, upload, wait_batch
 
-distributed = pytest.importorskip("distributed")
+#: long-running: `make test-slow` (and CI) runs it, not the quick `make test`
+pytestmark = pytest.mark.slow
+
 
 
 @pytest.fixture(scope="module")

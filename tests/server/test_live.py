@@ -17,7 +17,7 @@ import numpy as np
 from rerun.chunk import RrdReader
 from server_harness import mcap_topics, upload, wait_session, wait_until
 
-from sessions.telemetry_mcap import read_telemetry_mcap
+from bbw.sessions.io.telemetry_mcap import read_telemetry_mcap
 
 CHUNK_S = 0.05  # BBW_LIVE_CHUNK_TICKS=10 at 200 Hz
 LIMIT_A = 3.0

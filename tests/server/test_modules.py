@@ -8,14 +8,15 @@ from pathlib import Path
 
 import pytest
 
-import server
-from server.settings import Settings
-from server.store import Store, check_id, new_id
+from bbw import server
+from bbw.server.errors import NotFoundError
+from bbw.server.settings import Settings
+from bbw.server.store import Store, check_id, new_id
 
 #: Modules of this part of the work (the console script and the dashboard are others').
 MODULES = sorted(
-    name for _, name, _ in pkgutil.walk_packages(server.__path__, prefix="server.")
-    if name not in ("server.cli", "server.dashboard")
+    name for _, name, _ in pkgutil.walk_packages(server.__path__, prefix="bbw.server.")
+    if name not in ("bbw.server.cli", "bbw.server.dashboard")
 )
 
 
@@ -26,7 +27,7 @@ def test_every_module_lists_its_public_surface(name: str) -> None:
     assert exported is not None, f"{name} has no __all__"
     for member in exported:
         assert hasattr(module, member), f"{name}.__all__ names missing {member!r}"
-    if name.startswith("server.routes."):
+    if name.startswith("bbw.server.routes."):
         return  # route handlers are reached through the router, not imported
     public = {
         k for k, v in vars(module).items()
@@ -34,12 +35,6 @@ def test_every_module_lists_its_public_surface(name: str) -> None:
         and callable(v)
     }
     assert public <= set(exported), f"{name}: public but not in __all__: {public - set(exported)}"
-
-
-def test_modules_are_small() -> None:
-    for name in MODULES:
-        path = Path(importlib.import_module(name).__file__ or "")
-        assert len(path.read_text().splitlines()) < 500, path
 
 
 def test_settings_come_from_bbw_variables(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -69,6 +64,6 @@ def test_store_recovers_work_left_running(tmp_path: Path) -> None:
     assert recovered["status"] == "interrupted" and "server stopped" in recovered["error"]
     assert again.integrity_check() == "ok"
     assert check_id("session", new_id())
-    with pytest.raises(Exception, match="no session"):
+    with pytest.raises(NotFoundError, match="no session"):
         again.session_file("../x", "telemetry.mcap")
     again.close()

@@ -18,6 +18,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 import httpx
+import pytest
 from server_harness import (
     ServerProcess,
     check_session_files,
@@ -29,6 +30,9 @@ from server_harness import (
     wait_session,
     wait_until,
 )
+
+#: long-running: `make test-slow` (and CI) runs it, not the quick `make test`
+pytestmark = pytest.mark.slow
 
 
 def _integrity(data_dir: Path) -> str:

@@ -48,7 +48,10 @@ from schemathesis.specs.openapi.checks import (
 )
 from server_harness import ServerProcess, upload, wait_batch, wait_session
 
-from sessions.lever import write_lever_csv
+from bbw.sessions.io.lever import write_lever_csv
+
+#: long-running: `make test-slow` (and CI) runs it, not the quick `make test`
+pytestmark = pytest.mark.slow
 
 #: Settings of the fuzzed server: whatever is generated stays small and ends.
 SERVER_SETTINGS: dict[str, Any] = {

@@ -31,7 +31,7 @@ def _listening(pid: int) -> list[tuple[str, int]]:
 
 
 def test_bbw_serve_binds_loopback_by_default(make_server: Callable[..., ServerProcess]) -> None:
-    # python -m server.serve_cli without --host; --demo submits a session and prints URLs
+    # python -m bbw.server.serve_cli without --host; --demo submits a session and prints URLs
     server = make_server(cli=True, cli_args=("--demo",))
     assert server.proc is not None
     sockets = _listening(server.proc.pid)

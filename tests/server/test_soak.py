@@ -18,6 +18,7 @@ from datetime import datetime
 
 import httpx
 import psutil
+import pytest
 from server_harness import (
     ServerProcess,
     check_session_files,
@@ -25,6 +26,9 @@ from server_harness import (
     wait_session,
     wait_until,
 )
+
+#: long-running: `make test-slow` (and CI) runs it, not the quick `make test`
+pytestmark = pytest.mark.slow
 
 SESSIONS_PER_ROUND = 5
 ROUNDS = 2

@@ -18,7 +18,7 @@ import psutil
 from rerun.chunk import RrdReader
 from server_harness import ServerProcess, free_port, stopped_cleanly, wait_session, wait_until
 
-from sessions.rerun_viewer import grpc_url, spawn_viewer_command
+from bbw.sessions.io.rerun_viewer import grpc_url, spawn_viewer_command
 
 
 def _recordings_in_proxy(grpc_port: int, path: Path, session_id: str) -> list[str]:

@@ -1,7 +1,8 @@
 """``bbw analyze stability|identify`` end to end.
 
 The commands are driven through a parser built here with
-:func:`sessions.analyze_cli.add_parser` (the call ``sessions.cli.build_parser`` makes), so
+:func:`bbw.sessions.cli.analyze.add_parser` (the call
+``bbw.sessions.cli.main.build_parser`` makes), so
 these tests do not depend on the wiring of the ``bbw`` entry point.
 """
 
@@ -14,13 +15,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from core.metrics import braking_events
-from core.params import Params, flatten
-from core.simulation import simulate
-from sessions.analyze_cli import add_parser
-from sessions.lever import write_lever_mcap
-from sessions.scenarios import get_scenario
-from sessions.telemetry_mcap import write_telemetry_mcap
+from bbw.core.metrics import braking_events
+from bbw.core.params import Params, flatten
+from bbw.core.simulation import simulate
+from bbw.sessions.cli.analyze import add_parser
+from bbw.sessions.io.lever import write_lever_mcap
+from bbw.sessions.io.telemetry_mcap import write_telemetry_mcap
+from bbw.sessions.scenarios import get_scenario
 
 EXIT_OK, EXIT_USAGE = 0, 2
 

@@ -18,8 +18,8 @@ import pytest
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
-from core.simulation import PRESSURE_RATE_HZ
-from sessions.batch import (
+from bbw.core.simulation import PRESSURE_RATE_HZ
+from bbw.sessions.batch import (
     RUN_KPIS,
     LapJob,
     LapOutcome,
@@ -29,11 +29,11 @@ from sessions.batch import (
     run_job,
     summarize,
 )
-from sessions.circuit import load_track
-from sessions.lapgen import generate_stint, riders
-from sessions.lever import LeverReference, resample, write_lever_mcap
-from sessions.runner import run_reference
-from sessions.scenarios import UnknownScenarioError
+from bbw.sessions.circuit import load_track
+from bbw.sessions.io.lever import LeverReference, resample, write_lever_mcap
+from bbw.sessions.lapgen import generate_stint, riders
+from bbw.sessions.runner import run_reference
+from bbw.sessions.scenarios import UnknownScenarioError
 
 WINDOW_S = 10.0
 N_LAPS = 4
@@ -252,7 +252,7 @@ def test_unwritable_output_is_a_failed_lap_not_an_exception(
 
 
 def test_measured_telemetry_is_compared_per_event(laps: list[Path], tmp_path: Path) -> None:
-    from sessions.lever import read_lever
+    from bbw.sessions.io.lever import read_lever
 
     ref = read_lever(laps[1])
     _, p_ref = resample(ref, PRESSURE_RATE_HZ)
@@ -281,7 +281,7 @@ def test_measured_telemetry_is_compared_per_event(laps: list[Path], tmp_path: Pa
 
 
 def test_compare_measured_without_a_column_reports_none(laps: list[Path]) -> None:
-    from sessions.lever import read_lever
+    from bbw.sessions.io.lever import read_lever
 
     _, p_ref = resample(read_lever(laps[0]), PRESSURE_RATE_HZ)
     run = run_reference(p_ref, source="x")
@@ -381,7 +381,7 @@ def test_summarize_per_grid_point_worst_events_and_failures(
 
 def test_lever_reference_from_window_is_valid(laps: list[Path]) -> None:
     """The test laps themselves: 10 s at 500 Hz from 0 s."""
-    from sessions.lever import read_lever
+    from bbw.sessions.io.lever import read_lever
 
     ref = read_lever(laps[0])
     assert isinstance(ref, LeverReference)

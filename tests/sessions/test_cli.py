@@ -10,12 +10,13 @@ from pathlib import Path
 import pytest
 from mcap.reader import make_reader
 
-from sessions.cli import main
+from bbw.sessions.cli.main import main
 
 
 def _bbw(*args: str) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
-        [sys.executable, "-m", "sessions.cli", *args], capture_output=True, text=True, timeout=300
+        [sys.executable, "-m", "bbw.sessions.cli.main", *args],
+        capture_output=True, text=True, timeout=300,
     )
 
 

@@ -1,8 +1,8 @@
 """``bbw compare``: one table (or JSON list) with every strategy on the same reference;
 bad usage exits with 2 and one line on stderr before anything runs.
 
-Driven through a parser of our own with :func:`sessions.compare_cli.add_parser`, as
-``sessions.cli`` wires it.
+Driven through a parser of our own with :func:`bbw.sessions.cli.compare.add_parser`, as
+``bbw.sessions.cli.main`` wires it.
 """
 
 from __future__ import annotations
@@ -13,8 +13,8 @@ import json
 import numpy as np
 import pytest
 
-from core.telemetry import COLUMN_INDEX, COLUMNS, Telemetry
-from sessions.compare_cli import STRATEGIES, add_parser, compare, rest_kpis
+from bbw.core.telemetry import COLUMN_INDEX, COLUMNS, Telemetry
+from bbw.sessions.cli.compare import STRATEGIES, add_parser, compare, rest_kpis
 
 
 def _bbw(argv: list[str]) -> int:

@@ -13,11 +13,11 @@ import json
 import numpy as np
 import pytest
 
-from core.params import FAULT_KINDS
-from core.supervisor import FAULT_BITS, fault_intervals, fault_label, fault_mask
-from sessions.cli import main
-from sessions.fault_report import BOUNDS, fault_table, format_fault_table
-from sessions.runner import run_scenario
+from bbw.core.params import FAULT_KINDS
+from bbw.core.supervisor import FAULT_BITS, fault_intervals, fault_label, fault_mask
+from bbw.sessions.cli.main import main
+from bbw.sessions.fault_report import BOUNDS, fault_table, format_fault_table
+from bbw.sessions.runner import run_scenario
 
 # A drift starts at zero: it can only be seen once its offset passes the force-balance
 # tolerance (2 bar + 15 % of the pressure + the model's uncertainty in motion), which at

@@ -2,7 +2,7 @@
 puts each figure and the paper's claims beside our numbers.
 
 One full run (all eleven figures, ~10 s) is shared by the module; driven through a
-parser of our own with :func:`sessions.figures_cli.add_parser`, as ``sessions.cli``
+parser of our own with :func:`bbw.sessions.cli.figures.add_parser`, as ``bbw.sessions.cli.main``
 wires it.
 """
 
@@ -17,11 +17,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from PIL import Image
 
-from sessions.figures import FIGURES
-from sessions.figures_cli import add_parser, make_figures
-
-Image = pytest.importorskip("PIL.Image")
+from bbw.sessions.cli.figures import add_parser, make_figures
+from bbw.sessions.figures import FIGURES
 
 _PAPER_NUMBER = {"fig02": "2", "fig04": "4", "fig05": "5", "fig06": "6", "fig10": "10",
                  "fig11": "11", "fig12": "12", "fig13": "13", "fig14": "14", "fig15": "15",

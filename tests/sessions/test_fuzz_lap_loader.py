@@ -9,12 +9,12 @@ sizes and zstd frame content sizes, truncation, insertion and deletion of byte r
 splices of two files, duplicated byte ranges and records, appended garbage, and
 (in the unchunked file) Message records re-framed around odd JSON or deep nesting.
 
-Each mutated file goes to :func:`sessions.lever.read_lever` (``salvage=False`` and
-``True``) and to :func:`server.worker.inspect_lap` (what ``POST /laps`` runs). The
+Each mutated file goes to :func:`bbw.sessions.io.lever.read_lever` (``salvage=False`` and
+``True``) and to :func:`bbw.server.worker.inspect_lap` (what ``POST /laps`` runs). The
 contract (``read_lever``'s docstring):
 
-- a rejection is a :class:`~sessions.errors.LeverFileError` (or its subclass
-  :class:`~sessions.errors.TruncatedFileError`) whose message is one line naming the
+- a rejection is a :class:`~bbw.sessions.errors.LeverFileError` (or its subclass
+  :class:`~bbw.sessions.errors.TruncatedFileError`) whose message is one line naming the
   file; nothing else (``struct.error``, ``KeyError``, ``UnicodeDecodeError``, zstd or
   lz4 errors, ``RecursionError``, ``MemoryError``...) may escape;
 - a read gives at least two finite samples, time strictly increasing, at least 50 Hz,
@@ -47,9 +47,9 @@ from hypothesis import strategies as st
 from mcap.opcode import Opcode
 from mcap.writer import CompressionType, Writer
 
-import server.worker
-from sessions.errors import LeverFileError, TruncatedFileError
-from sessions.lever import (
+import bbw.server.worker
+from bbw.sessions.errors import LeverFileError, TruncatedFileError
+from bbw.sessions.io.lever import (
     LAP_METADATA_NAME,
     LEVER_SCHEMA_NAME,
     LEVER_TOPIC,
@@ -60,7 +60,10 @@ from sessions.lever import (
     write_lever_csv,
     write_lever_mcap,
 )
-from sessions.mcap_scan import MCAP_MAGIC
+from bbw.sessions.io.mcap_scan import MCAP_MAGIC
+
+#: long-running: `make test-slow` (and CI) runs it, not the quick `make test`
+pytestmark = pytest.mark.slow
 
 #: Mutated files per valid file (7 of them): 4200 in all.
 EXAMPLES_PER_BASE = 600
@@ -319,7 +322,7 @@ def _check_file(path: Path, raw: bytes) -> bool:
         assert salvaged is not None and not salvaged.salvaged
         np.testing.assert_array_equal(salvaged.t_s, strict.t_s)
         np.testing.assert_array_equal(salvaged.p_ref_bar, strict.p_ref_bar)
-    info = server.worker.inspect_lap(str(path))
+    info = bbw.server.worker.inspect_lap(str(path))
     assert info["ok"] == (strict is not None), info
     if not info["ok"]:
         assert isinstance(info["error"], str) and info["error"], info
@@ -394,7 +397,7 @@ def test_mutated_lever_files_are_read_or_rejected_as_documented(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     # inspect_lap would renice this process and start a parent watchdog: a pool's job
-    monkeypatch.setattr(server.worker, "init_worker", lambda: None)
+    monkeypatch.setattr(bbw.server.worker, "init_worker", lambda: None)
     files = _valid_files(tmp_path)
     log = FuzzLog()
     with _bounded_memory(MEMORY_HEADROOM_BYTES):

@@ -7,9 +7,9 @@ import math
 import numpy as np
 import pytest
 
-from sessions import circuit, lapgen
-from sessions.circuit import BikeLimits, load_track, parse_track, speed_profile, track_names
-from sessions.lapgen import (
+from bbw.sessions import circuit, lapgen
+from bbw.sessions.circuit import BikeLimits, load_track, parse_track, speed_profile, track_names
+from bbw.sessions.lapgen import (
     HARD_PEAK_NOMINAL_BAR,
     LapTrace,
     Rider,

@@ -18,10 +18,15 @@ from mcap.opcode import Opcode
 from mcap.reader import NonSeekingReader, make_reader
 from mcap.writer import CompressionType, Writer
 
-import sessions.lever as lever_module
-from sessions import mcap_scan
-from sessions.errors import LeverFileError, SessionsError, TelemetryFileError, TruncatedFileError
-from sessions.lever import (
+import bbw.sessions.io.lever as lever_module
+from bbw.sessions.errors import (
+    LeverFileError,
+    SessionsError,
+    TelemetryFileError,
+    TruncatedFileError,
+)
+from bbw.sessions.io import mcap_scan
+from bbw.sessions.io.lever import (
     LeverReference,
     read_lever,
     resample,

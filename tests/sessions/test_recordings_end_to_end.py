@@ -9,12 +9,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sessions.circuit import load_track
-from sessions.cli import main
-from sessions.lapgen import generate_stint, riders
-from sessions.lever import write_lever_mcap
-from sessions.rerun_viewer import rerun_executable
-from sessions.telemetry_mcap import read_telemetry_mcap
+from bbw.sessions.circuit import load_track
+from bbw.sessions.cli.main import main
+from bbw.sessions.io.lever import write_lever_mcap
+from bbw.sessions.io.rerun_viewer import rerun_executable
+from bbw.sessions.io.telemetry_mcap import read_telemetry_mcap
+from bbw.sessions.lapgen import generate_stint, riders
 from tests.sessions.test_rerun_output import read_store, scalars
 
 CONTRACT_ENTITIES = {

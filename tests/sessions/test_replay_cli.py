@@ -1,7 +1,7 @@
 """``bbw replay`` end to end: real lap files, a real process pool, a real LocalCluster.
 
-The command is driven through a parser built here with :func:`sessions.replay_cli.add_parser`
-(the same call ``sessions.cli.build_parser`` makes), so these tests do not depend on the
+The command is driven through a parser built here with :func:`bbw.sessions.cli.replay.add_parser`
+(the same call ``bbw.sessions.cli.main.build_parser`` makes), so these tests do not depend on the
 wiring of the ``bbw`` entry point.
 """
 
@@ -17,10 +17,10 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from sessions.circuit import load_track
-from sessions.lapgen import generate_stint, riders
-from sessions.lever import write_lever_mcap
-from sessions.replay_cli import ProgressBar, add_parser, collect_inputs, output_name
+from bbw.sessions.circuit import load_track
+from bbw.sessions.cli.replay import ProgressBar, add_parser, collect_inputs, output_name
+from bbw.sessions.io.lever import write_lever_mcap
+from bbw.sessions.lapgen import generate_stint, riders
 
 WINDOW_S = 10.0
 EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2

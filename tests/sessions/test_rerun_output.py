@@ -1,4 +1,4 @@
-"""Tests of :mod:`sessions.rerun_output` against the real rerun SDK and CLI (no mocks).
+"""Tests of :mod:`bbw.sessions.io.rerun_output` against the real rerun SDK and CLI (no mocks).
 
 Files are read back with :class:`rerun.chunk.RrdReader` (rerun-sdk 0.41 has no
 ``rerun.dataframe``). Rerun stores ``Scalars`` as float64, so values come back bit for
@@ -24,10 +24,17 @@ import rerun as rr
 import rerun.blueprint as rrb
 from rerun.chunk import RrdReader
 
-import sessions.rerun_output as ro
-from core.telemetry import COLUMN_INDEX, COLUMNS, ZONE_DEAD, ZONE_OPERATIVE, BrakingEvent, Telemetry
-from sessions.rerun_output import LiveRecording, build_blueprint, write_rrd
-from sessions.rerun_viewer import grpc_url, spawn_viewer_command, web_viewer_url
+import bbw.sessions.io.rerun_output as ro
+from bbw.core.telemetry import (
+    COLUMN_INDEX,
+    COLUMNS,
+    ZONE_DEAD,
+    ZONE_OPERATIVE,
+    BrakingEvent,
+    Telemetry,
+)
+from bbw.sessions.io.rerun_output import LiveRecording, build_blueprint, write_rrd
+from bbw.sessions.io.rerun_viewer import grpc_url, spawn_viewer_command, web_viewer_url
 
 RERUN = Path(sys.executable).with_name("rerun")
 

@@ -1,4 +1,4 @@
-"""``bbw analyze robustness``: the sampler, the classification (:mod:`sessions.boundedness`),
+"""``bbw analyze robustness``: the sampler, the classification (:mod:`bbw.sessions.boundedness`),
 the certificates' sector and a small campaign end to end through the CLI on a real
 process pool.
 
@@ -19,13 +19,13 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-import sessions.boundedness as bnd
-import sessions.robustness as rob
-from core.params import Params, with_overrides
-from core.telemetry import COLUMN_INDEX, COLUMNS, Telemetry
-from sessions.analyze_cli import add_parser
-from sessions.replay_cli import ProgressBar
-from sessions.scenarios import get_scenario
+import bbw.sessions.boundedness as bnd
+import bbw.sessions.robustness as rob
+from bbw.core.params import Params, with_overrides
+from bbw.core.telemetry import COLUMN_INDEX, COLUMNS, Telemetry
+from bbw.sessions.cli.analyze import add_parser
+from bbw.sessions.cli.replay import ProgressBar
+from bbw.sessions.scenarios import get_scenario
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
 RATE_HZ = 200.0

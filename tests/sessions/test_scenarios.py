@@ -2,7 +2,7 @@
 
 The limits are the racing specification; the physical floor they sit above is the
 open-loop time-optimal response of this plant at 10 A (about 17 ms 10-90 % on 5->10 bar
-and 43 ms to 0.5 bar from rest, DESIGN.md §3).
+and 43 ms to 0.5 bar from rest, docs/design.md §3).
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ import math
 import numpy as np
 import pytest
 
-from sessions.runner import run_scenario
+from bbw.sessions.runner import run_scenario
 
 NOMINAL_INERTIA = 1.37e-5
 NOMINAL_TORQUE = 0.0168

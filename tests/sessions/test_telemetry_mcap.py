@@ -15,13 +15,20 @@ import numpy as np
 import pytest
 from mcap.reader import NonSeekingReader, make_reader
 
-import sessions.telemetry_mcap as telemetry_module
-from core.supervisor import FAULT_MAP, FAULT_PRESSURE, fault_mask
-from core.telemetry import COLUMN_INDEX, COLUMNS, ZONE_DEAD, ZONE_OPERATIVE, BrakingEvent, Telemetry
-from sessions.errors import TelemetryFileError
-from sessions.mcap_scan import scan_mcap
-from sessions.message_schemas import OPTIONAL_TELEMETRY_FIELDS
-from sessions.telemetry_mcap import (
+import bbw.sessions.io.telemetry_mcap as telemetry_module
+from bbw.core.supervisor import FAULT_MAP, FAULT_PRESSURE, fault_mask
+from bbw.core.telemetry import (
+    COLUMN_INDEX,
+    COLUMNS,
+    ZONE_DEAD,
+    ZONE_OPERATIVE,
+    BrakingEvent,
+    Telemetry,
+)
+from bbw.sessions.errors import TelemetryFileError
+from bbw.sessions.io.mcap_scan import scan_mcap
+from bbw.sessions.io.message_schemas import OPTIONAL_TELEMETRY_FIELDS
+from bbw.sessions.io.telemetry_mcap import (
     TELEMETRY_FIELDS,
     TELEMETRY_TOPIC,
     encode_json_rows,
@@ -143,7 +150,7 @@ def test_round_trip(tmp_path: Path, real_data: bool) -> None:
 
 
 def test_files_from_before_the_fault_fields_stay_readable(tmp_path: Path) -> None:
-    """DESIGN §4.4 extended compatibly: a file without the supervisor's fields reads,
+    """docs/design.md §4.4 extended compatibly: a file without the supervisor's fields reads,
     with them as NaN and "none"."""
     telemetry = _telemetry()
     path = tmp_path / "old.mcap"
@@ -381,7 +388,7 @@ def test_no_raw_exception_escapes(session_file: Path, tmp_path: Path) -> None:
 
 
 def test_lever_file_is_not_a_session(tmp_path: Path) -> None:
-    from sessions.lever import write_lever_mcap
+    from bbw.sessions.io.lever import write_lever_mcap
 
     path = tmp_path / "lap.mcap"
     write_lever_mcap(path, np.arange(100) / 100.0, np.ones(100))
@@ -390,7 +397,7 @@ def test_lever_file_is_not_a_session(tmp_path: Path) -> None:
 
 
 def test_missing_session_metadata(tmp_path: Path) -> None:
-    from sessions.lever import write_lever_mcap
+    from bbw.sessions.io.lever import write_lever_mcap
 
     path = tmp_path / "measured.mcap"
     telemetry = _telemetry(100)

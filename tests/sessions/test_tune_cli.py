@@ -6,7 +6,7 @@ deterministic runs that ``bbw run step|sweep --params FILE`` makes (seed 0 of th
 multisine), so the check here is ``bandwidth >= 15 Hz`` and ``overshoot <= 1 %``
 exactly; on other multisine realisations the bandwidth estimate moves by about +-5 %,
 which the tuner's 5 % headroom absorbs. Driven through a parser of our own with
-:func:`sessions.tune_cli.add_parser`, as ``sessions.cli`` wires it; the searches use a
+:func:`bbw.sessions.cli.tune.add_parser`, as ``bbw.sessions.cli.main`` wires it; the searches use a
 reduced ``--max-simulations``.
 """
 
@@ -19,8 +19,8 @@ from pathlib import Path
 
 import pytest
 
-from sessions.cli import main as bbw_main
-from sessions.tune_cli import STEP_KEYS, add_parser
+from bbw.sessions.cli.main import main as bbw_main
+from bbw.sessions.cli.tune import STEP_KEYS, add_parser
 
 
 def _bbw(argv: list[str]) -> int:
@@ -67,7 +67,7 @@ def test_the_file_replays_through_bbw_run_and_meets_the_target(
 
 
 def test_the_set_is_a_rest_api_body(tuned_file: tuple[Path, dict]) -> None:
-    schemas = pytest.importorskip("server.schemas")
+    from bbw.server import schemas
     _, doc = tuned_file
     body = schemas.ParametersUpdate.model_validate({"set": doc["set"]})
     assert schemas.overrides_of(body.set) == doc["set"]

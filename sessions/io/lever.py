@@ -1,4 +1,4 @@
-"""Lever-reference files (DESIGN §4.3): the brake-pressure request that a replay follows.
+"""Lever-reference files (docs/design.md §4.3): the brake-pressure request that a replay follows.
 
 A lever reference is MCAP (topic ``/bbw/lever``, message encoding ``json``, schema
 ``bbw.LeverReference``, one ``{"t_s", "p_ref_bar"}`` message per sample, optional
@@ -9,7 +9,7 @@ content (the MCAP magic bytes), not by the file name.
 MCAP is read in one pass with the mcap stream reader, validating every chunk CRC and the
 data-section CRC (the seeking reader checks neither the data-section CRC nor, in files
 without a summary, the chunk CRCs). A file that breaks part-way raises
-:class:`~sessions.errors.TruncatedFileError` naming the byte offset and the number of
+:class:`~bbw.sessions.errors.TruncatedFileError` naming the byte offset and the number of
 readable samples; ``salvage=True`` returns that readable prefix instead, including the
 complete messages of a chunk cut short by the end of the file (those cannot be CRC
 checked: their chunk's CRC covers the lost part too).
@@ -27,9 +27,9 @@ import numpy as np
 from mcap.records import Channel, Message
 from mcap.writer import Writer
 
-from sessions.errors import LeverFileError, TruncatedFileError
-from sessions.mcap_scan import MCAP_MAGIC, McapScan, scan_mcap
-from sessions.telemetry_mcap import (
+from bbw.sessions.errors import LeverFileError, TruncatedFileError
+from bbw.sessions.io.mcap_scan import MCAP_MAGIC, McapScan, scan_mcap
+from bbw.sessions.io.telemetry_mcap import (
     FLOAT_FORMAT,
     TELEMETRY_TOPIC,
     encode_json_rows,
@@ -370,7 +370,7 @@ def read_lever(path: PathLike, *, salvage: bool = False) -> LeverReference:
         samples (and ``salvage`` is False, or fewer than two samples are readable): cut
         short, or a record there is corrupt (a CRC mismatch, a chunk that does not
         decompress, decompresses to another size than it declares or declares more than
-        :data:`sessions.mcap_scan.MAX_CHUNK_BYTES`, a record that does not parse). The
+        :data:`bbw.sessions.io.mcap_scan.MAX_CHUNK_BYTES`, a record that does not parse). The
         reason says which.
     LeverFileError
         Anything else: unreadable or empty file, no ``/bbw/lever`` channel, a message
@@ -382,7 +382,7 @@ def read_lever(path: PathLike, *, salvage: bool = False) -> LeverReference:
     -----
     No other exception escapes for any content of the file, and what a damaged size
     field declares is never allocated: memory is bounded by the file's size and
-    :data:`~sessions.mcap_scan.MAX_CHUNK_BYTES` per chunk
+    :data:`~bbw.sessions.io.mcap_scan.MAX_CHUNK_BYTES` per chunk
     (``tests/sessions/test_fuzz_lap_loader.py`` checks both).
     """
     try:
@@ -469,7 +469,7 @@ def write_lever_mcap(
     t_s, p_ref_bar : array_like
         Sample times [s] (>= 0, they become integer-nanosecond log times) and requested
         pressures [bar]; they must pass the checks of :func:`read_lever`. Floats are
-        written with :data:`sessions.telemetry_mcap.FLOAT_FORMAT` (12 significant digits).
+        written with :data:`bbw.sessions.io.telemetry_mcap.FLOAT_FORMAT` (12 significant digits).
     metadata : dict of str to str, optional
         The ``bbw.lap`` metadata record (``track``, ``lap``, ``rider``, ``date``);
         values are stored as strings.
@@ -501,7 +501,7 @@ def write_lever_mcap(
 def write_lever_csv(path: PathLike, t_s: np.ndarray, p_ref_bar: np.ndarray) -> None:
     """Write a lever reference as CSV with the header ``t_s,p_ref_bar``.
 
-    Values are written with :data:`sessions.telemetry_mcap.FLOAT_FORMAT` (12 significant
+    Values are written with :data:`bbw.sessions.io.telemetry_mcap.FLOAT_FORMAT` (12 significant
     digits). Raises :class:`LeverFileError` if the samples fail the checks of
     :func:`read_lever` (nothing is written then).
     """

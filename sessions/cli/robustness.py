@@ -1,5 +1,5 @@
 """``bbw analyze robustness``: the Monte-Carlo robustness campaign of
-:mod:`sessions.robustness` on the batch engine.
+:mod:`bbw.sessions.robustness` on the batch engine.
 
 ``bbw analyze robustness [--plants N] [--seed N] [--scenario NAME]... [--workers N]
 [--scheduler tcp://HOST:PORT] [--dask] [--out DIR] [--worst K] [--set NAME=VALUE]...
@@ -7,7 +7,7 @@
 
 Draws ``N`` plants (default 1000) and runs every ``--scenario`` (default
 ``sharp-braking`` and ``adaptation``) on each, one job per run through
-:func:`sessions.batch.run_batch` (a local pool, a Dask ``LocalCluster`` with ``--dask``
+:func:`bbw.sessions.batch.run_batch` (a local pool, a Dask ``LocalCluster`` with ``--dask``
 or a running scheduler). ``--set`` changes the base tree the spreads start from (the
 map and ``K_damp`` are scaled from it; the lag, play and current limit are drawn and
 cannot be set). Per scenario it reports the runs inside and outside the sector the
@@ -18,7 +18,7 @@ in the ``bbw.session`` metadata). A progress bar shows on a terminal.
 
 Exit status 0 when every job ran and every run inside the sampled certificate is
 bounded, 1 otherwise, 2 on bad usage (one line on stderr naming the option).
-Registered under ``bbw analyze`` by :func:`sessions.analyze_cli.add_parser`.
+Registered under ``bbw analyze`` by :func:`bbw.sessions.cli.analyze.add_parser`.
 """
 
 from __future__ import annotations
@@ -33,14 +33,15 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import sessions.boundedness as bnd
-import sessions.cli as bbw_cli  # a module reference: works while sessions.cli is importing
-import sessions.robustness as rob
-from core.errors import ParameterError
-from core.params import Params, PlantParams, with_overrides
-from sessions.batch import LapJob, run_batch
-from sessions.replay_cli import ProgressBar, batch_mode, check_mode
-from sessions.scenarios import SCENARIOS, scenario_names
+import bbw.sessions.boundedness as bnd
+import bbw.sessions.robustness as rob
+from bbw.core.errors import ParameterError
+from bbw.core.params import Params, PlantParams, with_overrides
+from bbw.sessions.batch import LapJob, run_batch
+from bbw.sessions.cli import common as bbw_cli
+from bbw.sessions.cli.replay import ProgressBar, batch_mode, check_mode
+from bbw.sessions.io.json_safe import dumps
+from bbw.sessions.scenarios import SCENARIOS, scenario_names
 
 __all__ = ["Plan", "add_parser", "campaign_document", "campaign_text", "cmd_robustness",
            "plan_campaign", "session_name"]
@@ -119,7 +120,7 @@ def _base(overrides: dict[str, str]) -> Params:
 
 
 def plan_campaign(args: argparse.Namespace) -> Plan:
-    """The checked plan of the command; :class:`sessions.cli.UsageError` on bad usage."""
+    """The checked plan of the command; :class:`bbw.sessions.cli.main.UsageError` on bad usage."""
     check_mode(args)
     workers = (
         None if args.workers is None else bbw_cli.parse_int("--workers", args.workers, minimum=1)
@@ -183,10 +184,10 @@ def _save_worst(
 
 def campaign_document(plan: Plan, records: list[rob.RunRecord], worst: dict[str, list],
                       failures: list[dict[str, Any]], elapsed_s: float) -> dict[str, Any]:
-    """The ``--json`` document: per scenario :func:`sessions.robustness.scenario_summary`,
+    """The ``--json`` document: per scenario :func:`bbw.sessions.robustness.scenario_summary`,
     the ``worst`` runs and every run inside the sampled certificate that is not bounded
     (``unbounded_inside``, which the target wants empty), as
-    :meth:`sessions.robustness.RunRecord.as_dict`."""
+    :meth:`bbw.sessions.robustness.RunRecord.as_dict`."""
     scenarios = {}
     for name in plan.scenarios:
         mine = [r for r in records if r.scenario == name]
@@ -354,5 +355,5 @@ def cmd_robustness(args: argparse.Namespace) -> int:
         print(f"bbw: error: cannot run the campaign: {exc}", file=sys.stderr)
         return bbw_cli.EXIT_FAILED
     doc = campaign_document(plan, records, worst, failures, elapsed_s)
-    print(bbw_cli.dumps(doc) if args.json else campaign_text(doc))
+    print(dumps(doc) if args.json else campaign_text(doc))
     return bbw_cli.EXIT_OK if doc["target_met"] else bbw_cli.EXIT_FAILED

@@ -1,5 +1,5 @@
-"""``bbw analyze``: the paper's stability analysis and identification (DESIGN §4.6), and
-the robustness campaign (``bbw analyze robustness``, :mod:`sessions.robustness_cli`).
+"""``bbw analyze``: the paper's stability analysis and identification (docs/design.md §4.6), and
+the robustness campaign (``bbw analyze robustness``, :mod:`bbw.sessions.cli.robustness`).
 
 ``bbw analyze stability [--mode continuous|sampled] [--sector LO HI] [--monte-carlo N]
 [--hold interpolate|zoh] [--seed N] [--set NAME=VALUE]... [--json]``
@@ -22,7 +22,7 @@ the robustness campaign (``bbw analyze robustness``, :mod:`sessions.robustness_c
 Bad usage (a sector with ``LO >= HI``, a negative factor, an unknown part, a log that
 lacks a needed column or cannot be read) prints one line on stderr and exits with 2.
 
-Wired into the ``bbw`` parser by ``sessions.cli`` through :func:`add_parser`.
+Wired into the ``bbw`` parser by ``bbw.sessions.cli.main`` through :func:`add_parser`.
 """
 
 from __future__ import annotations
@@ -35,15 +35,16 @@ from typing import Any
 
 import numpy as np
 
-import core.id_experiments as exps
-import core.identification as ident
-import core.stability as stab
-import sessions.cli as bbw_cli  # a module reference: works while sessions.cli is importing
-import sessions.faults_cli as faults_cli
-import sessions.robustness_cli as robustness_cli
-from core.errors import ParameterError
-from core.params import Params, with_overrides
-from sessions.errors import SessionsError
+import bbw.core.analysis.experiments as exps
+import bbw.core.analysis.identification as ident
+import bbw.core.analysis.stability as stab
+import bbw.sessions.cli.faults as faults_cli
+import bbw.sessions.cli.robustness as robustness_cli
+from bbw.core.errors import ParameterError
+from bbw.core.params import Params, with_overrides
+from bbw.sessions.cli import common as bbw_cli
+from bbw.sessions.errors import SessionsError
+from bbw.sessions.io.json_safe import dumps
 
 __all__ = [
     "IDENTIFY_PARTS", "LogColumnsError", "add_parser", "cmd_identify", "cmd_stability",
@@ -255,7 +256,7 @@ def cmd_stability(args: argparse.Namespace) -> int:
                                  monte_carlo_runs=runs, hold=args.hold, seed=seed)
     except (bbw_cli.UsageError, ParameterError, stab.StabilityError) as exc:
         return _usage(str(exc))
-    print(bbw_cli.dumps(doc) if args.json else _stability_text(doc))
+    print(dumps(doc) if args.json else _stability_text(doc))
     return bbw_cli.EXIT_OK
 
 
@@ -266,13 +267,13 @@ def load_log_columns(path: Path) -> tuple[dict[str, np.ndarray], dict[str, Any]]
     """Numeric columns of the measured telemetry in ``path`` and the session's flat
     parameters (empty for a lever file).
 
-    A session telemetry file (:func:`sessions.telemetry_mcap.read_telemetry_mcap`) is
+    A session telemetry file (:func:`bbw.sessions.io.telemetry_mcap.read_telemetry_mcap`) is
     tried first, then a lever file carrying measured ``/bbw/telemetry``
-    (:func:`sessions.lever.read_lever`), which may hold any subset of the columns.
+    (:func:`bbw.sessions.io.lever.read_lever`), which may hold any subset of the columns.
     """
-    from sessions.errors import LeverFileError, TelemetryFileError
-    from sessions.lever import read_lever
-    from sessions.telemetry_mcap import read_telemetry_mcap
+    from bbw.sessions.errors import LeverFileError, TelemetryFileError
+    from bbw.sessions.io.lever import read_lever
+    from bbw.sessions.io.telemetry_mcap import read_telemetry_mcap
 
     try:
         tf = read_telemetry_mcap(path)
@@ -607,7 +608,7 @@ def _identify_text(doc: dict[str, Any]) -> str:
 
 def cmd_identify(args: argparse.Namespace) -> int:
     """``bbw analyze identify``."""
-    from sessions.errors import LeverFileError, TelemetryFileError
+    from bbw.sessions.errors import LeverFileError, TelemetryFileError
 
     try:
         if args.part not in IDENTIFY_PARTS:
@@ -624,6 +625,6 @@ def cmd_identify(args: argparse.Namespace) -> int:
     except (bbw_cli.UsageError, ParameterError, ident.IdentificationError, LogColumnsError,
             TelemetryFileError, LeverFileError) as exc:
         return _usage(str(exc))
-    print(bbw_cli.dumps(doc) if args.json else _identify_text(doc))
+    print(dumps(doc) if args.json else _identify_text(doc))
     return bbw_cli.EXIT_OK
 

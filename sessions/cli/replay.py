@@ -1,4 +1,4 @@
-"""``bbw replay``: replay logged laps in parallel (DESIGN §4.6).
+"""``bbw replay``: replay logged laps in parallel (docs/design.md §4.6).
 
 ``bbw replay FILE|DIR... [--out DIR] [--workers N] [--scheduler tcp://HOST:PORT] [--dask]
 [--grid NAME=v1,v2,...]... [--set NAME=VALUE]... [--salvage] [--json]``
@@ -9,7 +9,7 @@ once per grid point (the cartesian product of the ``--grid`` values, on top of t
 first (parameter names and values, inputs, output names): bad usage exits with 2 and
 starts nothing. A bad input fails alone (exit 1) and the others are still replayed.
 
-Wired into the ``bbw`` parser by ``sessions.cli`` through :func:`add_parser`.
+Wired into the ``bbw`` parser by ``bbw.sessions.cli.main`` through :func:`add_parser`.
 """
 
 from __future__ import annotations
@@ -23,10 +23,9 @@ import time
 from pathlib import Path
 from typing import IO, Any
 
-import sessions.cli as bbw_cli  # a module reference: works while sessions.cli is importing
-from core.errors import ParameterError
-from core.params import Params, with_overrides
-from sessions.batch import (
+from bbw.core.errors import ParameterError
+from bbw.core.params import Params, with_overrides
+from bbw.sessions.batch import (
     RUN_KPIS,
     LapJob,
     LapOutcome,
@@ -35,6 +34,8 @@ from sessions.batch import (
     run_batch,
     summarize,
 )
+from bbw.sessions.cli import common as bbw_cli
+from bbw.sessions.io.json_safe import dumps
 
 __all__ = [
     "ProgressBar", "add_parser", "batch_mode", "check_mode", "collect_inputs", "output_name",
@@ -96,7 +97,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
 def parse_grid(items: list[str]) -> dict[str, list[str]]:
     """``["plant.x_dz_mm=2,2.2"]`` -> ``{"plant.x_dz_mm": ["2", "2.2"]}``.
 
-    Raises :class:`sessions.cli.UsageError` for a malformed item, an empty value or a
+    Raises :class:`bbw.sessions.cli.main.UsageError` for a malformed item, an empty value or a
     name given twice.
     """
     grid: dict[str, list[str]] = {}
@@ -154,7 +155,7 @@ def _check_parameters(overrides: dict[str, str], grid: dict[str, list[str]]) -> 
 
 
 def check_mode(args: argparse.Namespace) -> None:
-    """:class:`sessions.cli.UsageError` for ``--scheduler`` with ``--dask`` or
+    """:class:`bbw.sessions.cli.main.UsageError` for ``--scheduler`` with ``--dask`` or
     ``--workers``, or a scheduler address that is not ``tcp://HOST:PORT``."""
     if args.scheduler is not None:
         if args.dask:
@@ -268,7 +269,7 @@ class ProgressBar:
         self.stream.flush()
 
     def __call__(self, done: int, total: int, outcome: LapOutcome) -> None:
-        """The :func:`sessions.batch.run_batch` progress callback."""
+        """The :func:`bbw.sessions.batch.run_batch` progress callback."""
         self.total = total
         self.failed += 0 if outcome.ok else 1
         self.draw(done)
@@ -383,7 +384,7 @@ def summary_text(outcomes: list[LapOutcome], elapsed_s: float, out_dir: Path | N
 
 
 def batch_mode(*, workers: int | None, scheduler: str | None, dask: bool) -> dict[str, Any]:
-    """The keyword arguments of :func:`sessions.batch.run_batch` for ``--workers``,
+    """The keyword arguments of :func:`bbw.sessions.batch.run_batch` for ``--workers``,
     ``--scheduler`` and ``--dask`` (checked by :func:`check_mode`)."""
     if scheduler is not None:
         return {"scheduler": scheduler}
@@ -401,8 +402,8 @@ def _write_recording(outcomes: list[LapOutcome], *, rrd: Path | None, url: str |
     import dataclasses
     import uuid
 
-    from core.telemetry import BrakingEvent, Telemetry
-    from sessions.rerun_output import write_laps_rrd
+    from bbw.core.telemetry import BrakingEvent, Telemetry
+    from bbw.sessions.io.rerun_output import write_laps_rrd
 
     keys = {f.name for f in dataclasses.fields(BrakingEvent)}
     laps = []
@@ -441,7 +442,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
             _error(f"cannot write the Rerun recording: {exc}")
             return bbw_cli.EXIT_FAILED
     if args.json:
-        print(bbw_cli.dumps([_document(o) for o in outcomes]))
+        print(dumps([_document(o) for o in outcomes]))
     else:
         out_dir = args.out.expanduser().absolute() if args.out is not None else None
         print(summary_text(outcomes, elapsed_s, out_dir))

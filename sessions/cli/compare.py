@@ -3,7 +3,7 @@
 ``bbw compare SCENARIO [--set NAME=VALUE]... [--json]``
 
 Runs ``SCENARIO`` once per ``controller.strategy`` (the paper's ``adaptive-cascade`` and
-the baselines it argues against, see :mod:`core.baselines`) with the same ``--set``
+the baselines it argues against, see :mod:`bbw.core.baselines`) with the same ``--set``
 overrides, and prints per strategy:
 
 - ``mse_bar2``: mean squared pressure error over the braking events, bar^2;
@@ -22,7 +22,7 @@ The rest figures are ``null`` (``-`` in the table) when the scenario never comes
 after its first event (``step`` holds the lever to the end). ``--json`` prints one list
 with a document per strategy. Exit status 0, 1 when a run failed, 2 on bad usage.
 
-Wired into the ``bbw`` parser by ``sessions.cli`` through :func:`add_parser`.
+Wired into the ``bbw`` parser by ``bbw.sessions.cli.main`` through :func:`add_parser`.
 """
 
 from __future__ import annotations
@@ -34,13 +34,14 @@ from typing import Any
 
 import numpy as np
 
-import sessions.cli as bbw_cli  # a module reference: works while sessions.cli is importing
-from core.errors import CoreError, ParameterError
-from core.params import Params, with_overrides
-from core.telemetry import Telemetry
-from sessions.errors import SessionsError
-from sessions.runner import SessionResult, run_scenario
-from sessions.scenarios import UnknownScenarioError, get_scenario
+from bbw.core.errors import CoreError, ParameterError
+from bbw.core.params import Params, with_overrides
+from bbw.core.telemetry import Telemetry
+from bbw.sessions.cli import common as bbw_cli
+from bbw.sessions.errors import SessionsError
+from bbw.sessions.io.json_safe import dumps
+from bbw.sessions.runner import SessionResult, run_scenario
+from bbw.sessions.scenarios import UnknownScenarioError, get_scenario
 
 __all__ = ["STRATEGIES", "add_parser", "cmd_compare", "compare", "compare_table", "rest_kpis"]
 
@@ -144,9 +145,10 @@ def _check(scenario: str, overrides: dict[str, str]) -> None:
 def compare(scenario: str, overrides: dict[str, Any] | None = None) -> list[dict[str, Any]]:
     """Run ``scenario`` with every strategy of :data:`STRATEGIES`; one row each.
 
-    Raises :class:`sessions.scenarios.UnknownScenarioError`,
-    :class:`core.errors.ParameterError` or :class:`sessions.cli.UsageError` (an override
-    of ``controller.strategy``) before running anything.
+    Raises :class:`bbw.sessions.scenarios.UnknownScenarioError`,
+    :class:`bbw.core.errors.ParameterError` or
+    :class:`bbw.sessions.cli.common.UsageError` (an override of ``controller.strategy``)
+    before running anything.
     """
     overrides = dict(overrides or {})
     _check(scenario, overrides)
@@ -204,5 +206,5 @@ def cmd_compare(args: argparse.Namespace) -> int:
     except (CoreError, SessionsError, ValueError) as exc:
         print(f"bbw: error: {exc}", file=sys.stderr)
         return bbw_cli.EXIT_FAILED
-    print(bbw_cli.dumps(rows) if args.json else compare_table(rows))
+    print(dumps(rows) if args.json else compare_table(rows))
     return bbw_cli.EXIT_OK

@@ -2,10 +2,10 @@
 
 ``bbw analyze faults [--set NAME=VALUE]... [--json]``
 
-Prints the table of :func:`sessions.fault_report.fault_table` (Markdown, the README's)
+Prints the table of :func:`bbw.sessions.fault_report.fault_table` (Markdown, the README's)
 or, with ``--json``, ``{"bounds": {...}, "faults": [row, ...]}``. Exit status 0 when
 every fault meets every bound, 1 when one does not (the table says which), 2 on bad
-usage. Registered under ``bbw analyze`` by :func:`sessions.analyze_cli.add_parser`.
+usage. Registered under ``bbw analyze`` by :func:`bbw.sessions.cli.analyze.add_parser`.
 """
 
 from __future__ import annotations
@@ -14,10 +14,11 @@ import argparse
 import sys
 from typing import Any
 
-import sessions.cli as bbw_cli  # a module reference: works while sessions.cli is importing
-from core.errors import ParameterError
-from core.params import Params, with_overrides
-from sessions.fault_report import BOUNDS, fault_table, format_fault_table
+from bbw.core.errors import ParameterError
+from bbw.core.params import Params, with_overrides
+from bbw.sessions.cli import common as bbw_cli
+from bbw.sessions.fault_report import BOUNDS, fault_table, format_fault_table
+from bbw.sessions.io.json_safe import dumps
 
 __all__ = ["add_parser", "cmd_faults"]
 
@@ -46,7 +47,7 @@ def cmd_faults(args: argparse.Namespace) -> int:
         return bbw_cli.EXIT_USAGE
     rows = fault_table(overrides)
     if args.json:
-        print(bbw_cli.dumps({"bounds": BOUNDS, "faults": rows}))
+        print(dumps({"bounds": BOUNDS, "faults": rows}))
     else:
         print(format_fault_table(rows))
     failed = [r["kind"] for r in rows if not all(r["meets"].values())]

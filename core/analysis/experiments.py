@@ -2,19 +2,19 @@
 and the Monte-Carlo cross-check of the stability certificates (Section V).
 
 The two frequency-response experiments are compiled with numba and drive the kernel's
-plant (:func:`core.kernel._plant_substeps`: 10 kHz, current loop, play, hydraulic lag)
+plant (:func:`bbw.core.kernel._plant_substeps`: 10 kHz, current loop, play, hydraulic lag)
 from a loop of their own at 1 kHz, recording at 1 kHz:
 
 - :func:`current_position_experiment` (Fig. 4): a slow (~1 Hz) PI holds the working
   point and a multisine current is added as a load disturbance; records ``i``, ``x``;
 - :func:`position_pressure_experiment` (Fig. 6): the real position controller
-  (``position_step`` with :func:`core.simulation.kernel_config`'s coefficients) tracks
+  (``position_step`` with :func:`bbw.core.simulation.kernel_config`'s coefficients) tracks
   a multisine reference around the working point; records ``x_ref``, ``x``, ``p``.
 
 The multisines excite odd multiples of ``1/period_s`` with Schroeder phases: the
 quadratic map folds products of odd lines onto even ones, away from the estimate.
 :func:`ramp_experiment` is Fig. 2's current ramp and :func:`monte_carlo` runs the
-paper's closed loop through :func:`core.simulation.simulate`. All are pure functions of
+paper's closed loop through :func:`bbw.core.simulation.simulate`. All are pure functions of
 the parameters and the seed (sensor noise from the plant's ``position_noise_mm`` and
 ``pressure_noise_bar``); no I/O.
 """
@@ -29,11 +29,11 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from core.kernel import S_I, S_P, S_X, S_XH, STATE_SIZE, KernelConfig, _plant_substeps
-from core.params import Params, PlantParams
-from core.position_loop import POSITION_DT_S, position_step
-from core.pressure_map import map_slope_pa_per_m, static_pressure_pa
-from core.simulation import kernel_config
+from bbw.core.kernel import S_I, S_P, S_X, S_XH, STATE_SIZE, KernelConfig, _plant_substeps
+from bbw.core.params import Params, PlantParams
+from bbw.core.position_loop import POSITION_DT_S, position_step
+from bbw.core.pressure_map import map_slope_pa_per_m, static_pressure_pa
+from bbw.core.simulation import kernel_config
 
 __all__ = [
     "DEFAULT_WORKING_POINTS_MM",
@@ -382,13 +382,13 @@ def ramp_experiment(
     params: Params | None = None, *, peak_a: float | None = None, duration_s: float = 60.0
 ) -> dict[str, np.ndarray]:
     """The quasi-static current ramp of Fig. 2 in open loop: ``0 -> peak -> 0`` A over
-    ``duration_s`` (the ``ramp`` scenario), through :func:`core.simulation.simulate`.
+    ``duration_s`` (the ``ramp`` scenario), through :func:`bbw.core.simulation.simulate`.
 
     Returns the telemetry columns ``t_s, x_mm, p_bar, i_a`` at 200 Hz (with the plant's
     sensor noise, seeded by ``scenario.seed``). ``peak_a`` defaults to the smaller of
     10 A and the current limit.
     """
-    from core.simulation import PRESSURE_RATE_HZ, Inputs, simulate
+    from bbw.core.simulation import PRESSURE_RATE_HZ, Inputs, simulate
 
     params = params or Params()
     peak = min(10.0, params.plant.current_limit_a) if peak_a is None else float(peak_a)
@@ -538,7 +538,7 @@ def monte_carlo(
     settle_tolerance_pct: float = 3.0,
 ) -> MonteCarloResult:
     """Simulate the paper's loop over the mismatch grid: the Monte-Carlo cross-check of
-    :mod:`core.stability`.
+    :mod:`bbw.core.analysis.stability`.
 
     With ``grid``, first the 27 points of ``{lo, sqrt(lo hi), hi}^3`` and the 8 corners
     of ``certified_sector`` at the nominal plant; then ``n_runs`` draws of ``k1, k2, k3``
@@ -552,10 +552,10 @@ def monte_carlo(
     and, in the last ``settle_window_s`` of the hold, within
     ``max(settle_tolerance_bar, settle_tolerance_pct % of 10 bar)``.
     """
-    from core.metrics import step_metrics
-    from core.params import with_overrides
-    from core.simulation import Inputs, simulate
-    from core.stability import StabilityError, check_sector
+    from bbw.core.analysis.stability import StabilityError, check_sector
+    from bbw.core.metrics import step_metrics
+    from bbw.core.params import with_overrides
+    from bbw.core.simulation import Inputs, simulate
 
     params = params or Params()
     sec = check_sector(sector)

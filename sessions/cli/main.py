@@ -1,4 +1,4 @@
-"""The ``bbw`` command line (DESIGN.md §4.6).
+"""The ``bbw`` command line (docs/design.md §4.6).
 
 Exit status: 0 on success, 1 when a run or an input failed, 2 on bad usage (unknown
 scenario, unknown parameter, a value out of range), with one line on stderr that names
@@ -8,79 +8,31 @@ what was wrong.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 from collections.abc import Callable
-from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import Any
 
-from core.errors import CoreError, ParameterError
-from core.params import describe, flatten
-from sessions.errors import SessionsError
-from sessions.runner import SessionResult, run_scenario
-from sessions.scenarios import SCENARIOS, UnknownScenarioError
+from bbw.core.errors import CoreError, ParameterError
+from bbw.core.params import describe, flatten
+from bbw.sessions.cli.common import (
+    EXIT_FAILED,
+    EXIT_OK,
+    EXIT_USAGE,
+    UsageError,
+    parse_overrides,
+    read_params_file,
+)
+from bbw.sessions.errors import SessionsError
+from bbw.sessions.io.json_safe import dumps
+from bbw.sessions.runner import SessionResult, run_scenario
+from bbw.sessions.scenarios import SCENARIOS, UnknownScenarioError
+from bbw.sessions.version import package_version
 
 __all__ = [
-    "build_parser", "main", "parse_int", "parse_overrides", "read_params_file", "run_command",
+    "build_parser", "kpi_table", "main", "run_command", "write_outputs",
 ]
-
-EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
-
-
-def package_version() -> str:
-    """Installed version of bbw (``"0+unknown"`` when run from a source tree)."""
-    try:
-        return version("bbw")
-    except PackageNotFoundError:
-        return "0+unknown"
-
-
-class UsageError(Exception):
-    """Bad command-line usage: exit status 2."""
-
-
-def parse_overrides(items: list[str]) -> dict[str, str]:
-    """``["plant.x_dz_mm=2.2", ...]`` -> ``{"plant.x_dz_mm": "2.2"}``."""
-    out = {}
-    for item in items:
-        name, sep, value = item.partition("=")
-        if not sep or not name:
-            raise UsageError(f"--set {item!r}: expected NAME=VALUE, e.g. plant.x_dz_mm=2.2")
-        out[name.strip()] = value.strip()
-    return out
-
-
-def parse_int(option: str, text: str, *, minimum: int = 0) -> int:
-    """The integer value ``text`` of ``option``; :class:`UsageError` naming the option if
-    it is not an integer or below ``minimum``."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise UsageError(f"{option} {text!r} is not an integer") from None
-    if value < minimum:
-        raise UsageError(f"{option} {value} must be >= {minimum}")
-    return value
-
-
-def read_params_file(path: Path | None) -> dict[str, Any]:
-    """Overrides from a JSON parameter file: ``{"plant.x_dz_mm": 2.2, ...}`` (or the
-    same under a ``"set"`` key, as the REST API takes it); ``{}`` for None."""
-    if path is None:
-        return {}
-    try:
-        doc = json.loads(Path(path).read_text())
-    except OSError as exc:
-        raise UsageError(f"--params {path}: cannot be read ({exc.strerror})") from None
-    except ValueError as exc:
-        raise UsageError(f"--params {path}: not JSON ({exc})") from None
-    if isinstance(doc, dict) and isinstance(doc.get("set"), dict):
-        doc = doc["set"]
-    if not isinstance(doc, dict) or not all(isinstance(k, str) for k in doc):
-        raise UsageError(f"--params {path}: expected a JSON object of NAME: VALUE")
-    return doc
-
 
 def _fmt(value: Any) -> str:
     if isinstance(value, float):
@@ -121,37 +73,13 @@ def kpi_table(result: SessionResult) -> str:
     return "\n".join(lines)
 
 
-def _json_default(value: Any) -> Any:
-    if hasattr(value, "item"):
-        return value.item()
-    raise TypeError(f"cannot serialise {type(value).__name__}")
-
-
-def _clean(value: Any) -> Any:
-    """NaN and infinity as JSON null (strict JSON)."""
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    if isinstance(value, dict):
-        return {k: _clean(v) for k, v in value.items()}
-    if isinstance(value, list):
-        return [_clean(v) for v in value]
-    if hasattr(value, "item"):
-        return _clean(value.item())
-    return value
-
-
-def dumps(document: Any) -> str:
-    """Strict JSON (NaN -> null) of a result document."""
-    return json.dumps(_clean(document), default=_json_default, allow_nan=False)
-
-
 def write_outputs(
     result: SessionResult, *, mcap: Path | None, rrd: Path | None, connect: str | None,
     session_id: str,
 ) -> None:
     """Write the telemetry MCAP and/or Rerun recording of a finished run."""
     if mcap is not None:
-        from sessions.telemetry_mcap import write_telemetry_mcap
+        from bbw.sessions.io.telemetry_mcap import write_telemetry_mcap
 
         write_telemetry_mcap(
             mcap, result.telemetry, result.events, scenario=result.scenario,
@@ -159,7 +87,7 @@ def write_outputs(
             parameter_changes=result.parameter_changes,
         )
     if rrd is not None or connect is not None:
-        from sessions import rerun_output
+        from bbw.sessions.io import rerun_output
 
         if rrd is not None:
             rerun_output.write_rrd(
@@ -219,9 +147,9 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
 
 def _cmd_laps_generate(args: argparse.Namespace) -> int:
-    from sessions.circuit import load_track
-    from sessions.lapgen import generate_stint, get_rider
-    from sessions.lever import write_lever_mcap
+    from bbw.sessions.circuit import load_track
+    from bbw.sessions.io.lever import write_lever_mcap
+    from bbw.sessions.lapgen import generate_stint, get_rider
 
     track = load_track(args.track)
     traces = generate_stint(track, laps=args.laps, rider=get_rider(args.rider), seed=args.seed)
@@ -276,11 +204,11 @@ def build_parser(
     p.add_argument("--out", type=Path, required=True, help="output directory")
     p.set_defaults(func=_cmd_laps_generate)
 
-    from sessions.analyze_cli import add_parser as add_analyze_parser
-    from sessions.compare_cli import add_parser as add_compare_parser
-    from sessions.figures_cli import add_parser as add_figures_parser
-    from sessions.replay_cli import add_parser as add_replay_parser
-    from sessions.tune_cli import add_parser as add_tune_parser
+    from bbw.sessions.cli.analyze import add_parser as add_analyze_parser
+    from bbw.sessions.cli.compare import add_parser as add_compare_parser
+    from bbw.sessions.cli.figures import add_parser as add_figures_parser
+    from bbw.sessions.cli.replay import add_parser as add_replay_parser
+    from bbw.sessions.cli.tune import add_parser as add_tune_parser
 
     add_replay_parser(sub)
     add_compare_parser(sub)
@@ -307,7 +235,7 @@ def run_command(parser: argparse.ArgumentParser, argv: list[str] | None = None) 
 
 
 def main(argv: list[str] | None = None) -> int:
-    """The commands of this package (``bbw`` adds ``serve`` in :mod:`server.cli`)."""
+    """The commands of this package (``bbw`` adds ``serve`` in :mod:`bbw.server.cli`)."""
     return run_command(build_parser(), argv)
 
 

@@ -1,4 +1,4 @@
-"""Session telemetry files (DESIGN §4.4): MCAP with zstd chunks, JSON messages.
+"""Session telemetry files (docs/design.md §4.4): MCAP with zstd chunks, JSON messages.
 
 A session file holds
 
@@ -37,11 +37,11 @@ from mcap.records import Chunk, Message
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
-from core.supervisor import fault_intervals, fault_label
-from core.telemetry import ZONE_NAMES, BrakingEvent, Telemetry
-from sessions.errors import TelemetryFileError
-from sessions.mcap_scan import MCAP_MAGIC, MCAP_READ_ERRORS, McapScan, chunk_records
-from sessions.message_schemas import (
+from bbw.core.supervisor import fault_intervals, fault_label
+from bbw.core.telemetry import ZONE_NAMES, BrakingEvent, Telemetry
+from bbw.sessions.errors import TelemetryFileError
+from bbw.sessions.io.mcap_scan import MCAP_MAGIC, MCAP_READ_ERRORS, McapScan, chunk_records
+from bbw.sessions.io.message_schemas import (
     EVENT_SCHEMA,
     FAULT_EVENT_SCHEMA,
     OPTIONAL_TELEMETRY_FIELDS,
@@ -296,7 +296,7 @@ def write_telemetry_mcap(
     version: str,
     parameter_changes: Sequence[Mapping[str, Any]] | None = None,
 ) -> None:
-    """Write a session telemetry MCAP file (DESIGN §4.4).
+    """Write a session telemetry MCAP file (docs/design.md §4.4).
 
     Parameters
     ----------
@@ -362,7 +362,7 @@ def telemetry_csv(telemetry: Telemetry) -> str:
     Raises
     ------
     ValueError
-        If a zone code is not one of :data:`core.telemetry.ZONE_NAMES`.
+        If a zone code is not one of :data:`bbw.core.telemetry.ZONE_NAMES`.
     """
     columns = _file_columns(telemetry)
     fields, n_rows = _as_fields(columns, null="", quote=False)
@@ -412,7 +412,7 @@ class TelemetryFile:
 def _read_records(raw: bytes) -> McapScan:
     """All channels, messages (by topic, file order) and metadata; CRCs validated.
 
-    Chunks are expanded by :func:`sessions.mcap_scan.chunk_records`, which checks the
+    Chunks are expanded by :func:`bbw.sessions.io.mcap_scan.chunk_records`, which checks the
     size a chunk declares before allocating it (the mcap reader would allocate whatever
     a damaged size field says). No limit on the whole file: long stints are big.
     """

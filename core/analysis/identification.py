@@ -5,7 +5,7 @@ step that turns the identified models into the loops' figures.
   branches, their average at equal pressure, ``x_dz, a, b`` of eq. (11) (nonlinear least
   squares on the average curve) and the hysteresis width (the branches' horizontal gap);
 - :func:`estimate_frf`: ``G(jw) = T_yx / T_xx`` of eq. (10) with Welch spectra
-  (:func:`core.metrics.frequency_response`), optionally at the excited lines only;
+  (:func:`bbw.core.metrics.frequency_response`), optionally at the excited lines only;
 - :func:`fit_damping`: gray-box ``K_damp`` from current -> position responses at several
   working points, eq. (4) with the known mass, force constant, spring and area (and by
   default the hydraulic lag in the pressure force);
@@ -31,10 +31,10 @@ import control
 import numpy as np
 from scipy import optimize
 
-from core.errors import CoreError
-from core.metrics import FrequencyResponse, frequency_response
-from core.params import PlantParams
-from core.position_loop import design_position_controller, position_plant
+from bbw.core.errors import CoreError
+from bbw.core.metrics import FrequencyResponse, frequency_response
+from bbw.core.params import PlantParams
+from bbw.core.position_loop import design_position_controller, position_plant
 
 __all__ = [
     "DampingFit", "DesignReport", "HammersteinFit", "IdentificationError", "MapFit",
@@ -555,14 +555,14 @@ def design_from_identification(
     """Design the cascade on an identified model and report its figures.
 
     ``model`` (see :func:`identified_plant`) gives the damping, map and hydraulic lag;
-    the position controller is :func:`core.position_loop.design_position_controller` at
+    the position controller is :func:`bbw.core.position_loop.design_position_controller` at
     ``position_crossover_hz``, evaluated at ``working_points_mm``. The pressure PI is the
     paper's: ``k_p = 2 pi pressure_bandwidth_hz`` and its zero on the identified
     Hammerstein lag ``ti_star_s`` (default ``model.pressure_lag_s``), so that the
     continuous loop is ``k_p / s``; the sampled figures run it at 200 Hz against the
     model's explicit position loop and hydraulic lag.
     """
-    from core.stability import sampled_loop  # the 200 Hz loop model lives there
+    from bbw.core.analysis.stability import sampled_loop  # the 200 Hz loop model lives there
 
     if not working_points_mm:
         raise IdentificationError("no working points to evaluate")

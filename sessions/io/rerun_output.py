@@ -1,6 +1,6 @@
 """Session telemetry to the Rerun viewer: default blueprint, ``.rrd`` files, live streams.
 
-The layout follows DESIGN.md §4.8. One :class:`rerun.RecordingStream` per session
+The layout follows docs/design.md §4.8. One :class:`rerun.RecordingStream` per session
 (application id ``"bbw"``, recording id = session id) carries a ``sim_time`` timeline
 (a duration, seconds from session start) and the entities
 
@@ -44,8 +44,8 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from core.supervisor import fault_intervals
-from core.telemetry import ZONE_DEAD, ZONE_NAMES, ZONE_OPERATIVE, BrakingEvent, Telemetry
+from bbw.core.supervisor import fault_intervals
+from bbw.core.telemetry import ZONE_DEAD, ZONE_NAMES, ZONE_OPERATIVE, BrakingEvent, Telemetry
 
 __all__ = [
     "APPLICATION_ID",

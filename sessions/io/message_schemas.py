@@ -6,8 +6,8 @@ from __future__ import annotations
 from collections.abc import Iterable
 from typing import Any
 
-from core.supervisor import FAULT_BITS
-from core.telemetry import COLUMNS, ZONE_NAMES
+from bbw.core.supervisor import FAULT_BITS
+from bbw.core.telemetry import COLUMNS, ZONE_NAMES
 
 __all__ = [
     "EVENT_SCHEMA",
@@ -19,7 +19,7 @@ __all__ = [
     "telemetry_schema",
 ]
 
-#: Fields of a ``bbw.Telemetry`` message, in file order (DESIGN §4.4): the telemetry
+#: Fields of a ``bbw.Telemetry`` message, in file order (docs/design.md §4.4): the telemetry
 #: columns less the kernel's internal saturation flag.
 TELEMETRY_FIELDS: tuple[str, ...] = tuple(c for c in COLUMNS if c != "current_saturated")
 #: Fields added by the fault supervisor (issue 6): written always, not required when

@@ -32,7 +32,7 @@ over all knobs with halving steps, within ``max_simulations`` (two per candidate
 verification of the written parameter set included.
 
 Stability (:func:`stability_check`): the sampled-data circle criterion of
-:mod:`core.stability` over a stated sector (default ``[0.5, 2]``: the knock-off
+:mod:`bbw.core.analysis.stability` over a stated sector (default ``[0.5, 2]``: the knock-off
 scenario's 1.4x map dilation is ``k1 = 1.96``, ``k2 = 1.4``) and the largest certified
 sector; for ``tuned`` it is applied to the correction PI, which has the paper's form with
 ``k_p = 2 pi correction_bandwidth_hz`` (the planner and the lead are feed-forward and
@@ -52,15 +52,15 @@ from typing import Any
 
 import numpy as np
 
-from core.metrics import step_metrics
-from core.params import ControllerParams, Params, flatten, with_overrides
-from core.simulation import Inputs, simulate
-from core.stability import (
+from bbw.core.analysis.stability import (
     certificate,
     check_sector,
     largest_certified_sector,
     step_reference_bar,
 )
+from bbw.core.metrics import step_metrics
+from bbw.core.params import ControllerParams, Params, flatten, with_overrides
+from bbw.core.simulation import Inputs, simulate
 
 __all__ = [
     "DEFAULT_HEADROOM", "DEFAULT_SECTOR", "KNOBS", "Candidate", "Knob", "Measurement",

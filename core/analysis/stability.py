@@ -23,7 +23,7 @@ current loop, mass, damping, spring, pressure force) and the hydraulic lag, at w
 points over the operative range, with ``psi`` acting on the 200 Hz command (the inner
 loop's unit DC gain lets it commute with the map). As in the paper, ``u >= 0`` (the
 operative zone; the kernel clamps ``u`` at 0, a sector ``[0, beta]`` for ``u < 0``).
-The Monte-Carlo cross-check by simulation lives in :mod:`core.id_experiments` and is
+The Monte-Carlo cross-check by simulation lives in :mod:`bbw.core.analysis.experiments` and is
 re-exported here.
 """
 
@@ -38,9 +38,9 @@ import control
 import numpy as np
 from scipy import linalg, optimize
 
-from core.errors import CoreError
-from core.params import Params, PlantParams
-from core.position_loop import PositionController, design_position_controller
+from bbw.core.errors import CoreError
+from bbw.core.params import Params, PlantParams
+from bbw.core.position_loop import PositionController, design_position_controller
 
 __all__ = [
     "DEFAULT_SECTOR", "Certificate", "MonteCarloResult", "MonteCarloRun", "StabilityError",
@@ -511,7 +511,7 @@ def largest_certified_lag_s(
     return lo
 
 
-from core.id_experiments import (  # noqa: E402  (the cross-check by simulation)
+from bbw.core.analysis.experiments import (  # noqa: E402  (the cross-check by simulation)
     MonteCarloResult,
     MonteCarloRun,
     monte_carlo,

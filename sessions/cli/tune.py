@@ -4,7 +4,7 @@
 [--preset tuned|paper] [--out FILE] [--json] [--max-simulations N] [--sector LO HI]
 [--headroom H] [--set NAME=VALUE]...``
 
-Searches the knobs of :mod:`core.autotune` on the simulation kernel (the sampled-data
+Searches the knobs of :mod:`bbw.core.analysis.autotune` on the simulation kernel (the sampled-data
 model), judging each candidate by the ``sweep`` bandwidth and the overshoot of every
 step of ``step``; verifies the result by re-running both from the written parameter
 set; checks the sampled-data circle criterion over ``--sector`` (default ``0.5 2``)
@@ -18,7 +18,7 @@ best found is printed, and written, with its shortfall), 2 on bad usage (a bandw
 outside (0, 40) Hz, a negative overshoot, a non-positive current limit, a bad
 ``--set``...). With a terminal on stderr a progress line is kept there.
 
-Wired into the ``bbw`` parser by ``sessions.cli`` through :func:`add_parser`.
+Wired into the ``bbw`` parser by ``bbw.sessions.cli.main`` through :func:`add_parser`.
 """
 
 from __future__ import annotations
@@ -30,8 +30,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-import sessions.cli as bbw_cli  # a module reference: works while sessions.cli is importing
-from core.autotune import (
+from bbw.core.analysis.autotune import (
     DEFAULT_HEADROOM,
     DEFAULT_SECTOR,
     Measurement,
@@ -41,12 +40,14 @@ from core.autotune import (
     parameter_document,
     tune,
 )
-from core.errors import CoreError, ParameterError
-from core.params import Params
-from core.stability import StabilityError, check_sector
-from sessions.errors import SessionsError
-from sessions.runner import ChunkedRun, SessionResult
-from sessions.scenarios import get_scenario
+from bbw.core.analysis.stability import StabilityError, check_sector
+from bbw.core.errors import CoreError, ParameterError
+from bbw.core.params import Params
+from bbw.sessions.cli import common as bbw_cli
+from bbw.sessions.errors import SessionsError
+from bbw.sessions.io.json_safe import dumps
+from bbw.sessions.runner import ChunkedRun, SessionResult
+from bbw.sessions.scenarios import get_scenario
 
 __all__ = ["STEP_KEYS", "add_parser", "cmd_tune", "measure", "run_tune", "tune_text"]
 
@@ -116,7 +117,7 @@ def run_tune(
     max_simulations: int = 60, sector: tuple[float, float] = DEFAULT_SECTOR,
     progress: Any = None,
 ) -> TuneResult:
-    """:func:`core.autotune.tune` with :func:`measure` as the evaluation."""
+    """:func:`bbw.core.analysis.autotune.tune` with :func:`measure` as the evaluation."""
     return tune(target, measure, preset=preset, base_overrides=overrides,
                 max_simulations=max_simulations, sector=sector, progress=progress)
 
@@ -252,10 +253,10 @@ def cmd_tune(args: argparse.Namespace) -> int:
     if args.out is not None:
         try:
             args.out.parent.mkdir(parents=True, exist_ok=True)
-            args.out.write_text(json.dumps(json.loads(bbw_cli.dumps(doc)), indent=2) + "\n")
+            args.out.write_text(json.dumps(json.loads(dumps(doc)), indent=2) + "\n")
         except OSError as exc:
             print(f"bbw: error: --out {args.out}: cannot be written ({exc.strerror})",
                   file=sys.stderr)
             return bbw_cli.EXIT_FAILED
-    print(bbw_cli.dumps(doc) if args.json else tune_text(result, args.out))
+    print(dumps(doc) if args.json else tune_text(result, args.out))
     return bbw_cli.EXIT_OK if result.met else bbw_cli.EXIT_FAILED

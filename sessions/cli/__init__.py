@@ -1,0 +1,1 @@
+"""The ``bbw`` command line: one module per command."""

@@ -1,0 +1,1 @@
+"""Files in and out: lever references, telemetry MCAP, Rerun output, atomic writes."""

@@ -1,0 +1,15 @@
+"""The installed version of bbw, as files, the API and the command line report it."""
+
+from __future__ import annotations
+
+from importlib.metadata import PackageNotFoundError, version
+
+__all__ = ["package_version"]
+
+
+def package_version() -> str:
+    """Installed version of bbw (``"0+unknown"`` when run from a source tree)."""
+    try:
+        return version("bbw")
+    except PackageNotFoundError:
+        return "0+unknown"
