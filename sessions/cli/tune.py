@@ -4,14 +4,14 @@
 [--preset tuned|paper] [--out FILE] [--json] [--max-simulations N] [--sector LO HI]
 [--headroom H] [--set NAME=VALUE]...``
 
-Searches the knobs of :mod:`bbw.core.analysis.autotune` on the simulation kernel (the sampled-data
-model), judging each candidate by the ``sweep`` bandwidth and the overshoot of every
-step of ``step``; verifies the result by re-running both from the written parameter
-set; checks the sampled-data circle criterion over ``--sector`` (default ``0.5 2``)
-with a simulation at its corners. ``--out FILE`` writes ``{"set": {...}, "achieved":
-{...}}``: ``bbw run SCENARIO --params FILE`` reads ``set``, and the same ``set`` object
-is the body the REST API takes (``PUT /parameters``, ``POST /sessions``). ``--json``
-prints that document on stdout.
+Searches the knobs of :mod:`bbw.core.analysis.autotune` on the simulation kernel (the
+sampled-data model, :mod:`bbw.sessions.tuning`), judging each candidate by the ``sweep``
+bandwidth and the overshoot of every step of ``step``; verifies the result by re-running
+both from the written parameter set; checks the sampled-data circle criterion over
+``--sector`` (default ``0.5 2``) with a simulation at its corners. ``--out FILE`` writes
+``{"set": {...}, "achieved": {...}}``: ``bbw run SCENARIO --params FILE`` reads ``set``,
+and the same ``set`` object is the body the REST API takes (``PUT /parameters``,
+``POST /sessions``). ``--json`` prints that document on stdout.
 
 Exit status: 0 when the verified result meets the target, 1 when it cannot be met (the
 best found is printed, and written, with its shortfall), 2 on bad usage (a bandwidth
@@ -33,26 +33,19 @@ from typing import Any
 from bbw.core.analysis.autotune import (
     DEFAULT_HEADROOM,
     DEFAULT_SECTOR,
-    Measurement,
     TuneError,
     TuneResult,
     TuneTarget,
     parameter_document,
-    tune,
 )
 from bbw.core.analysis.stability import StabilityError, check_sector
 from bbw.core.errors import CoreError, ParameterError
-from bbw.core.params import Params
 from bbw.sessions.cli import common as bbw_cli
 from bbw.sessions.errors import SessionsError
 from bbw.sessions.io.json_safe import dumps
-from bbw.sessions.runner import ChunkedRun, SessionResult
-from bbw.sessions.scenarios import get_scenario
+from bbw.sessions.tuning import run_tune
 
-__all__ = ["STEP_KEYS", "add_parser", "cmd_tune", "measure", "run_tune", "tune_text"]
-
-#: The step KPIs of the ``step`` scenario whose overshoot must stay within the maximum.
-STEP_KEYS = ("step_0_to_10_bar", "step_10_to_5_bar", "step_5_to_10_bar")
+__all__ = ["add_parser", "cmd_tune", "tune_text"]
 
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
@@ -87,39 +80,6 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print the parameter document")
     p.set_defaults(func=cmd_tune)
     return p
-
-
-# --- evaluation ---------------------------------------------------------------------------
-
-
-def _run(name: str, params: Params) -> SessionResult:
-    params, inputs = get_scenario(name).build(params)
-    run = ChunkedRun(name, params, inputs)
-    run.step(len(inputs))
-    return run.finish()
-
-
-def measure(params: Params) -> Measurement:
-    """The ``step`` and ``sweep`` runs of ``params``: what the tuner judges."""
-    step, sweep = _run("step", params), _run("sweep", params)
-    return Measurement(
-        bandwidth_hz=float(sweep.kpis["bandwidth_hz"]),
-        peak_db=float(sweep.kpis["peak_db"]),
-        overshoot_pct={k: float(step.kpis[k]["overshoot_pct"]) for k in STEP_KEYS},
-        max_abs_current_a=max(float(step.kpis["max_abs_current_a"]),
-                              float(sweep.kpis["max_abs_current_a"])),
-        rise_ms={k: float(step.kpis[k]["rise_ms"]) for k in STEP_KEYS},
-    )
-
-
-def run_tune(
-    target: TuneTarget, *, preset: str = "tuned", overrides: dict[str, Any] | None = None,
-    max_simulations: int = 60, sector: tuple[float, float] = DEFAULT_SECTOR,
-    progress: Any = None,
-) -> TuneResult:
-    """:func:`bbw.core.analysis.autotune.tune` with :func:`measure` as the evaluation."""
-    return tune(target, measure, preset=preset, base_overrides=overrides,
-                max_simulations=max_simulations, sector=sector, progress=progress)
 
 
 # --- output ---------------------------------------------------------------------------------
@@ -207,13 +167,7 @@ def _arguments(args: argparse.Namespace) -> tuple[TuneTarget, dict[str, Any], in
     overshoot = _number("--max-overshoot-pct", args.max_overshoot_pct)
     limit = _number("--current-limit-a", args.current_limit_a)
     headroom = _number("--headroom", args.headroom)
-    try:
-        budget = int(args.max_simulations)
-    except ValueError:
-        raise bbw_cli.UsageError(
-            f"--max-simulations {args.max_simulations!r} is not an integer") from None
-    if budget < 6:
-        raise bbw_cli.UsageError(f"--max-simulations {budget} must be >= 6")
+    budget = bbw_cli.parse_int("--max-simulations", args.max_simulations, minimum=6)
     sector = DEFAULT_SECTOR
     if args.sector is not None:
         lo, hi = (_number("--sector", v) for v in args.sector)

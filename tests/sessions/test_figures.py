@@ -19,8 +19,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from bbw.sessions.cli.figures import add_parser, make_figures
-from bbw.sessions.figures import FIGURES
+from bbw.sessions.cli.figures import add_parser
+from bbw.sessions.figures import FIGURES, make_figures
 
 _PAPER_NUMBER = {"fig02": "2", "fig04": "4", "fig05": "5", "fig06": "6", "fig10": "10",
                  "fig11": "11", "fig12": "12", "fig13": "13", "fig14": "14", "fig15": "15",

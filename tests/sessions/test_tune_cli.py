@@ -20,7 +20,8 @@ from pathlib import Path
 import pytest
 
 from bbw.sessions.cli.main import main as bbw_main
-from bbw.sessions.cli.tune import STEP_KEYS, add_parser
+from bbw.sessions.cli.tune import add_parser
+from bbw.sessions.tuning import STEP_KEYS
 
 
 def _bbw(argv: list[str]) -> int:
