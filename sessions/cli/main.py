@@ -61,15 +61,11 @@ def kpi_table(result: SessionResult) -> str:
     if result.events:
         cols = ("event", "t_start_s", "peak_p_ref_bar", "mse_bar2", "dead_zone_crossing_ms",
                 "overshoot_pct", "delay_ms")
+        widths = [max(len(c), 5 if i == 0 else 12) for i, c in enumerate(cols)]
+        rows = [cols, *([_fmt(e.as_dict()[c]) for c in cols] for e in result.events)]
         lines.append("")
-        lines.append("  " + "  ".join(f"{c:>12}" if i else f"{c:>5}" for i, c in enumerate(cols)))
-        for e in result.events:
-            d = e.as_dict()
-            lines.append(
-                "  " + "  ".join(
-                    f"{_fmt(d[c]):>12}" if i else f"{d[c]:>5}" for i, c in enumerate(cols)
-                )
-            )
+        lines += ["  " + "  ".join(f"{v:>{w}}" for v, w in zip(row, widths, strict=True))
+                  for row in rows]
     return "\n".join(lines)
 
 

@@ -1,8 +1,10 @@
-"""The ``bbw`` command line: exit codes, one-line errors, the JSON document, the MCAP."""
+"""The ``bbw`` command line: exit codes, one-line errors, the JSON document, the MCAP, and
+every scenario through the terminal path (the table a person reads, not only ``--json``)."""
 
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -11,6 +13,7 @@ import pytest
 from mcap.reader import make_reader
 
 from bbw.sessions.cli.main import main
+from bbw.sessions.scenarios import SCENARIOS
 
 
 def _bbw(*args: str) -> subprocess.CompletedProcess[str]:
@@ -65,3 +68,58 @@ def test_scenarios_lists_every_contract_scenario(capsys: pytest.CaptureFixture[s
         "fault-pressure-drift", "fault-position-noise", "fault-position-offset",
         "fault-current-limit", "fault-lever-glitch", "fault-map-jump",
     }
+
+
+# --- every scenario through the terminal path (no --json) -----------------------------------
+
+#: Settings that keep a long scenario short; the rest run as they are (the longest, `lap`,
+#: simulates 103 s in well under a second of kernel time).
+_SHORT = {"stint": ["--set", "scenario.laps=1"]}
+_EVENT_COLUMNS = ["event", "t_start_s", "peak_p_ref_bar", "mse_bar2", "dead_zone_crossing_ms",
+                  "overshoot_pct", "delay_ms"]
+_KPI_LINE = re.compile(r"^  (?P<name>[a-z0-9_]+(?:\.[a-z0-9_]+|\[\d+\])?) {2,}(?P<value>\S.*)$")
+
+
+def test_the_terminal_lists_the_scenarios_that_run_below(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    assert main(["scenarios"]) == 0
+    listed = [line.split()[0] for line in capsys.readouterr().out.splitlines()]
+    assert listed == list(SCENARIOS)
+
+
+def _right_edges(line: str) -> list[int]:
+    """The column just after each whitespace-separated field of ``line``."""
+    return [m.end() for m in re.finditer(r"\S+", line)]
+
+
+@pytest.mark.parametrize("scenario", list(SCENARIOS))
+def test_every_scenario_prints_a_readable_table(
+    scenario: str, capsys: pytest.CaptureFixture[str],
+) -> None:
+    assert main(["run", scenario, *_SHORT.get(scenario, [])]) == 0
+    captured = capsys.readouterr()
+    assert captured.err == ""
+    head, *blocks = captured.out.rstrip("\n").split("\n\n")
+    first, *kpi_lines = head.splitlines()
+    assert first == f"scenario: {scenario}"
+    # one KPI a line, `name  value`, the values in one column, nothing left as a raw
+    # dict or list (what crashed or printed `{...}` before)
+    matches = [_KPI_LINE.match(line) for line in kpi_lines]
+    assert all(matches), [line for line, m in zip(kpi_lines, matches, strict=True) if not m]
+    kpis = {m["name"]: m["value"] for m in matches if m}
+    assert len(kpis) == len(kpi_lines)  # no name twice
+    assert len({m.start("value") for m in matches if m}) == 1
+    assert not [v for v in kpis.values() if v[0] in "{[("]
+    assert {"duration_s", "braking_events", "mse_bar2", "faults"} <= set(kpis)
+    n_events = int(kpis["braking_events"])
+    if n_events == 0:
+        assert blocks == []
+        return
+    # the events: a header of the columns, one right-aligned row per event, in order
+    (table,) = blocks
+    header, *rows = table.splitlines()
+    assert header.split() == _EVENT_COLUMNS
+    assert [int(row.split()[0]) for row in rows] == list(range(n_events))
+    for row in rows:
+        assert _right_edges(row) == _right_edges(header), row
