@@ -1,8 +1,8 @@
 """Exception tree of the ``core`` package.
 
 Every error raised on purpose by ``core`` derives from :class:`CoreError`, so a caller
-can catch the whole family in one place (the CLI maps it to exit status 2, the API to
-HTTP 422).
+can catch the whole family in one place (the CLI exits 2 on a :class:`ParameterError`
+and 1 on any other, the API answers a :class:`ParameterError` with HTTP 422).
 """
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ __all__ = ["CoreError", "ParameterError", "SimulationError"]
 
 
 class CoreError(Exception):
-    """Root of every error raised on purpose by :mod:`core`."""
+    """Root of every error raised on purpose by :mod:`bbw.core`."""
 
 
 class ParameterError(CoreError, ValueError):

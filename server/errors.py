@@ -59,7 +59,7 @@ _log = logging.getLogger("bbw.server")
 
 
 class ServiceError(Exception):
-    """Root of the errors raised on purpose by :mod:`server`."""
+    """Root of the errors raised on purpose by :mod:`bbw.server`."""
 
     status_code = 500
 

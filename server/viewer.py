@@ -1,7 +1,7 @@
 """The supervised Rerun viewer: ``rerun --serve-web --bind 127.0.0.1`` as a child process.
 
 :class:`ViewerSupervisor` starts the binary that
-:func:`bbw.sessions.io.rerun_output.spawn_viewer_command` names (the real ``rerun`` binary, not
+:func:`bbw.sessions.io.rerun_viewer.spawn_viewer_command` names (the real ``rerun`` binary, not
 the venv's Python wrapper, which would not pass signals on) on free ports, with a memory
 limit, waits until both its ports answer, restarts it when it dies, and stops it at
 shutdown. Its pid is kept in ``<data_dir>/viewer.pid`` so that a viewer left behind by a

@@ -20,7 +20,7 @@ __all__ = [
 
 
 class SessionsError(Exception):
-    """Root of every error raised on purpose by :mod:`sessions`."""
+    """Root of every error raised on purpose by :mod:`bbw.sessions`."""
 
 
 def _file_message(path: str | os.PathLike[str], reason: str) -> str:
