@@ -5,7 +5,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-stamp
 PIP_VERSION := 26.3.1
 
-.PHONY: run test test-slow test-all lint typecheck bench lock clean
+.PHONY: run test test-slow test-all lint typecheck bench readme-figures lock clean
 
 # Every install takes the exact versions of requirements.lock.
 $(STAMP): pyproject.toml requirements.lock
@@ -43,6 +43,11 @@ test-all: test test-slow
 bench: $(STAMP)
 	$(BIN)/python bench/kernel.py
 	$(BIN)/python bench/memory.py
+
+# Rerun the commands behind the README's measured tables and rewrite them between their
+# markers; `bbw readme-figures --check` only reports what drifted.
+readme-figures: $(STAMP)
+	$(BIN)/bbw readme-figures --readme README.md
 
 # Re-resolve pyproject.toml's ranges in a scratch venv and write the result to requirements.lock.
 lock:

@@ -203,6 +203,7 @@ def build_parser(
     from bbw.sessions.cli.analyze import add_parser as add_analyze_parser
     from bbw.sessions.cli.compare import add_parser as add_compare_parser
     from bbw.sessions.cli.figures import add_parser as add_figures_parser
+    from bbw.sessions.cli.readme_figures import add_parser as add_readme_figures_parser
     from bbw.sessions.cli.replay import add_parser as add_replay_parser
     from bbw.sessions.cli.tune import add_parser as add_tune_parser
 
@@ -211,6 +212,7 @@ def build_parser(
     add_analyze_parser(sub)
     add_tune_parser(sub)
     add_figures_parser(sub)
+    add_readme_figures_parser(sub)
     for extend in extensions:
         extend(sub)
     return parser
