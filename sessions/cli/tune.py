@@ -148,9 +148,7 @@ def tune_text(result: TuneResult, out: Path | None) -> str:
 # --- the command ------------------------------------------------------------------------------
 
 
-def _number(name: str, text: str | None) -> float | None:
-    if text is None:
-        return None
+def _number(name: str, text: str) -> float:
     try:
         value = float(text)
     except ValueError:
@@ -165,7 +163,8 @@ def _arguments(args: argparse.Namespace) -> tuple[TuneTarget, dict[str, Any], in
         raise bbw_cli.UsageError(f"--preset {args.preset!r}: expected tuned or paper")
     bandwidth = _number("--bandwidth-hz", args.bandwidth_hz)
     overshoot = _number("--max-overshoot-pct", args.max_overshoot_pct)
-    limit = _number("--current-limit-a", args.current_limit_a)
+    limit = (None if args.current_limit_a is None
+             else _number("--current-limit-a", args.current_limit_a))
     headroom = _number("--headroom", args.headroom)
     budget = bbw_cli.parse_int("--max-simulations", args.max_simulations, minimum=6)
     sector = DEFAULT_SECTOR
