@@ -25,9 +25,7 @@ from types import ModuleType
 from typing import Any
 
 import pytest
-
-ROOT = Path(__file__).resolve().parents[1]
-PACKAGES = ("core", "sessions", "server")
+from test_layout import FILES, PACKAGES, ROOT  # the project's modules, by installed name
 
 #: ``:role:`target``` with the roles this project uses; ``~`` and a leading ``.`` are
 #: Sphinx's display shorthands, ``()`` a call written out.
@@ -49,17 +47,6 @@ class Reference:
 
     def where(self) -> str:
         return f"{self.module}:{self.line}"
-
-
-def _module_name(path: Path) -> str:
-    rel = path.relative_to(ROOT).with_suffix("")
-    parts = rel.parts[:-1] if rel.name == "__init__" else rel.parts
-    return "bbw." + ".".join(parts)
-
-
-FILES: dict[str, Path] = {
-    _module_name(p): p for pkg in PACKAGES for p in sorted((ROOT / pkg).rglob("*.py"))
-}
 
 
 def _texts(source: str) -> list[tuple[int, str, str | None]]:
