@@ -18,60 +18,109 @@ import signal
 import sys
 import threading
 from collections import defaultdict, deque
+from dataclasses import dataclass
 from multiprocessing.connection import Connection
-from typing import Any
+from typing import Any, assert_never
 
+from bbw.server.records import RunResult, Status
 from bbw.server.store import Store
-from bbw.server.worker import (
-    batch_task,
-    clean_json,
-    exit_reason,
-    one_line,
-    start_parent_watchdog,
-    watch_me,
-)
+from bbw.server.worker import batch_task, exit_reason, start_parent_watchdog, watch_me
 from bbw.sessions.batch import LapJob, LapOutcome, grid_label, run_batch, run_job
+from bbw.sessions.errors import one_line
+from bbw.sessions.io.json_safe import json_safe
+from bbw.sessions.pool import ProcessContext
 
-__all__ = ["BatchProcess", "batch_main"]
+__all__ = [
+    "BatchDone",
+    "BatchFailed",
+    "BatchProcess",
+    "BatchRunSpec",
+    "BatchSpec",
+    "RunFinished",
+    "batch_main",
+]
 
 
-def _outcome_payload(outcome: LapOutcome) -> dict[str, Any]:
-    doc = outcome.result_json or {}
-    return clean_json({
-        "ok": outcome.ok,
-        "error": outcome.error,
-        "kpis": doc.get("kpis"),
-        "events": doc.get("events"),
-    })
+@dataclass(frozen=True)
+class BatchRunSpec:
+    """One queued run of a batch: run ``index`` of the batch, a lap at a grid point."""
+
+    index: int
+    lap_path: str
+    grid_point: dict[str, Any]
+    out_path: str
 
 
-def batch_main(conn: Connection, spec: dict[str, Any]) -> None:
-    """Body of a batch process.
+@dataclass(frozen=True)
+class BatchSpec:
+    """What the batch process runs: the queued runs, the overrides of every run, the
+    local pool's size or the Dask scheduler."""
+
+    runs: list[BatchRunSpec]
+    overrides: dict[str, Any]
+    workers: int
+    scheduler: str | None
+
+
+@dataclass(frozen=True)
+class RunFinished:
+    """Batch process to parent: run ``index`` has ended."""
+
+    index: int
+    result: RunResult
+
+
+@dataclass(frozen=True)
+class BatchDone:
+    """Batch process to parent: every run has ended."""
+
+
+@dataclass(frozen=True)
+class BatchFailed:
+    """Batch process to parent: the batch could not run, and why."""
+
+    reason: str
+
+
+FromBatch = RunFinished | BatchDone | BatchFailed
+
+
+def _result(outcome: LapOutcome) -> RunResult:
+    doc = outcome.result_json
+    return RunResult(
+        ok=outcome.ok, error=outcome.error,
+        kpis=None if doc is None else json_safe(doc["kpis"]),
+        events=None if doc is None else json_safe(doc["events"]),
+    )
+
+
+def batch_main(conn: Connection, spec: BatchSpec) -> None:
+    """Body of a batch process: sends a :class:`RunFinished` per finished run, then
+    :class:`BatchDone` or :class:`BatchFailed`.
 
     Parameters
     ----------
     conn : Connection
-        This end of the pipe to the parent; receives ``("run", index, payload)`` per
-        finished run and ``("done", None)`` or ``("failed", reason)`` at the end.
-    spec : dict
-        ``runs``: ``[{"index", "lap_path", "grid_point", "out_path"}]``; ``overrides``;
-        ``workers``; ``scheduler`` (or None).
+        This end of the pipe to the parent.
+    spec : BatchSpec
     """
     start_parent_watchdog()
     watch_me()  # the pool below stops when this process does
     # SIGTERM (the server stopping) unwinds run_batch, which shuts its pool down cleanly
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(128 + signal.SIGTERM))
-    runs = spec["runs"]
     jobs = [
-        LapJob(path=r["lap_path"], overrides=dict(spec["overrides"]),
-               grid_point=dict(r["grid_point"]), out_path=r["out_path"])
-        for r in runs
+        LapJob(path=r.lap_path, overrides=dict(spec.overrides), grid_point=dict(r.grid_point),
+               out_path=r.out_path)
+        for r in spec.runs
     ]
-    by_out = {r["out_path"]: r["index"] for r in runs}
+    by_out = {r.out_path: r.index for r in spec.runs}
     by_key: dict[tuple[str, str], deque[int]] = defaultdict(deque)
-    for r in runs:
-        by_key[(r["lap_path"], grid_label(r["grid_point"]))].append(r["index"])
+    for r in spec.runs:
+        by_key[(r.lap_path, grid_label(r.grid_point))].append(r.index)
     seen: set[int] = set()
+
+    def send(message: FromBatch) -> None:
+        conn.send(message)
 
     def progress(done: int, total: int, outcome: LapOutcome) -> None:
         index = by_out.get(outcome.out_path) if outcome.out_path else None
@@ -81,21 +130,20 @@ def batch_main(conn: Connection, spec: dict[str, Any]) -> None:
                 queue.popleft()
             index = queue.popleft()
         seen.add(index)
-        conn.send(("run", index, _outcome_payload(outcome)))
+        send(RunFinished(index, _result(outcome)))
 
-    scheduler = spec.get("scheduler")
     try:
         run_batch(
             jobs,
-            workers=min(int(spec["workers"]), max(1, len(jobs))),
-            scheduler=scheduler,
+            workers=min(spec.workers, max(1, len(jobs))),
+            scheduler=spec.scheduler,
             progress=progress,
-            _task=run_job if scheduler else batch_task,
+            _task=run_job if spec.scheduler else batch_task,
         )
     except (OSError, ValueError, RuntimeError) as exc:
-        conn.send(("failed", f"batch could not run: {' '.join(str(exc).split())}"))
+        send(BatchFailed(f"batch could not run: {one_line(exc)}"))
         return
-    conn.send(("done", None))
+    send(BatchDone())
 
 
 class BatchProcess:
@@ -104,17 +152,18 @@ class BatchProcess:
     Parameters
     ----------
     batch_id : str
-    spec : dict
-        As for :func:`batch_main`.
+    spec : BatchSpec
     store : Store
     context : multiprocessing context
         Used to start the process (not daemonic: its pool has children of its own).
     """
 
-    def __init__(self, batch_id: str, spec: dict[str, Any], store: Store, context: Any) -> None:
+    def __init__(
+        self, batch_id: str, spec: BatchSpec, store: Store, context: ProcessContext
+    ) -> None:
         self.batch_id = batch_id
         self.store = store
-        self.finished: concurrent.futures.Future[str] = concurrent.futures.Future()
+        self.finished: concurrent.futures.Future[Status] = concurrent.futures.Future()
         self._conn, child_conn = context.Pipe(duplex=False)
         self.process = context.Process(
             target=batch_main, args=(child_conn, spec), name=f"bbw-batch-{batch_id[:8]}",
@@ -138,7 +187,7 @@ class BatchProcess:
             try:
                 if self._stop_reason is not None:
                     return self._stop_reason
-                self.store.set_batch_status(self.batch_id, "running")
+                self.store.set_batch_running(self.batch_id)
                 self.process.start()
             except OSError as exc:
                 return f"the batch process could not start ({one_line(exc)})"
@@ -147,17 +196,17 @@ class BatchProcess:
         return None
 
     def _pump(self, child_conn: Connection) -> None:
-        status, error = "failed", None
+        status, error = Status.FAILED, None
         try:
             error = self._start(child_conn)
             if error is not None:
-                status = "interrupted" if self._stop_reason is not None else "failed"
+                status = Status.INTERRUPTED if self._stop_reason is not None else Status.FAILED
                 self.store.end_batch(self.batch_id, status, error=error)
                 return
             status, error = self._receive()
             self.process.join(timeout=30.0)
             self.store.remove_partial_files("batch", self.batch_id)  # of a killed worker
-            if status != "done" and error is None:
+            if status != Status.DONE and error is None:
                 error = (f"the batch process ended unexpectedly"
                          f" ({exit_reason(self.process.exitcode)})")
             self.store.end_batch(self.batch_id, status, error=error)
@@ -166,23 +215,22 @@ class BatchProcess:
             self.store.release_connection()  # this thread ends here
             self.finished.set_result(status)
 
-    def _receive(self) -> tuple[str, str | None]:
+    def _receive(self) -> tuple[Status, str | None]:
         """Runs into the store as they finish; the final status and error."""
         while True:
             try:
-                kind, *payload = self._conn.recv()
+                message: FromBatch = self._conn.recv()
             except (EOFError, OSError):
-                return "failed", None
-            if kind == "run":
-                index, result = payload
-                self.store.set_run_result(
-                    self.batch_id, index, ok=result["ok"], kpis=result["kpis"],
-                    events=result["events"], error=result["error"],
-                )
-            elif kind == "done":
-                return "done", None
-            elif kind == "failed":
-                return "failed", str(payload[0])
+                return Status.FAILED, None
+            match message:
+                case RunFinished(index, result):
+                    self.store.set_run_result(self.batch_id, index, result)
+                case BatchDone():
+                    return Status.DONE, None
+                case BatchFailed(reason):
+                    return Status.FAILED, reason
+                case _:
+                    assert_never(message)
 
     def terminate(self, reason: str) -> None:
         """Stop the batch now; the runs not finished are marked ``interrupted``."""
@@ -190,5 +238,5 @@ class BatchProcess:
             self._stop_reason = reason  # if it has not started yet, it will not
             running = self.process.is_alive()
         if running:
-            self.store.end_batch(self.batch_id, "interrupted", error=reason)
+            self.store.end_batch(self.batch_id, Status.INTERRUPTED, error=reason)
             self.process.terminate()

@@ -6,30 +6,28 @@ file name without ever naming a path.
 
 from __future__ import annotations
 
-import json
 import re
-import sqlite3
 import uuid
 from typing import Any
 
 from bbw.server.errors import NotFoundError
+from bbw.sessions.io.json_safe import dumps as json_dumps
 
 __all__ = [
-    "ACTIVE_STATUSES",
-    "ID_PATTERN",
+    "ID_REGEX",
     "INTERRUPTED_REASON",
     "SCHEMA",
     "SCHEMA_VERSION",
     "check_id",
     "dumps",
+    "is_id",
     "new_id",
-    "row_dict",
 ]
 
-#: The only ids the service hands out: 32 lower-case hex digits.
-ID_PATTERN = re.compile(r"^[0-9a-f]{32}\Z")
-#: Statuses of work that has not ended.
-ACTIVE_STATUSES = ("queued", "running")
+#: The only ids the service hands out: 32 lower-case hex digits (a JSON-schema pattern;
+#: :func:`check_id` matches it against the whole string).
+ID_REGEX = r"^[0-9a-f]{32}$"
+_ID = re.compile(ID_REGEX)
 #: Why work left active by a previous server process is marked ``interrupted``.
 INTERRUPTED_REASON = "server stopped while running"
 
@@ -63,11 +61,6 @@ CREATE TABLE IF NOT EXISTS batch_runs (
 );
 CREATE TABLE IF NOT EXISTS parameter_defaults (name TEXT PRIMARY KEY, value TEXT NOT NULL);
 """
-_JSON_FIELDS = {
-    "request_set", "overrides", "kpis", "events", "parameter_changes", "viewer", "metadata",
-    "lap_ids", "grid", "grid_point",
-}
-_BOOL_FIELDS = {"live", "stopped", "has_measured"}
 
 
 def new_id() -> str:
@@ -75,26 +68,18 @@ def new_id() -> str:
     return uuid.uuid4().hex
 
 
+def is_id(value: object) -> bool:
+    """True if ``value`` is an id this service could have handed out."""
+    return isinstance(value, str) and _ID.fullmatch(value) is not None
+
+
 def check_id(kind: str, item_id: str) -> str:
     """``item_id`` if it is one of ours, else :class:`NotFoundError` (never a path)."""
-    if not isinstance(item_id, str) or not ID_PATTERN.match(item_id):
+    if not is_id(item_id):
         raise NotFoundError(kind, str(item_id))
     return item_id
 
 
 def dumps(value: Any) -> str | None:
-    """Strict, compact JSON of a column value (None stays NULL)."""
-    return None if value is None else json.dumps(value, allow_nan=False, separators=(",", ":"))
-
-
-def row_dict(row: sqlite3.Row | None) -> dict[str, Any] | None:
-    """A row as a dict with its JSON columns decoded and its flags as booleans."""
-    if row is None:
-        return None
-    out = dict(row)
-    for key, value in out.items():
-        if key in _JSON_FIELDS and value is not None:
-            out[key] = json.loads(value)
-        elif key in _BOOL_FIELDS and value is not None:
-            out[key] = bool(value)
-    return out
+    """Compact strict JSON of a column value (NaN -> null; None stays NULL)."""
+    return None if value is None else json_dumps(value, compact=True)

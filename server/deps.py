@@ -66,7 +66,7 @@ class AppState:
 
 def get_state(request: Request) -> AppState:
     """The service state (503 while the server is starting or stopping)."""
-    state = getattr(request.app.state, "bbw", None)
+    state: AppState | None = getattr(request.app.state, "bbw", None)
     if state is None:
         raise UnavailableError("the service is starting or stopping")
     return state
@@ -74,7 +74,8 @@ def get_state(request: Request) -> AppState:
 
 def app_settings(request: Request) -> Settings:
     """The settings the app was created with."""
-    return request.app.state.settings
+    settings: Settings = request.app.state.settings
+    return settings
 
 
 State = Annotated[AppState, Depends(get_state)]

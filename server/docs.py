@@ -22,7 +22,7 @@ _FILES = ("swagger-ui-bundle.js", "swagger-ui.css")
 def local_swagger_dir() -> Path | None:
     """The folder of a locally installed Swagger UI (``swagger-ui-bundle``), or None."""
     try:
-        from swagger_ui_bundle import swagger_ui_path  # type: ignore[import-not-found]
+        from swagger_ui_bundle import swagger_ui_path
     except ImportError:
         return None
     folder = Path(swagger_ui_path)

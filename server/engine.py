@@ -10,11 +10,10 @@
   (:class:`bbw.server.batch_runner.BatchProcess`).
 - **Lap uploads** are checked in the session pool (:func:`bbw.server.worker.inspect_lap`).
 
-A worker that dies (SIGKILL, the OOM killer, a crash in native code) breaks the whole
-session pool: every job in it fails with ``BrokenProcessPool``. The broken pool is
-replaced at once, and each job it took down is rerun alone in a fresh process, so only a
-job that kills its own worker again fails (with the reason); the others complete. A pool
-found broken when a job is submitted (a worker died while idle) is replaced first.
+A worker that dies (SIGKILL, the OOM killer, a crash in native code) fails only the job
+that killed it: the session pool is a :class:`bbw.sessions.pool.WorkerPool`, the one
+that ``bbw replay`` runs on, which replaces a broken pool and reruns alone each job it
+took down.
 
 All processes come from one forkserver that has the simulation modules and the kernel
 preloaded (:mod:`bbw.server.preload`), so a process starts in milliseconds, ready to
@@ -27,19 +26,30 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
-import multiprocessing
-from collections.abc import Callable
-from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from typing import Any
 
-from bbw.server.batch_runner import BatchProcess
+from bbw.server.batch_runner import BatchProcess, BatchRunSpec, BatchSpec
 from bbw.server.errors import CapacityError, ConflictError, UnavailableError
 from bbw.server.live import LiveSession
+from bbw.server.records import SessionRow, Status
 from bbw.server.settings import Settings
 from bbw.server.store import Store
 from bbw.server.viewer import ViewerSupervisor
-from bbw.server.worker import inspect_lap, one_line, run_session_job, warm_up, watch_me
+from bbw.server.worker import (
+    JobFailure,
+    LapInfo,
+    LapRejected,
+    LiveSpec,
+    SessionSpec,
+    inspect_lap,
+    run_session_job,
+    warm_up,
+    watch_me,
+)
+from bbw.sessions.errors import one_line
+from bbw.sessions.pool import WorkerPool, pool_context
+from bbw.sessions.runner import ParameterChange
 
 __all__ = ["Engine", "SHUTDOWN_REASON", "WORKER_DIED_REASON"]
 
@@ -51,14 +61,6 @@ WORKER_DIED_REASON = (
     "the worker process died while running this session, and again when it was rerun alone"
 )
 _PRELOAD = ["bbw.server.worker", "bbw.server.live", "bbw.server.batch_runner", "bbw.server.preload"]
-
-
-def _context() -> multiprocessing.context.BaseContext:
-    if "forkserver" in multiprocessing.get_all_start_methods():
-        ctx = multiprocessing.get_context("forkserver")
-        ctx.set_forkserver_preload(_PRELOAD)
-        return ctx
-    return multiprocessing.get_context("spawn")  # pragma: no cover - not Linux
 
 
 class Engine:
@@ -76,8 +78,8 @@ class Engine:
         self.settings = settings
         self.store = store
         self.viewer = viewer
-        self._ctx = _context()
-        self._pool: ProcessPoolExecutor | None = None
+        self._ctx = pool_context(_PRELOAD)
+        self._pool: WorkerPool | None = None
         self._slots = asyncio.Semaphore(settings.workers)
         self._waiting: dict[str, asyncio.Task[None]] = {}
         self._running: dict[str, asyncio.Task[None]] = {}
@@ -92,55 +94,10 @@ class Engine:
     async def start(self) -> None:
         """Start the pool (all its processes) and the batch queue."""
         watch_me()  # every worker exits when this process does, even after a SIGKILL
-        self._pool = self._new_pool()
-        loop = asyncio.get_running_loop()
-        warm = [loop.run_in_executor(self._pool, warm_up) for _ in range(self.settings.workers)]
+        pool = self._pool = WorkerPool(self.settings.workers, self._ctx)
+        warm = [asyncio.wrap_future(pool.submit(warm_up)) for _ in range(pool.workers)]
         await asyncio.wait_for(asyncio.gather(*warm), 120.0)
         self._batch_loop = asyncio.create_task(self._run_batches(), name="bbw-batches")
-
-    def _new_pool(self) -> ProcessPoolExecutor:
-        return ProcessPoolExecutor(max_workers=self.settings.workers, mp_context=self._ctx)
-
-    def _replace_pool(self, broken: ProcessPoolExecutor) -> ProcessPoolExecutor:
-        """The session pool, a new one if it is still ``broken`` (a worker died)."""
-        if self._pool is broken:
-            _log.warning("a session worker process died: the pool is replaced")
-            broken.shutdown(wait=False, cancel_futures=True)  # its workers are gone already
-            self._pool = self._new_pool()
-        assert self._pool is not None, "engine not started"
-        return self._pool
-
-    def _submit(
-        self, fn: Callable[..., Any], *args: Any
-    ) -> tuple[ProcessPoolExecutor, Future[Any]]:
-        """Submit ``fn(*args)`` to the session pool (replaced first if found broken)."""
-        pool = self._pool
-        assert pool is not None, "engine not started"
-        try:
-            return pool, pool.submit(fn, *args)
-        except BrokenProcessPool:
-            pool = self._replace_pool(pool)
-            return pool, pool.submit(fn, *args)
-
-    async def _in_pool(self, fn: Callable[..., Any], *args: Any) -> Any:
-        """``fn(*args)`` in the session pool; rerun alone if a worker death breaks the pool.
-
-        A worker that dies fails every job in the pool, and which job killed it is
-        unknown: each is rerun on a fresh pool of one process, where only the culprit
-        dies again. Raises ``BrokenProcessPool`` then.
-        """
-        pool, future = self._submit(fn, *args)
-        try:
-            return await asyncio.wrap_future(future)
-        except BrokenProcessPool:
-            self._replace_pool(pool)
-        alone = ProcessPoolExecutor(max_workers=1, mp_context=self._ctx)
-        try:
-            # its first submit starts its process: a wait on the forkserver, off the loop
-            future = await asyncio.to_thread(alone.submit, fn, *args)
-            return await asyncio.wrap_future(future)
-        finally:
-            alone.shutdown(wait=False, cancel_futures=True)
 
     async def shutdown(self) -> None:
         """Stop cleanly: live sessions write their files, a batch is stopped, the whole
@@ -169,13 +126,13 @@ class Engine:
         if tasks:
             await asyncio.gather(*tasks, return_exceptions=True)
         if self._pool is not None:
-            await asyncio.to_thread(self._pool.shutdown, wait=True, cancel_futures=True)
+            await asyncio.to_thread(self._pool.shutdown, wait=True)
             self._pool = None
 
     def _interrupt_queued_batches(self) -> None:
         while not self._batches.empty():
             batch_id = self._batches.get_nowait()
-            self.store.end_batch(batch_id, "interrupted", error=SHUTDOWN_REASON)
+            self.store.end_batch(batch_id, Status.INTERRUPTED, error=SHUTDOWN_REASON)
 
     # --- state ------------------------------------------------------------------------
 
@@ -206,86 +163,84 @@ class Engine:
 
     # --- sessions ---------------------------------------------------------------------
 
-    def _spec(self, row: dict[str, Any]) -> dict[str, Any]:
-        spec: dict[str, Any] = {
-            "session_id": row["id"],
-            "out_dir": str(self.store.session_dir(row["id"])),
-            "overrides": row["overrides"],
-            "scenario": row["scenario"],
-            "viewer_url": self.viewer.grpc_url() if self.viewer is not None else None,
-        }
-        if row["lap_id"]:
-            lap = self.store.get_lap(row["lap_id"])
-            spec["lap_path"] = str(self.store.lap_file(lap["id"], lap["format"]))
-            spec["lap_source"] = lap["filename"]
-        return spec
+    def _spec(self, row: SessionRow) -> SessionSpec:
+        lap = self.store.get_lap(row.lap_id) if row.lap_id else None
+        return SessionSpec(
+            session_id=row.id, out_dir=str(self.store.session_dir(row.id)),
+            overrides=row.overrides, scenario=row.scenario,
+            lap_path=None if lap is None else str(self.store.lap_file(lap.id, lap.format)),
+            lap_source=None if lap is None else lap.filename,
+            viewer_url=self.viewer.grpc_url() if self.viewer is not None else None,
+        )
 
-    def submit_session(self, row: dict[str, Any]) -> None:
+    def submit_session(self, row: SessionRow) -> None:
         """Start a ``queued`` session (live or whole) that the store holds."""
         if self._closing:
             raise ConflictError("the server is shutting down")
-        if row["live"]:
+        if row.live:
             self.check_live_capacity()
-            spec = self._spec(row)
-            spec.update(chunk_ticks=self.settings.live_chunk_ticks, pace=self.settings.live_pace)
-            handle = LiveSession(row["id"], spec, self.store, self._ctx)
-            self._live[row["id"]] = handle
+            spec = LiveSpec(**vars(self._spec(row)), chunk_ticks=self.settings.live_chunk_ticks,
+                            pace=self.settings.live_pace)
+            handle = LiveSession(spec, self.store, self._ctx)
+            self._live[row.id] = handle
             loop = asyncio.get_running_loop()
             handle.finished.add_done_callback(
-                lambda _: loop.call_soon_threadsafe(self._live.pop, row["id"], None)
+                lambda _: loop.call_soon_threadsafe(self._live.pop, row.id, None)
             )
             return
-        task = asyncio.create_task(self._run_whole(row), name=f"bbw-session-{row['id'][:8]}")
-        self._waiting[row["id"]] = task
+        task = asyncio.create_task(self._run_whole(row), name=f"bbw-session-{row.id[:8]}")
+        self._waiting[row.id] = task
 
-    async def _run_whole(self, row: dict[str, Any]) -> None:
-        session_id = row["id"]
+    async def _run_whole(self, row: SessionRow) -> None:
+        session_id = row.id
         started = False
         try:
             async with self._slots:
                 self._waiting.pop(session_id, None)
-                self._running[session_id] = asyncio.current_task()  # type: ignore[assignment]
+                task = asyncio.current_task()
+                assert task is not None, "a coroutine of a task"
+                self._running[session_id] = task
                 started = True
                 spec = await asyncio.to_thread(self._spec, row)
                 await asyncio.to_thread(self.store.mark_session_running, session_id)
-                await self._execute(session_id, spec)
+                await self._execute(spec)
         except asyncio.CancelledError:
             reason = SHUTDOWN_REASON if started else "server stopped before it ran"
             await asyncio.to_thread(
-                self.store.finish_session, session_id, status="interrupted", error=reason
+                self.store.finish_session, session_id, Status.INTERRUPTED, error=reason
             )
             raise
         except Exception as exc:  # a bug, not a bad input: the session must still end
             _log.exception("session %s failed unexpectedly", session_id)
             await asyncio.to_thread(
-                self.store.finish_session, session_id, status="failed",
+                self.store.finish_session, session_id, Status.FAILED,
                 error=f"the run failed unexpectedly: {type(exc).__name__}: {one_line(exc)}",
             )
         finally:
             self._waiting.pop(session_id, None)
             self._running.pop(session_id, None)
 
-    async def _execute(self, session_id: str, spec: dict[str, Any]) -> None:
+    def _workers(self) -> WorkerPool:
+        assert self._pool is not None, "engine not started"
+        return self._pool
+
+    async def _execute(self, spec: SessionSpec) -> None:
         try:
-            doc = await self._in_pool(run_session_job, spec)
+            outcome = await asyncio.wrap_future(self._workers().submit(run_session_job, spec))
         except BrokenProcessPool:
-            doc = {"ok": False, "error": WORKER_DIED_REASON}
+            outcome = JobFailure(WORKER_DIED_REASON)
         # a worker killed while writing this session's files left a partial one
-        await asyncio.to_thread(self.store.remove_partial_files, "session", session_id)
-        if doc["ok"]:
+        await asyncio.to_thread(self.store.remove_partial_files, "session", spec.session_id)
+        if isinstance(outcome, JobFailure):
             await asyncio.to_thread(
-                self.store.finish_session, session_id, status="done", kpis=doc["kpis"],
-                events=doc["events"], parameter_changes=doc["parameter_changes"],
-                duration_s=doc["duration_s"], viewer=doc["viewer"],
+                self.store.finish_session, spec.session_id, Status.FAILED, error=outcome.error
             )
         else:
-            await asyncio.to_thread(
-                self.store.finish_session, session_id, status="failed", error=doc["error"]
-            )
+            await asyncio.to_thread(self.store.session_done, spec.session_id, outcome)
 
     async def set_live_parameters(
         self, session_id: str, overrides: dict[str, Any]
-    ) -> list[dict[str, Any]]:
+    ) -> list[ParameterChange]:
         """Send a parameter change to a live session; its change records."""
         handle = self._live.get(session_id)
         if handle is None:
@@ -301,7 +256,7 @@ class Engine:
 
     # --- laps -------------------------------------------------------------------------
 
-    async def inspect_lap(self, path: str) -> dict[str, Any]:
+    async def inspect_lap(self, path: str) -> LapInfo | LapRejected:
         """Check an uploaded lap file in a worker (never on the event loop).
 
         Raises
@@ -310,7 +265,7 @@ class Engine:
             If the worker dies while reading the file, twice.
         """
         try:
-            return await self._in_pool(inspect_lap, path)
+            return await asyncio.wrap_future(self._workers().submit(inspect_lap, path))
         except BrokenProcessPool:
             raise UnavailableError(
                 "the worker process died while checking the file, twice"
@@ -324,31 +279,28 @@ class Engine:
             raise ConflictError("the server is shutting down")
         self._batches.put_nowait(batch_id)
 
-    def _batch_spec(self, batch_id: str) -> dict[str, Any]:
+    def _batch_spec(self, batch_id: str) -> BatchSpec:
         batch = self.store.get_batch(batch_id)
-        laps = self.store.find_laps(batch["lap_ids"])
+        laps = self.store.find_laps(batch.lap_ids)
         runs = []
         for run in self.store.batch_runs(batch_id):
-            if run["status"] != "queued":
+            if run.status != Status.QUEUED:
                 continue
-            lap = laps[run["lap_id"]]
-            runs.append({
-                "index": run["idx"],
-                "lap_path": str(self.store.lap_file(lap["id"], lap["format"])),
-                "grid_point": run["grid_point"],
-                "out_path": str(self.store.batch_run_file(batch_id, run["idx"])),
-            })
-        return {
-            "runs": runs, "overrides": batch["overrides"], "workers": self.settings.workers,
-            "scheduler": self.settings.dask_scheduler,
-        }
+            lap = laps[run.lap_id]
+            runs.append(BatchRunSpec(
+                index=run.idx, lap_path=str(self.store.lap_file(lap.id, lap.format)),
+                grid_point=run.grid_point,
+                out_path=str(self.store.batch_run_file(batch_id, run.idx)),
+            ))
+        return BatchSpec(runs=runs, overrides=batch.overrides, workers=self.settings.workers,
+                         scheduler=self.settings.dask_scheduler)
 
     async def _run_batches(self) -> None:
         while True:
             batch_id = await self._batches.get()
             spec = await asyncio.to_thread(self._batch_spec, batch_id)
-            if not spec["runs"]:
-                await asyncio.to_thread(self.store.end_batch, batch_id, "done")
+            if not spec.runs:
+                await asyncio.to_thread(self.store.end_batch, batch_id, Status.DONE)
                 continue
             self._batch = BatchProcess(batch_id, spec, self.store, self._ctx)
             try:
@@ -358,7 +310,7 @@ class Engine:
                     self._batch = None
 
 
-def _not_live(row: dict[str, Any]) -> str:
-    if not row["live"]:
+def _not_live(row: SessionRow) -> str:
+    if not row.live:
         return "not a live session: only live sessions take parameter changes and stops"
-    return f"the live session is {row['status']}, not running"
+    return f"the live session is {row.status}, not running"

@@ -28,8 +28,8 @@ from __future__ import annotations
 
 import logging
 import math
-from collections.abc import Sequence
-from typing import Any
+from collections.abc import Awaitable, Callable, Sequence
+from typing import Any, TypeVar
 
 from fastapi import FastAPI, Request
 from fastapi.encoders import jsonable_encoder
@@ -56,6 +56,7 @@ __all__ = [
 ]
 
 _log = logging.getLogger("bbw.server")
+_E = TypeVar("_E", bound=Exception)
 
 
 class ServiceError(Exception):
@@ -215,13 +216,25 @@ async def _on_unexpected(request: Request, exc: Exception) -> JSONResponse:
     return JSONResponse(status_code=500, content={"detail": "internal error (see the log)"})
 
 
+def _on(
+    app: FastAPI, kind: type[_E], handle: Callable[[Request, _E], Awaitable[Response]]
+) -> None:
+    """Register ``handle`` for ``kind`` (Starlette types every handler for Exception)."""
+
+    async def handler(request: Request, exc: Exception) -> Response:
+        assert isinstance(exc, kind), "Starlette calls it for its own kind only"
+        return await handle(request, exc)
+
+    app.add_exception_handler(kind, handler)
+
+
 def install_error_handlers(app: FastAPI) -> None:
     """Register the mapping above on ``app``."""
-    app.add_exception_handler(RequestValidationError, _on_validation)
-    app.add_exception_handler(HTTPException, _on_http)
-    app.add_exception_handler(InvalidInputError, _on_invalid)
-    app.add_exception_handler(ParameterError, _on_parameter)
-    app.add_exception_handler(UnknownScenarioError, _on_scenario)
-    app.add_exception_handler(SessionsError, _on_sessions)
-    app.add_exception_handler(ServiceError, _on_service)
-    app.add_exception_handler(Exception, _on_unexpected)
+    _on(app, RequestValidationError, _on_validation)
+    _on(app, HTTPException, _on_http)
+    _on(app, InvalidInputError, _on_invalid)
+    _on(app, ParameterError, _on_parameter)
+    _on(app, UnknownScenarioError, _on_scenario)
+    _on(app, SessionsError, _on_sessions)
+    _on(app, ServiceError, _on_service)
+    _on(app, Exception, _on_unexpected)

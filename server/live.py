@@ -13,10 +13,9 @@ The parent side (:class:`LiveSession`) talks to it over a :func:`multiprocessing
 a thread starts the process, receives its messages and writes them to the store, so the
 event loop never blocks on the start or on the pipe.
 
-Messages, parent to child: ``("set", request_id, overrides)``, ``("stop", request_id)``.
-Child to parent: ``("started", info)``, ``("progress", t_s)``, ``("applied",
-request_id, records)``, ``("rejected", request_id, error)``, ``("done", document)``,
-``("failed", reason)``.
+The messages are the dataclasses below: parent to child :class:`SetParameters` and
+:class:`Stop`; child to parent :class:`Started`, :class:`Progress`, :class:`Applied`,
+:class:`Rejected`, :class:`Finished` and :class:`Failed`.
 """
 
 from __future__ import annotations
@@ -27,90 +26,170 @@ import contextlib
 import itertools
 import threading
 import time
+from collections.abc import Iterator
+from dataclasses import dataclass
 from multiprocessing.connection import Connection
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, assert_never
 
 from bbw.core.errors import ParameterError
-from bbw.core.params import Params, with_overrides
-from bbw.core.simulation import PRESSURE_RATE_HZ, Inputs
+from bbw.core.telemetry import BrakingEvent
 from bbw.server.errors import ConflictError, InvalidInputError, UnavailableError
+from bbw.server.records import SessionOutcome, Status, ViewerReport
 from bbw.server.store import Store
 from bbw.server.worker import (
     EXPECTED_ERRORS,
+    LiveSpec,
     exit_reason,
-    one_line,
-    result_document,
+    outcome_of,
     start_parent_watchdog,
     write_session_files,
 )
-from bbw.sessions.io.lever import read_lever, resample
-from bbw.sessions.runner import ChunkedRun
+from bbw.sessions.errors import one_line
+from bbw.sessions.pool import ProcessContext
+from bbw.sessions.runner import ChunkedRun, ParameterChange
 
-__all__ = ["LiveSession", "live_main"]
+if TYPE_CHECKING:
+    from bbw.sessions.io.rerun_output import LiveRecording
+
+__all__ = [
+    "Applied",
+    "Failed",
+    "Finished",
+    "LiveSession",
+    "Progress",
+    "Rejected",
+    "SetParameters",
+    "Started",
+    "Stop",
+    "live_main",
+]
 
 #: How often the progress of a live session is written to the database [s].
 PROGRESS_WRITE_INTERVAL_S = 0.25
 
 
+# --------------------------------------------------------------------------- messages
+
+
+@dataclass(frozen=True)
+class SetParameters:
+    """Parent to child: apply ``overrides`` from the next tick not yet simulated."""
+
+    request_id: int
+    overrides: dict[str, Any]
+
+
+@dataclass(frozen=True)
+class Stop:
+    """Parent to child: end the run after the current chunk, files written."""
+
+
+@dataclass(frozen=True)
+class Started:
+    """Child to parent: the run is built (``ticks`` long); ``viewer``: it streams."""
+
+    viewer: bool
+    ticks: int
+
+
+@dataclass(frozen=True)
+class Progress:
+    """Child to parent: simulated time reached [s]."""
+
+    t_s: float
+
+
+@dataclass(frozen=True)
+class Applied:
+    """Child to parent: the change records of request ``request_id``."""
+
+    request_id: int
+    records: list[ParameterChange]
+
+
+@dataclass(frozen=True)
+class Rejected:
+    """Child to parent: request ``request_id`` named a value the run does not take."""
+
+    request_id: int
+    name: str
+    value: Any
+    message: str
+
+
+@dataclass(frozen=True)
+class Finished:
+    """Child to parent: the files are written; what the run produced."""
+
+    outcome: SessionOutcome
+
+
+@dataclass(frozen=True)
+class Failed:
+    """Child to parent: the run could not be built or its files written."""
+
+    reason: str
+
+
+ToChild = SetParameters | Stop
+FromChild = Started | Progress | Applied | Rejected | Finished | Failed
+
+
 # --------------------------------------------------------------------------- child
 
 
-def _build(spec: dict[str, Any]) -> ChunkedRun:
-    overrides = spec.get("overrides") or {}
-    if spec.get("scenario"):
-        return ChunkedRun.for_scenario(spec["scenario"], overrides)
-    ref = read_lever(spec["lap_path"])
-    _, p_ref_bar = resample(ref, PRESSURE_RATE_HZ)
-    params = with_overrides(Params(), overrides)
-    source = spec.get("lap_source") or ref.source
-    return ChunkedRun(f"replay:{source}", params, Inputs(p_ref_bar))
-
-
-def _open_viewer(spec: dict[str, Any]) -> tuple[Any, str | None]:
-    url = spec.get("viewer_url")
-    if not url:
+def _open_viewer(spec: LiveSpec) -> tuple[LiveRecording | None, str | None]:
+    if not spec.viewer_url:
         return None, None
     from bbw.sessions.io.rerun_output import LiveRecording
 
     try:
-        return LiveRecording(session_id=spec["session_id"], url=url, flush_timeout_s=5.0), None
+        rec = LiveRecording(session_id=spec.session_id, url=spec.viewer_url,
+                            flush_timeout_s=5.0)
     except (RuntimeError, ValueError, OSError) as exc:
         return None, one_line(exc)
+    return rec, None
 
 
 class _Child:
     """State of the live process between chunks."""
 
-    def __init__(self, conn: Connection, run: ChunkedRun, rec: Any) -> None:
+    def __init__(self, conn: Connection, run: ChunkedRun, rec: LiveRecording | None) -> None:
         self.conn = conn
         self.run = run
         self.rec = rec
         self.viewer_error: str | None = None
         self.stopped = False
 
-    def handle(self, message: tuple[Any, ...]) -> None:
-        kind = message[0]
-        if kind == "stop":
-            self.stopped = True
-        elif kind == "set":
-            _, request_id, overrides = message
-            try:
-                records = self.run.set_parameters(overrides)
-            except ParameterError as exc:
-                error = {"name": exc.name, "value": exc.value, "message": str(exc)}
-                self.conn.send(("rejected", request_id, error))
-                return
-            for record in records:
-                text = f"parameter {record['name']}: {record['old']!r} -> {record['new']!r}"
-                self.to_viewer(lambda r=record, t=text: self.rec.mark(r["t_s"], t, level="WARN"))
-            self.conn.send(("applied", request_id, records))
+    def send(self, message: FromChild) -> None:
+        self.conn.send(message)
 
-    def to_viewer(self, send: Any) -> None:
-        if self.rec is None:
-            return
+    def handle(self, message: ToChild) -> None:
+        match message:
+            case Stop():
+                self.stopped = True
+            case SetParameters(request_id, overrides):
+                try:
+                    records = self.run.set_parameters(overrides)
+                except ParameterError as exc:
+                    self.send(Rejected(request_id, exc.name, exc.value, str(exc)))
+                    return
+                for record in records:
+                    text = f"parameter {record['name']}: {record['old']!r} -> {record['new']!r}"
+                    with self.streaming() as rec:
+                        if rec is not None:
+                            rec.mark(record["t_s"], text, level="WARN")
+                self.send(Applied(request_id, records))
+            case _:
+                assert_never(message)
+
+    @contextlib.contextmanager
+    def streaming(self) -> Iterator[LiveRecording | None]:
+        """The recording to send to (None if there is none); an error sending stops the
+        streaming, and is reported with the outcome."""
         try:
-            send()
+            yield self.rec
         except (RuntimeError, ValueError, OSError) as exc:
             self.viewer_error = one_line(exc)
             self.rec = None
@@ -125,62 +204,59 @@ class _Child:
                 continue
             self.handle(self.conn.recv())  # EOFError: the parent is gone
 
-    def close_viewer(self, events: list[Any]) -> dict[str, Any] | None:
+    def close_viewer(self, events: list[BrakingEvent]) -> ViewerReport | None:
         if self.rec is None:
-            return None if self.viewer_error is None else {
-                "streamed": False, "error": self.viewer_error}
+            return None if self.viewer_error is None else ViewerReport(
+                streamed=False, error=self.viewer_error)
         rec, self.rec = self.rec, None
         try:
             rec.send_events(events)
             rec.close()
         except (RuntimeError, ValueError, OSError) as exc:
-            return {"streamed": False, "error": one_line(exc)}
-        return {"streamed": True, "error": self.viewer_error}
+            return ViewerReport(streamed=False, error=one_line(exc))
+        return ViewerReport(streamed=True, error=self.viewer_error)
 
 
-def live_main(conn: Connection, spec: dict[str, Any]) -> None:
+def live_main(conn: Connection, spec: LiveSpec) -> None:
     """Body of a live-session process (see the module docstring).
 
     Parameters
     ----------
     conn : Connection
         This end of the pipe to the parent.
-    spec : dict
-        ``session_id``, ``out_dir``, ``overrides``, ``scenario`` or ``lap_path`` (and
-        ``lap_source``), ``chunk_ticks``, ``pace``, ``viewer_url`` (or None).
+    spec : LiveSpec
     """
     start_parent_watchdog()
     try:
-        run = _build(spec)
+        run = spec.build()
     except EXPECTED_ERRORS as exc:
-        conn.send(("failed", one_line(exc)))
+        conn.send(Failed(one_line(exc)))
         return
     rec, viewer_error = _open_viewer(spec)
     child = _Child(conn, run, rec)
     child.viewer_error = viewer_error
-    conn.send(("started", {"viewer": rec is not None, "ticks": len(run.inputs)}))
-    chunk, pace = int(spec["chunk_ticks"]), float(spec["pace"])
+    child.send(Started(viewer=rec is not None, ticks=len(run.inputs)))
     t0 = time.monotonic()
     try:
         while not run.done:
-            child.wait_until(t0 + run.t_s / pace)
+            child.wait_until(t0 + run.t_s / spec.pace)
             if child.stopped and run.t_s > 0:  # a run has at least one chunk
                 break
-            telemetry = run.step(chunk)
-            child.to_viewer(lambda tel=telemetry: child.rec.send_chunk(tel))
-            conn.send(("progress", run.t_s))
+            telemetry = run.step(spec.chunk_ticks)
+            with child.streaming() as rec:
+                if rec is not None:
+                    rec.send_chunk(telemetry)
+            child.send(Progress(run.t_s))
     except (EOFError, OSError):
         return  # the server is gone: nobody to report to
     try:
         result = run.finish()
-        write_session_files(result, Path(spec["out_dir"]), session_id=spec["session_id"])
+        write_session_files(result, Path(spec.out_dir), session_id=spec.session_id)
     except EXPECTED_ERRORS as exc:
-        conn.send(("failed", one_line(exc)))
+        child.send(Failed(one_line(exc)))
         return
-    document = result_document(result)
-    document["stopped"] = child.stopped
-    document["viewer"] = child.close_viewer(result.events)
-    conn.send(("done", document))
+    viewer = child.close_viewer(result.events)
+    child.send(Finished(outcome_of(result, viewer=viewer, stopped=child.stopped)))
 
 
 # --------------------------------------------------------------------------- parent
@@ -192,21 +268,21 @@ class LiveSession:
     Parameters
     ----------
     session_id : str
-    spec : dict
-        As for :func:`live_main`.
+    spec : LiveSpec
     store : Store
         Where the progress and the outcome are written.
     context : multiprocessing context
         Used to start the process (the engine's forkserver context).
     """
 
-    def __init__(self, session_id: str, spec: dict[str, Any], store: Store, context: Any) -> None:
+    def __init__(self, spec: LiveSpec, store: Store, context: ProcessContext) -> None:
+        session_id = spec.session_id
         self.session_id = session_id
         self.store = store
         self.t_s = 0.0
         self.viewer = False
-        self.finished: concurrent.futures.Future[str] = concurrent.futures.Future()
-        self._pending: dict[int, concurrent.futures.Future[Any]] = {}
+        self.finished: concurrent.futures.Future[Status] = concurrent.futures.Future()
+        self._pending: dict[int, concurrent.futures.Future[Applied | Rejected]] = {}
         self._ids = itertools.count(1)
         self._lock = threading.Lock()
         self._closed = False
@@ -230,13 +306,13 @@ class LiveSession:
         to 0.3 s each with 20 live sessions starting on 2 loaded cores: on the event loop
         that stalled every request.
         """
-        status = "failed"
+        status = Status.FAILED
         try:
             try:
                 self.process.start()
             except OSError as exc:
                 self.store.finish_session(
-                    self.session_id, status="failed",
+                    self.session_id, Status.FAILED,
                     error=f"the live-session process could not start ({one_line(exc)})",
                 )
                 return
@@ -246,56 +322,50 @@ class LiveSession:
         finally:
             self._end(status)
 
-    def _receive(self) -> str:
+    def _receive(self) -> Status:
         """Messages of the child into the store; the final status."""
-        status, last_write = "failed", 0.0
+        last_write = 0.0
         error: str | None = None
         while True:
             try:
-                message = self._conn.recv()
+                message: FromChild = self._conn.recv()
             except (EOFError, OSError):
                 break
-            kind = message[0]
-            if kind == "started":
-                self.viewer = bool(message[1].get("viewer"))
-                self.store.mark_session_running(self.session_id)
-            elif kind == "progress":
-                self.t_s = float(message[1])
-                now = time.monotonic()
-                if now - last_write >= PROGRESS_WRITE_INTERVAL_S:
-                    self.store.set_session_progress(self.session_id, self.t_s)
-                    last_write = now
-            elif kind in ("applied", "rejected"):
-                future = self._take(message[1])
-                if future is not None:
-                    future.set_result((kind, message[2]))
-            elif kind == "done":
-                doc = message[1]
-                self.store.finish_session(
-                    self.session_id, status="done", kpis=doc["kpis"], events=doc["events"],
-                    parameter_changes=doc["parameter_changes"],
-                    duration_s=doc["duration_s"], stopped=doc["stopped"],
-                    viewer=doc["viewer"],
-                )
-                status = "done"
-                break
-            elif kind == "failed":
-                error = str(message[1])
-                break
-        if status != "done":
-            self.process.join(timeout=5.0)
-            error = error or (
-                "the live-session process ended unexpectedly"
-                f" ({exit_reason(self.process.exitcode)})"
-            )
-            self.store.finish_session(self.session_id, status="failed", error=error)
-        return status
+            match message:
+                case Started(viewer=viewer):
+                    self.viewer = viewer
+                    self.store.mark_session_running(self.session_id)
+                case Progress(t_s):
+                    self.t_s = t_s
+                    now = time.monotonic()
+                    if now - last_write >= PROGRESS_WRITE_INTERVAL_S:
+                        self.store.set_session_progress(self.session_id, self.t_s)
+                        last_write = now
+                case Applied(request_id) | Rejected(request_id):
+                    future = self._take(request_id)
+                    if future is not None:
+                        future.set_result(message)
+                case Finished(outcome):
+                    self.store.session_done(self.session_id, outcome)
+                    return Status.DONE
+                case Failed(reason):
+                    error = reason
+                    break
+                case _:
+                    assert_never(message)
+        self.process.join(timeout=5.0)
+        error = error or (
+            "the live-session process ended unexpectedly"
+            f" ({exit_reason(self.process.exitcode)})"
+        )
+        self.store.finish_session(self.session_id, Status.FAILED, error=error)
+        return Status.FAILED
 
-    def _take(self, request_id: int) -> concurrent.futures.Future[Any] | None:
+    def _take(self, request_id: int) -> concurrent.futures.Future[Applied | Rejected] | None:
         with self._lock:
             return self._pending.pop(request_id, None)
 
-    def _end(self, status: str) -> None:
+    def _end(self, status: Status) -> None:
         with self._lock:
             self._closed = True
             pending, self._pending = list(self._pending.values()), {}
@@ -312,15 +382,15 @@ class LiveSession:
 
     # --- requests from the API --------------------------------------------------------
 
-    def _send(self, *message: Any) -> concurrent.futures.Future[Any]:
-        future: concurrent.futures.Future[Any] = concurrent.futures.Future()
+    def _send(self, overrides: dict[str, Any]) -> concurrent.futures.Future[Applied | Rejected]:
+        future: concurrent.futures.Future[Applied | Rejected] = concurrent.futures.Future()
         with self._lock:
             if self._closed:
                 raise ConflictError("the live session has ended")
             request_id = next(self._ids)
             self._pending[request_id] = future
             try:
-                self._conn.send((message[0], request_id, *message[1:]))
+                self._conn.send(SetParameters(request_id, overrides))
             except (OSError, ValueError) as exc:
                 self._pending.pop(request_id, None)
                 raise ConflictError(f"the live session has ended ({one_line(exc)})") from exc
@@ -328,7 +398,7 @@ class LiveSession:
 
     async def set_parameters(
         self, overrides: dict[str, Any], *, timeout_s: float = 10.0
-    ) -> list[dict[str, Any]]:
+    ) -> list[ParameterChange]:
         """Apply ``overrides`` at the next pressure-loop tick; the change records.
 
         Raises
@@ -338,26 +408,23 @@ class LiveSession:
         ConflictError
             If the session ends first.
         """
-        future = self._send("set", overrides)
+        future = self._send(overrides)
         try:
-            kind, payload = await asyncio.wait_for(asyncio.wrap_future(future), timeout_s)
+            answer = await asyncio.wait_for(asyncio.wrap_future(future), timeout_s)
         except TimeoutError:
             raise UnavailableError("the live session did not answer in time") from None
-        if kind == "rejected":
-            raise InvalidInputError(
-                ("body", "set", payload["name"]), payload["message"],
-                value=payload["value"], kind="parameter_error",
-            )
-        return list(payload)
+        if isinstance(answer, Rejected):
+            raise InvalidInputError(("body", "set", answer.name), answer.message,
+                                    value=answer.value, kind="parameter_error")
+        return answer.records
 
-    async def stop(self, *, timeout_s: float = 30.0) -> str:
+    async def stop(self, *, timeout_s: float = 30.0) -> Status:
         """End the run cleanly (files written); returns the final status."""
         if not self.finished.done():
             with self._lock:
-                closed = self._closed
-                if not closed:
+                if not self._closed:
                     with contextlib.suppress(OSError, ValueError):
-                        self._conn.send(("stop", 0))
+                        self._conn.send(Stop())
         try:
             return await asyncio.wait_for(asyncio.wrap_future(self.finished), timeout_s)
         except TimeoutError:

@@ -14,7 +14,8 @@ file download its media type with :func:`file_response`.
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Annotated, Any, Literal
+from enum import StrEnum
+from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 from fastapi import Query
 from pydantic import (
@@ -26,26 +27,33 @@ from pydantic import (
     create_model,
     model_validator,
 )
+from pydantic.config import JsonDict
 
 from bbw.core.params import describe
+from bbw.server.db import ID_REGEX
 from bbw.server.errors import InvalidInputError
+from bbw.server.records import Status
 from bbw.sessions.scenarios import SCENARIOS
 
 __all__ = [
-    "ID_REGEX",
     "MAX_OFFSET",
     "BatchCreate",
     "BatchPublic",
+    "BatchReportPublic",
     "BatchRunPublic",
     "BatchSummary",
     "BrakingEventPublic",
     "ErrorPublic",
+    "FailurePublic",
+    "GridPointPublic",
     "Health",
+    "KpiStatsPublic",
     "LapPublic",
     "Limit",
     "LiveParameterChange",
     "Offset",
     "ParameterChangePublic",
+    "ParameterKind",
     "ParameterPatch",
     "ParameterRow",
     "ParameterSet",
@@ -59,16 +67,15 @@ __all__ = [
     "SessionSummary",
     "ValidationErrorPublic",
     "ValidationIssue",
+    "WorstEventPublic",
     "check_grid",
     "error_responses",
     "file_response",
     "overrides_of",
+    "parameter_kind",
 ]
 
-#: Pattern of every id the service hands out.
-ID_REGEX = r"^[0-9a-f]{32}$"
 Id = Annotated[str, Field(pattern=ID_REGEX, description="an id given by this service")]
-Status = Literal["queued", "running", "done", "failed", "interrupted"]
 Scalar = bool | int | float | str
 #: Largest ``offset`` of a list (SQLite takes 64-bit integers only; no list is this long).
 MAX_OFFSET = 10**9
@@ -82,63 +89,96 @@ Offset = Annotated[
 _API_NOTES = {"scenario.laps": "at most BBW_MAX_SESSION_LAPS (default 20) through this API"}
 
 
+class ParameterKind(StrEnum):
+    """The kind of value a parameter takes (and of input the dashboard shows for it)."""
+
+    FLOAT = "float"
+    INT = "int"
+    BOOL = "bool"
+    CHOICE = "choice"
+
+
+def parameter_kind(row: dict[str, Any]) -> ParameterKind:
+    """The kind of a row of :func:`bbw.core.params.describe` (from its built-in value)."""
+    if "choices" in row:
+        return ParameterKind.CHOICE
+    if isinstance(row["value"], bool):
+        return ParameterKind.BOOL
+    return ParameterKind.INT if isinstance(row["value"], int) else ParameterKind.FLOAT
+
+
 def _no_bool(value: Any) -> Any:
     if isinstance(value, bool):
         raise ValueError("a boolean is not a number")
     return value
 
 
+def _no_default(schema: JsonDict) -> None:
+    schema.pop("default", None)
+
+
 def _leaf(row: dict[str, Any], *, nullable: bool) -> tuple[Any, Any]:
     name = row["name"]
     doc = row.get("doc", "")
     extra: dict[str, Any] = {}
-    if "choices" in row:
-        kind: Any = Literal[tuple(row["choices"])]  # type: ignore[valid-type]
-        description = f"{doc}; one of {', '.join(row['choices'])} (default {row['value']!r})"
-    elif isinstance(row["value"], bool):
-        kind = bool
-        description = f"{doc}; true or false (default {str(row['value']).lower()})"
-    else:
-        base = int if isinstance(row["value"], int) else float
-        kind = Annotated[base, BeforeValidator(_no_bool)]
-        extra = {"ge": row["min"], "le": row["max"]}
-        if base is float:
-            extra["allow_inf_nan"] = False
-        description = (
-            f"{doc} [{row['unit']}], {row['min']:g} to {row['max']:g} (default {row['value']:g})"
-        )
+    kind: Any
+    match parameter_kind(row):
+        case ParameterKind.CHOICE:
+            kind = Literal[tuple(row["choices"])]
+            description = f"{doc}; one of {', '.join(row['choices'])} (default {row['value']!r})"
+        case ParameterKind.BOOL:
+            kind = bool
+            description = f"{doc}; true or false (default {str(row['value']).lower()})"
+        case number:
+            base = int if number == ParameterKind.INT else float
+            kind = Annotated[base, BeforeValidator(_no_bool)]
+            extra = {"ge": row["min"], "le": row["max"]}
+            if base is float:
+                extra["allow_inf_nan"] = False
+            description = (
+                f"{doc} [{row['unit']}], {row['min']:g} to {row['max']:g}"
+                f" (default {row['value']:g})"
+            )
     if name in _API_NOTES:
         description += f"; {_API_NOTES[name]}"
     if nullable:
         kind = kind | None
         description += "; null resets it to the built-in default"
     field = Field(
-        None, alias=name, title=name, description=description,
-        json_schema_extra=lambda schema: schema.pop("default", None), **extra,
+        None, alias=name, title=name, description=description, json_schema_extra=_no_default,
+        **extra,
     )
     return kind, field
 
 
 def _parameter_model(model_name: str, *, nullable: bool, doc: str) -> type[BaseModel]:
-    fields = {
+    fields: dict[str, Any] = {
         row["name"].replace(".", "__"): _leaf(row, nullable=nullable) for row in describe()
     }
-    return create_model(  # type: ignore[call-overload,no-any-return]
+    model: type[BaseModel] = create_model(
         model_name, __config__=ConfigDict(extra="forbid", populate_by_name=False),
         __doc__=doc, **fields,
     )
+    return model
 
 
-#: Dotted-name parameter overrides, e.g. ``{"plant.x_dz_mm": 2.2}``.
-ParameterSet = _parameter_model(
-    "ParameterSet", nullable=False,
-    doc="Parameter overrides by dotted name; every name is optional.",
-)
-#: Like :data:`ParameterSet`, where ``null`` removes a stored override.
-ParameterPatch = _parameter_model(
-    "ParameterPatch", nullable=True,
-    doc="Changes to the stored defaults; null removes an override.",
-)
+if TYPE_CHECKING:  # built from the parameter tree at import: to mypy, plain models
+
+    class ParameterSet(BaseModel):
+        """Dotted-name parameter overrides, e.g. ``{"plant.x_dz_mm": 2.2}``."""
+
+    class ParameterPatch(BaseModel):
+        """Like :data:`ParameterSet`, where ``null`` removes a stored override."""
+
+else:
+    ParameterSet = _parameter_model(
+        "ParameterSet", nullable=False,
+        doc="Parameter overrides by dotted name; every name is optional.",
+    )
+    ParameterPatch = _parameter_model(
+        "ParameterPatch", nullable=True,
+        doc="Changes to the stored defaults; null removes an override.",
+    )
 
 
 def overrides_of(model: BaseModel) -> dict[str, Any]:
@@ -165,11 +205,11 @@ class SessionCreate(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    scenario: Literal[tuple(SCENARIOS)] | None = Field(  # type: ignore[valid-type]
+    scenario: Literal[tuple(SCENARIOS)] | None = Field(  # type: ignore[valid-type]  # names known at import, not to mypy
         None, description="built-in scenario (GET /scenarios); give this or lap_id"
     )
     lap_id: Id | None = Field(None, description="an uploaded lap (POST /laps); or scenario")
-    set: ParameterSet = Field(  # type: ignore[valid-type]
+    set: ParameterSet = Field(
         default_factory=ParameterSet,
         description="overrides on top of the stored defaults (GET /parameters)",
     )
@@ -189,7 +229,7 @@ class ParametersUpdate(BaseModel):
     """PUT /parameters: the complete set of stored defaults (replaces them)."""
 
     model_config = ConfigDict(extra="forbid")
-    set: ParameterSet = Field(  # type: ignore[valid-type]
+    set: ParameterSet = Field(
         default_factory=ParameterSet, description="overrides new sessions start from"
     )
 
@@ -198,7 +238,7 @@ class ParametersPatch(BaseModel):
     """PATCH /parameters: changes merged into the stored defaults."""
 
     model_config = ConfigDict(extra="forbid")
-    set: ParameterPatch = Field(  # type: ignore[valid-type]
+    set: ParameterPatch = Field(
         default_factory=ParameterPatch, description="overrides to add, change or (null) remove"
     )
 
@@ -207,7 +247,7 @@ class LiveParameterChange(BaseModel):
     """PATCH /sessions/{id}/parameters: applied at the live session's next tick."""
 
     model_config = ConfigDict(extra="forbid")
-    set: ParameterSet = Field(  # type: ignore[valid-type]
+    set: ParameterSet = Field(
         description="the parameters to change, at least one"
     )
 
@@ -224,7 +264,7 @@ class BatchCreate(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     lap_ids: list[Id] = Field(min_length=1, max_length=1000, description="uploaded laps")
-    set: ParameterSet = Field(  # type: ignore[valid-type]
+    set: ParameterSet = Field(
         default_factory=ParameterSet, description="overrides for every run"
     )
     grid: dict[str, Annotated[list[Scalar], Field(min_length=1, max_length=100)]] = Field(
@@ -311,7 +351,7 @@ class ParameterRow(BaseModel):
     """One leaf of the parameter tree."""
 
     name: str = Field(description="dotted name")
-    type: Literal["float", "int", "bool", "choice"]
+    type: ParameterKind
     value: Any = Field(description="default for new sessions (stored override or built-in)")
     builtin: Any = Field(description="built-in default")
     unit: str | None = None
@@ -416,6 +456,56 @@ class BatchRunPublic(BaseModel):
     telemetry_mcap: str | None = Field(description="download link once done")
 
 
+class KpiStatsPublic(BaseModel):
+    """One KPI over the laps of a grid point that succeeded (null: no finite value)."""
+
+    mean: float | None
+    worst: float | None = Field(description="largest value: for every KPI, larger is worse")
+    worst_source: str | None = Field(description="the lap that gave the worst value")
+
+
+class GridPointPublic(BaseModel):
+    """The runs at one grid point."""
+
+    grid_point: dict[str, Any]
+    label: str = Field(description='e.g. "plant.x_dz_mm=2.2"; "defaults" for no grid')
+    laps: int = Field(ge=0)
+    ok: int = Field(ge=0)
+    kpis: dict[str, KpiStatsPublic] = Field(description="mse_bar2, max_overshoot_pct, ...")
+
+
+class WorstEventPublic(BaseModel):
+    """One of the braking events with the largest MSE over the batch."""
+
+    source: str
+    lap_id: str
+    grid_point: dict[str, Any]
+    event: int = Field(ge=0)
+    mse_bar2: float = Field(ge=0, description="mean squared error [bar²]")
+    t_start_s: float | None = Field(description="start [s]")
+    peak_p_ref_bar: float | None = Field(description="peak requested pressure [bar]")
+
+
+class FailurePublic(BaseModel):
+    """A run that failed."""
+
+    source: str
+    lap_id: str
+    grid_point: dict[str, Any]
+    error: str | None
+
+
+class BatchReportPublic(BaseModel):
+    """:func:`bbw.sessions.batch_summary.summarize` over the runs ended so far."""
+
+    laps: int = Field(ge=0)
+    ok: int = Field(ge=0)
+    failed: int = Field(ge=0)
+    grid_points: list[GridPointPublic]
+    worst_events: list[WorstEventPublic]
+    failures: list[FailurePublic]
+
+
 class BatchSummary(BaseModel):
     """A batch in a list."""
 
@@ -436,9 +526,9 @@ class BatchSummary(BaseModel):
 
 
 class BatchPublic(BatchSummary):
-    """A batch with its per-run results and the summary of :func:`bbw.sessions.batch.summarize`."""
+    """A batch with its per-run results and their summary."""
 
     results: list[BatchRunPublic]
-    summary: dict[str, Any] = Field(
+    summary: BatchReportPublic = Field(
         description="grid_points (mean/worst KPIs), worst_events, failures"
     )

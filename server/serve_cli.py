@@ -24,7 +24,7 @@ _READY_TIMEOUT_S = 120.0
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     """Add the ``serve`` command to ``subparsers`` (from ``add_subparsers``)."""
-    p = subparsers.add_parser(
+    p: argparse.ArgumentParser = subparsers.add_parser(
         "serve", help="run the REST API, dashboard and Rerun viewer",
         description="Run the bbw service (FastAPI on uvicorn). Settings come from BBW_* "
         "environment variables; these options override them.",
@@ -79,7 +79,7 @@ def run_demo(base_url: str, *, token: str | None = None, out: Any = None) -> dic
             time.sleep(0.2)
         viewer = health.json().get("viewer", {})
         body = {"scenario": "lap", "live": bool(viewer.get("running"))}
-        session = client.post("/sessions", json=body).raise_for_status().json()
+        session: dict[str, Any] = client.post("/sessions", json=body).raise_for_status().json()
     print(f"dashboard:  {base_url}/", file=out)
     print(f"session:    {base_url}/sessions/{session['id']} ({'live' if body['live'] else 'whole'}"
           " lap)", file=out)

@@ -26,32 +26,46 @@ import json
 import sqlite3
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 from bbw.server.db import (
-    ACTIVE_STATUSES,
-    ID_PATTERN,
     INTERRUPTED_REASON,
     SCHEMA,
     SCHEMA_VERSION,
     check_id,
     dumps,
+    is_id,
     new_id,
-    row_dict,
 )
 from bbw.server.errors import NotFoundError
+from bbw.server.records import (
+    ACTIVE_STATUSES,
+    ENDED_STATUSES,
+    BatchRow,
+    BatchRunRow,
+    LapRow,
+    RunResult,
+    SessionFile,
+    SessionOutcome,
+    SessionRow,
+    Status,
+    sql_list,
+)
 
-__all__ = [
-    "ACTIVE_STATUSES",
-    "ID_PATTERN",
-    "INTERRUPTED_REASON",
-    "Store",
-    "check_id",
-    "new_id",
-]
+__all__ = ["INTERRUPTED_REASON", "Store", "check_id", "new_id"]
+
+_R = TypeVar("_R", SessionRow, LapRow, BatchRow, BatchRunRow)
+_ACTIVE = sql_list(ACTIVE_STATUSES)
+_ENDED = sql_list(ENDED_STATUSES)
+#: The counts of a batch's runs that :class:`BatchRow` carries.
+_BATCH_COUNTS = (
+    f"(SELECT COUNT(*) FROM batch_runs r WHERE r.batch_id = b.id AND r.status IN ({_ENDED}))"
+    " AS done, (SELECT COUNT(*) FROM batch_runs r WHERE r.batch_id = b.id"
+    f" AND r.status = '{Status.FAILED.value}') AS failed"
+)
 
 #: Folder of the files of each kind of work.
 _FOLDERS = {"session": "sessions", "batch": "batches"}
@@ -139,18 +153,15 @@ class Store:
         """A counter that changes after every committed write to ``table``."""
         return self._versions.get(table, 0)
 
-    def _one(self, sql: str, args: tuple[Any, ...] = ()) -> dict[str, Any] | None:
-        return row_dict(self._db().execute(sql, args).fetchone())
-
-    def _found(self, kind: str, item_id: str, sql: str) -> dict[str, Any]:
+    def _found(self, record: type[_R], kind: str, item_id: str, sql: str) -> _R:
         """The row ``sql`` selects for the checked id; :class:`NotFoundError` if none."""
-        row = self._one(sql, (check_id(kind, item_id),))
+        row = self._db().execute(sql, (check_id(kind, item_id),)).fetchone()
         if row is None:
             raise NotFoundError(kind, item_id)
-        return row
+        return record.from_row(row)
 
-    def _all(self, sql: str, args: tuple[Any, ...] = ()) -> list[dict[str, Any]]:
-        return [row_dict(r) for r in self._db().execute(sql, args).fetchall()]  # type: ignore[misc]
+    def _all(self, record: type[_R], sql: str, args: Sequence[Any] = ()) -> list[_R]:
+        return [record.from_row(r) for r in self._db().execute(sql, args).fetchall()]
 
     def close(self) -> None:
         """Close every connection (at shutdown)."""
@@ -172,11 +183,9 @@ class Store:
         path.mkdir(exist_ok=True)
         return path
 
-    def session_file(self, session_id: str, name: str) -> Path:
-        """A file of a session: ``telemetry.mcap``, ``telemetry.csv`` or ``recording.rrd``."""
-        if name not in ("telemetry.mcap", "telemetry.csv", "recording.rrd"):
-            raise NotFoundError("session file", name)
-        return self.data_dir / "sessions" / check_id("session", session_id) / name
+    def session_file(self, session_id: str, name: SessionFile) -> Path:
+        """A file of a session (:class:`SessionFile`)."""
+        return self.data_dir / "sessions" / check_id("session", session_id) / SessionFile(name)
 
     def lap_file(self, lap_id: str, fmt: str) -> Path:
         """``laps/<id>.mcap`` or ``laps/<id>.csv``."""
@@ -212,25 +221,26 @@ class Store:
         live: bool,
         request_set: dict[str, Any],
         overrides: dict[str, Any],
-    ) -> dict[str, Any]:
+    ) -> SessionRow:
         """Insert a ``queued`` session; returns its row."""
         session_id = new_id()
         with self.write("sessions") as db:
             db.execute(
                 "INSERT INTO sessions (id, created_at, status, scenario, lap_id, live,"
-                " request_set, overrides) VALUES (?, ?, 'queued', ?, ?, ?, ?, ?)",
-                (session_id, time.time(), scenario, lap_id, int(live),
+                " request_set, overrides) VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+                (session_id, time.time(), Status.QUEUED, scenario, lap_id, int(live),
                  dumps(request_set), dumps(overrides)),
             )
         return self.get_session(session_id)
 
-    def get_session(self, session_id: str) -> dict[str, Any]:
+    def get_session(self, session_id: str) -> SessionRow:
         """The session's row; :class:`NotFoundError` if there is none."""
-        return self._found("session", session_id, "SELECT * FROM sessions WHERE id = ?")
+        return self._found(SessionRow, "session", session_id,
+                           "SELECT * FROM sessions WHERE id = ?")
 
     def list_sessions(
-        self, *, status: str | None = None, limit: int = 100, offset: int = 0
-    ) -> list[dict[str, Any]]:
+        self, *, status: Status | None = None, limit: int = 100, offset: int = 0
+    ) -> list[SessionRow]:
         """Sessions, newest first, without their events."""
         columns = (
             "id, created_at, started_at, finished_at, status, scenario, lap_id, live,"
@@ -239,12 +249,13 @@ class Store:
         )
         where, args = ("WHERE status = ?", (status,)) if status else ("", ())
         return self._all(
+            SessionRow,
             f"SELECT {columns} FROM sessions {where} ORDER BY created_at DESC, id"
             " LIMIT ? OFFSET ?",
             (*args, int(limit), int(offset)),
         )
 
-    def count_sessions(self, status: str) -> int:
+    def count_sessions(self, status: Status) -> int:
         """Number of sessions in ``status``."""
         row = self._db().execute("SELECT COUNT(*) FROM sessions WHERE status = ?", (status,))
         return int(row.fetchone()[0])
@@ -253,84 +264,95 @@ class Store:
         """``queued`` -> ``running`` with the start time."""
         with self.write("sessions") as db:
             db.execute(
-                "UPDATE sessions SET status = 'running', started_at = ?, progress_t_s = 0"
-                " WHERE id = ? AND status = 'queued'",
-                (time.time(), session_id),
+                "UPDATE sessions SET status = ?, started_at = ?, progress_t_s = 0"
+                " WHERE id = ? AND status = ?",
+                (Status.RUNNING, time.time(), session_id, Status.QUEUED),
             )
 
     def set_session_progress(self, session_id: str, t_s: float) -> None:
         """Simulated time reached by a running session [s]."""
         with self.write("sessions") as db:
             db.execute(
-                "UPDATE sessions SET progress_t_s = ? WHERE id = ? AND status = 'running'",
-                (float(t_s), session_id),
+                "UPDATE sessions SET progress_t_s = ? WHERE id = ? AND status = ?",
+                (float(t_s), session_id, Status.RUNNING),
             )
 
     def finish_session(
-        self,
-        session_id: str,
-        *,
-        status: str,
-        kpis: dict[str, Any] | None = None,
-        events: list[dict[str, Any]] | None = None,
-        parameter_changes: list[dict[str, Any]] | None = None,
-        duration_s: float | None = None,
-        error: str | None = None,
-        stopped: bool = False,
-        viewer: dict[str, Any] | None = None,
+        self, session_id: str, status: Status, *, error: str | None = None
     ) -> None:
-        """End a session: ``done``, ``failed`` or ``interrupted``, with what it produced."""
+        """End a session that produced nothing: ``failed`` or ``interrupted``, with why."""
+        with self.write("sessions") as db:
+            db.execute(
+                "UPDATE sessions SET status = ?, finished_at = ?, error = ? WHERE id = ?",
+                (status, time.time(), error, session_id),
+            )
+
+    def session_done(self, session_id: str, outcome: SessionOutcome) -> None:
+        """End a session ``done``, with what it produced."""
         with self.write("sessions") as db:
             db.execute(
                 "UPDATE sessions SET status = ?, finished_at = ?, kpis = ?, events = ?,"
-                " parameter_changes = ?, duration_s = ?, progress_t_s = COALESCE(?,"
-                " progress_t_s), error = ?, stopped = ?, viewer = ? WHERE id = ?",
-                (status, time.time(), dumps(kpis), dumps(events), dumps(parameter_changes),
-                 duration_s, duration_s, error, int(stopped), dumps(viewer), session_id),
+                " parameter_changes = ?, duration_s = ?, progress_t_s = ?, error = NULL,"
+                " stopped = ?, viewer = ? WHERE id = ?",
+                (Status.DONE, time.time(), dumps(outcome.kpis), dumps(outcome.events),
+                 dumps(outcome.parameter_changes), outcome.duration_s, outcome.duration_s,
+                 int(outcome.stopped), dumps(outcome.viewer), session_id),
             )
 
-    def requeue_session(self, session_id: str) -> dict[str, Any]:
+    def requeue_session(self, session_id: str) -> SessionRow:
         """Reset an ended session to ``queued`` (for a resubmit); returns its row."""
         with self.write("sessions") as db:
             db.execute(
-                "UPDATE sessions SET status = 'queued', started_at = NULL, finished_at = NULL,"
+                "UPDATE sessions SET status = ?, started_at = NULL, finished_at = NULL,"
                 " progress_t_s = NULL, duration_s = NULL, kpis = NULL, events = NULL,"
                 " parameter_changes = NULL, error = NULL, stopped = 0, viewer = NULL,"
                 " attempts = attempts + 1 WHERE id = ?",
-                (session_id,),
+                (Status.QUEUED, session_id),
             )
         return self.get_session(session_id)
 
     # --- laps -------------------------------------------------------------------------
 
-    def create_lap(self, lap_id: str, **fields: Any) -> dict[str, Any]:
+    def create_lap(
+        self,
+        lap_id: str,
+        *,
+        filename: str,
+        format: str,
+        size_bytes: int,
+        samples: int,
+        duration_s: float,
+        rate_hz: float,
+        metadata: dict[str, str],
+        has_measured: bool,
+    ) -> LapRow:
         """Insert an uploaded lap (its file is already in place); returns its row."""
         with self.write("laps") as db:
             db.execute(
                 "INSERT INTO laps (id, created_at, filename, format, size_bytes, samples,"
                 " duration_s, rate_hz, metadata, has_measured) VALUES (?,?,?,?,?,?,?,?,?,?)",
-                (check_id("lap", lap_id), time.time(), fields["filename"], fields["format"],
-                 fields["size_bytes"], fields["samples"], fields["duration_s"],
-                 fields["rate_hz"], dumps(fields["metadata"]), int(fields["has_measured"])),
+                (check_id("lap", lap_id), time.time(), filename, format, size_bytes, samples,
+                 duration_s, rate_hz, dumps(metadata), int(has_measured)),
             )
         return self.get_lap(lap_id)
 
-    def get_lap(self, lap_id: str) -> dict[str, Any]:
+    def get_lap(self, lap_id: str) -> LapRow:
         """The lap's row; :class:`NotFoundError` if there is none."""
-        return self._found("lap", lap_id, "SELECT * FROM laps WHERE id = ?")
+        return self._found(LapRow, "lap", lap_id, "SELECT * FROM laps WHERE id = ?")
 
-    def find_laps(self, lap_ids: list[str]) -> dict[str, dict[str, Any]]:
+    def find_laps(self, lap_ids: Sequence[str]) -> dict[str, LapRow]:
         """Rows of those of ``lap_ids`` that exist (malformed ids are just absent)."""
-        ids = [i for i in lap_ids if isinstance(i, str) and ID_PATTERN.match(i)]
+        ids = [i for i in lap_ids if is_id(i)]
         if not ids:
             return {}
         marks = ",".join("?" * len(ids))
-        return {r["id"]: r for r in self._all(f"SELECT * FROM laps WHERE id IN ({marks})", ids)}
+        rows = self._all(LapRow, f"SELECT * FROM laps WHERE id IN ({marks})", ids)
+        return {r.id: r for r in rows}
 
-    def list_laps(self, *, limit: int = 100, offset: int = 0) -> list[dict[str, Any]]:
+    def list_laps(self, *, limit: int = 100, offset: int = 0) -> list[LapRow]:
         """Laps, newest first."""
         return self._all(
-            "SELECT * FROM laps ORDER BY created_at DESC, id LIMIT ? OFFSET ?",
+            LapRow, "SELECT * FROM laps ORDER BY created_at DESC, id LIMIT ? OFFSET ?",
             (int(limit), int(offset)),
         )
 
@@ -344,61 +366,56 @@ class Store:
         overrides: dict[str, Any],
         grid: dict[str, list[Any]],
         runs: list[tuple[str, dict[str, Any]]],
-    ) -> dict[str, Any]:
+    ) -> BatchRow:
         """Insert a ``queued`` batch and its runs ``(lap_id, grid_point)``; returns its row."""
         batch_id = new_id()
         with self.write("batches") as db:
             db.execute(
                 "INSERT INTO batches (id, created_at, status, lap_ids, request_set, overrides,"
-                " grid, total) VALUES (?, ?, 'queued', ?, ?, ?, ?, ?)",
-                (batch_id, time.time(), dumps(lap_ids), dumps(request_set),
+                " grid, total) VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+                (batch_id, time.time(), Status.QUEUED, dumps(lap_ids), dumps(request_set),
                  dumps(overrides), dumps(grid), len(runs)),
             )
             db.executemany(
                 "INSERT INTO batch_runs (batch_id, idx, lap_id, grid_point, status)"
-                " VALUES (?, ?, ?, ?, 'queued')",
-                [(batch_id, k, lap, dumps(point)) for k, (lap, point) in enumerate(runs)],
+                " VALUES (?, ?, ?, ?, ?)",
+                [(batch_id, k, lap, dumps(point), Status.QUEUED)
+                 for k, (lap, point) in enumerate(runs)],
             )
         return self.get_batch(batch_id)
 
-    def get_batch(self, batch_id: str) -> dict[str, Any]:
+    def get_batch(self, batch_id: str) -> BatchRow:
         """The batch's row with ``done``/``failed`` counts; :class:`NotFoundError` if none."""
         return self._found(
-            "batch",
-            batch_id,
-            "SELECT b.*, (SELECT COUNT(*) FROM batch_runs r WHERE r.batch_id = b.id"
-            " AND r.status IN ('done', 'failed')) AS done, (SELECT COUNT(*) FROM batch_runs r"
-            " WHERE r.batch_id = b.id AND r.status = 'failed') AS failed"
-            " FROM batches b WHERE b.id = ?",
+            BatchRow, "batch", batch_id,
+            f"SELECT b.*, {_BATCH_COUNTS} FROM batches b WHERE b.id = ?",
         )
 
-    def list_batches(self, *, limit: int = 100, offset: int = 0) -> list[dict[str, Any]]:
+    def list_batches(self, *, limit: int = 100, offset: int = 0) -> list[BatchRow]:
         """Batches, newest first, with their counts."""
         return self._all(
-            "SELECT b.*, (SELECT COUNT(*) FROM batch_runs r WHERE r.batch_id = b.id"
-            " AND r.status IN ('done', 'failed')) AS done, (SELECT COUNT(*) FROM batch_runs r"
-            " WHERE r.batch_id = b.id AND r.status = 'failed') AS failed FROM batches b"
+            BatchRow,
+            f"SELECT b.*, {_BATCH_COUNTS} FROM batches b"
             " ORDER BY b.created_at DESC, b.id LIMIT ? OFFSET ?",
             (int(limit), int(offset)),
         )
 
-    def batch_runs(self, batch_id: str) -> list[dict[str, Any]]:
+    def batch_runs(self, batch_id: str) -> list[BatchRunRow]:
         """The runs of a batch in index order."""
         return self._all(
-            "SELECT * FROM batch_runs WHERE batch_id = ? ORDER BY idx",
+            BatchRunRow, "SELECT * FROM batch_runs WHERE batch_id = ? ORDER BY idx",
             (check_id("batch", batch_id),),
         )
 
-    def set_batch_status(self, batch_id: str, status: str) -> None:
-        """Set the status of a batch that has not ended (``running`` records the start)."""
+    def set_batch_running(self, batch_id: str) -> None:
+        """``queued`` -> ``running`` with the start time."""
         with self.write("batches") as db:
             db.execute(
-                "UPDATE batches SET status = ?, started_at = CASE WHEN ? = 'running' THEN ?"
-                " ELSE started_at END WHERE id = ?",
-                (status, status, time.time(), batch_id),
+                "UPDATE batches SET status = ?, started_at = ? WHERE id = ?",
+                (Status.RUNNING, time.time(), batch_id),
             )
 
-    def end_batch(self, batch_id: str, status: str, *, error: str | None = None) -> bool:
+    def end_batch(self, batch_id: str, status: Status, *, error: str | None = None) -> bool:
         """End a batch that is still queued or running (the first end wins).
 
         Runs that did not finish are marked ``interrupted`` with ``error`` as their
@@ -407,48 +424,39 @@ class Store:
         with self.write("batches") as db:
             changed = db.execute(
                 "UPDATE batches SET status = ?, finished_at = ?, error = ? WHERE id = ?"
-                " AND status IN ('queued', 'running')",
+                f" AND status IN ({_ACTIVE})",
                 (status, time.time(), error, batch_id),
             ).rowcount
             if changed:
                 db.execute(
-                    "UPDATE batch_runs SET status = 'interrupted', error = ? WHERE batch_id = ?"
-                    " AND status IN ('queued', 'running')",
-                    (error or "the batch ended before this run", batch_id),
+                    "UPDATE batch_runs SET status = ?, error = ? WHERE batch_id = ?"
+                    f" AND status IN ({_ACTIVE})",
+                    (Status.INTERRUPTED, error or "the batch ended before this run", batch_id),
                 )
         return bool(changed)
 
-    def set_run_result(
-        self,
-        batch_id: str,
-        index: int,
-        *,
-        ok: bool,
-        kpis: dict[str, Any] | None,
-        events: list[dict[str, Any]] | None,
-        error: str | None,
-    ) -> None:
+    def set_run_result(self, batch_id: str, index: int, result: RunResult) -> None:
         """The outcome of one run of a batch."""
         with self.write("batches") as db:
             db.execute(
                 "UPDATE batch_runs SET status = ?, kpis = ?, events = ?, error = ?,"
                 " finished_at = ? WHERE batch_id = ? AND idx = ?",
-                ("done" if ok else "failed", dumps(kpis), dumps(events), error, time.time(),
-                 batch_id, int(index)),
+                (Status.DONE if result["ok"] else Status.FAILED, dumps(result["kpis"]),
+                 dumps(result["events"]), result["error"], time.time(), batch_id, int(index)),
             )
 
-    def requeue_batch(self, batch_id: str) -> dict[str, Any]:
+    def requeue_batch(self, batch_id: str) -> BatchRow:
         """Queue a batch again; its runs that did not finish go back to ``queued``."""
         with self.write("batches") as db:
             db.execute(
-                "UPDATE batch_runs SET status = 'queued', error = NULL WHERE batch_id = ?"
-                " AND status NOT IN ('done', 'failed')",
-                (batch_id,),
+                "UPDATE batch_runs SET status = ?, error = NULL WHERE batch_id = ?"
+                f" AND status NOT IN ({_ENDED})",
+                (Status.QUEUED, batch_id),
             )
             db.execute(
-                "UPDATE batches SET status = 'queued', finished_at = NULL, error = NULL"
+                "UPDATE batches SET status = ?, finished_at = NULL, error = NULL"
                 " WHERE id = ?",
-                (batch_id,),
+                (Status.QUEUED, batch_id),
             )
         return self.get_batch(batch_id)
 
@@ -481,18 +489,17 @@ class Store:
         now = time.time()
         with self.write("sessions", "batches") as db:
             sessions = db.execute(
-                "UPDATE sessions SET status = 'interrupted', error = ?, finished_at = ?"
-                " WHERE status IN ('queued', 'running')",
-                (reason, now),
+                "UPDATE sessions SET status = ?, error = ?, finished_at = ?"
+                f" WHERE status IN ({_ACTIVE})",
+                (Status.INTERRUPTED, reason, now),
             ).rowcount
             runs = db.execute(
-                "UPDATE batch_runs SET status = 'interrupted', error = ?"
-                " WHERE status IN ('queued', 'running')",
-                (reason,),
+                f"UPDATE batch_runs SET status = ?, error = ? WHERE status IN ({_ACTIVE})",
+                (Status.INTERRUPTED, reason),
             ).rowcount
             batches = db.execute(
-                "UPDATE batches SET status = 'interrupted', error = ?, finished_at = ?"
-                " WHERE status IN ('queued', 'running')",
-                (reason, now),
+                "UPDATE batches SET status = ?, error = ?, finished_at = ?"
+                f" WHERE status IN ({_ACTIVE})",
+                (Status.INTERRUPTED, reason, now),
             ).rowcount
         return {"sessions": sessions, "batches": batches, "batch_runs": runs}

@@ -1,9 +1,10 @@
 """What runs in the worker processes: whole sessions, lap checks, files written atomically.
 
-Everything here is a plain function of picklable arguments returning JSON-ready dicts, so
-it can run in a :class:`concurrent.futures.ProcessPoolExecutor`, a live-session process
-or on a Dask worker. Expected failures (bad lap file, bad parameter, unwritable file)
-come back as ``{"ok": False, "error": "..."}`` rather than as exceptions, whose custom
+Everything here is a plain function of picklable arguments (a :class:`SessionSpec`, a
+path) returning picklable records, so it can run in a
+:class:`concurrent.futures.ProcessPoolExecutor`, a live-session process or on a Dask
+worker. Expected failures (bad lap file, bad parameter, unwritable file) come back as a
+:class:`JobFailure` or :class:`LapRejected` rather than as exceptions, whose custom
 constructors do not survive pickling.
 
 Worker processes run at a lower scheduling priority than the API (``nice`` +10) so that
@@ -14,25 +15,26 @@ that started them is gone (:func:`start_parent_watchdog`).
 from __future__ import annotations
 
 import contextlib
-import json
 import logging
 import os
 import signal
 import threading
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from bbw.core.errors import CoreError
 from bbw.core.params import flatten
 from bbw.core.simulation import PRESSURE_RATE_HZ
+from bbw.server.records import SessionFile, SessionOutcome, ViewerReport
 from bbw.sessions.batch import LapJob, LapOutcome, run_job
-from bbw.sessions.errors import SessionsError, TruncatedFileError
+from bbw.sessions.errors import SessionsError, TruncatedFileError, one_line
 from bbw.sessions.io.atomic import write_atomically
-from bbw.sessions.io.json_safe import dumps
+from bbw.sessions.io.json_safe import json_safe
 from bbw.sessions.io.lever import read_lever, resample
 from bbw.sessions.io.mcap_scan import MCAP_MAGIC
-from bbw.sessions.runner import SessionResult, run_reference, run_scenario
+from bbw.sessions.runner import ChunkedRun, SessionResult
 from bbw.sessions.scenarios import UnknownScenarioError
 from bbw.sessions.version import package_version
 
@@ -40,14 +42,17 @@ __all__ = [
     "EXPECTED_ERRORS",
     "WATCH_ENV",
     "WORKER_NICE",
+    "JobFailure",
+    "LapInfo",
+    "LapRejected",
+    "LiveSpec",
+    "SessionSpec",
     "batch_task",
-    "clean_json",
     "exit_reason",
     "init_worker",
     "inspect_lap",
     "load_kernel",
-    "one_line",
-    "result_document",
+    "outcome_of",
     "run_session_job",
     "start_parent_watchdog",
     "stream_to_viewer",
@@ -69,12 +74,6 @@ _initialised = False
 _watchdog_started = False
 
 
-def one_line(exc: BaseException) -> str:
-    """The exception's message on one line (its type if it has none)."""
-    text = " ".join(str(exc).split())
-    return text or type(exc).__name__
-
-
 def exit_reason(exitcode: int | None) -> str:
     """How a child process ended, for an error message: ``"killed by SIGKILL"``..."""
     if exitcode is None:
@@ -85,9 +84,77 @@ def exit_reason(exitcode: int | None) -> str:
     return f"exit code {exitcode}"
 
 
-def clean_json(document: Any) -> Any:
-    """``document`` as strict JSON values (numpy scalars unwrapped, NaN -> None)."""
-    return json.loads(dumps(document))
+@dataclass(frozen=True, kw_only=True)
+class SessionSpec:
+    """What a worker needs to run one session: a scenario or a lap file.
+
+    Attributes
+    ----------
+    session_id, out_dir : str
+        The session and the folder of its files.
+    overrides : dict
+        Dotted-name parameter overrides in force (stored defaults + the request's).
+    scenario : str or None
+        A built-in scenario; else ``lap_path`` names the lever file, shown as
+        ``lap_source`` (the name it was uploaded with).
+    viewer_url : str or None
+        The viewer's gRPC proxy to stream the run to, if one runs.
+    """
+
+    session_id: str
+    out_dir: str
+    overrides: dict[str, Any]
+    scenario: str | None = None
+    lap_path: str | None = None
+    lap_source: str | None = None
+    viewer_url: str | None = None
+
+    def build(self) -> ChunkedRun:
+        """The run, ready to step (the lap file read and resampled to 200 Hz)."""
+        if self.scenario is not None:
+            return ChunkedRun.for_scenario(self.scenario, self.overrides)
+        if self.lap_path is None:
+            raise ValueError(f"session {self.session_id} has neither a scenario nor a lap")
+        ref = read_lever(self.lap_path)
+        _, p_ref_bar = resample(ref, PRESSURE_RATE_HZ)
+        return ChunkedRun.for_reference(p_ref_bar, source=self.lap_source or ref.source,
+                                        overrides=self.overrides)
+
+
+@dataclass(frozen=True, kw_only=True)
+class LiveSpec(SessionSpec):
+    """A live session: chunks of ``chunk_ticks`` pressure-loop ticks at ``pace`` times
+    wall-clock speed."""
+
+    chunk_ticks: int
+    pace: float
+
+
+@dataclass(frozen=True)
+class JobFailure:
+    """A session that could not run: the one-line reason."""
+
+    error: str
+
+
+@dataclass(frozen=True)
+class LapInfo:
+    """An uploaded lever reference that reads back: what the store records of it."""
+
+    format: str
+    samples: int
+    duration_s: float
+    rate_hz: float
+    metadata: dict[str, str]
+    has_measured: bool
+
+
+@dataclass(frozen=True)
+class LapRejected:
+    """An uploaded file that is not a usable lever reference, and why."""
+
+    error: str
+    truncated: bool
 
 
 def watch_me() -> None:
@@ -203,13 +270,13 @@ def write_session_files(
         write_rrd(path, result.telemetry, result.events, session_id=session_id,
                   parameter_changes=changes)
 
-    write_atomically(out_dir / "telemetry.mcap", mcap)
-    write_atomically(out_dir / "telemetry.csv", csv)
-    write_atomically(out_dir / "recording.rrd", rrd)
+    write_atomically(out_dir / SessionFile.TELEMETRY_MCAP, mcap)
+    write_atomically(out_dir / SessionFile.TELEMETRY_CSV, csv)
+    write_atomically(out_dir / SessionFile.RECORDING_RRD, rrd)
 
 
-def stream_to_viewer(result: SessionResult, *, session_id: str, url: str) -> dict[str, Any]:
-    """Send a whole run to the viewer's gRPC proxy; ``{"streamed", "error"}``."""
+def stream_to_viewer(result: SessionResult, *, session_id: str, url: str) -> ViewerReport:
+    """Send a whole run to the viewer's gRPC proxy."""
     from bbw.sessions.io.rerun_output import LiveRecording
 
     try:
@@ -220,82 +287,51 @@ def stream_to_viewer(result: SessionResult, *, session_id: str, url: str) -> dic
         finally:
             live.close()
     except (RuntimeError, ValueError, OSError) as exc:
-        return {"streamed": False, "error": one_line(exc)}
-    return {"streamed": True, "error": None}
+        return ViewerReport(streamed=False, error=one_line(exc))
+    return ViewerReport(streamed=True, error=None)
 
 
-def _run(spec: dict[str, Any]) -> SessionResult:
-    overrides = spec.get("overrides") or {}
-    if spec.get("scenario"):
-        return run_scenario(spec["scenario"], overrides)
-    ref = read_lever(spec["lap_path"])
-    _, p_ref_bar = resample(ref, PRESSURE_RATE_HZ)
-    return run_reference(p_ref_bar, source=spec.get("lap_source") or ref.source,
-                         overrides=overrides)
+def outcome_of(
+    result: SessionResult, *, viewer: ViewerReport | None = None, stopped: bool = False
+) -> SessionOutcome:
+    """What the parent stores of a finished run (strict JSON: NaN -> None)."""
+    document = result.as_json()
+    return SessionOutcome(
+        kpis=json_safe(document["kpis"]), events=json_safe(document["events"]),
+        parameter_changes=json_safe(document["parameter_changes"]),
+        duration_s=float(len(result.telemetry) / PRESSURE_RATE_HZ), viewer=viewer,
+        stopped=stopped,
+    )
 
 
-def result_document(result: SessionResult) -> dict[str, Any]:
-    """What the parent stores of a finished run: kpis, events, changes, duration."""
-    doc = clean_json(result.as_json())
-    doc["duration_s"] = float(len(result.telemetry) / PRESSURE_RATE_HZ)
-    return doc
-
-
-def run_session_job(spec: dict[str, Any]) -> dict[str, Any]:
-    """Run one whole session and write its files.
-
-    Parameters
-    ----------
-    spec : dict
-        ``session_id``, ``out_dir``, ``overrides`` and either ``scenario`` or
-        ``lap_path`` (with ``lap_source``, the name shown); ``viewer_url`` to also
-        stream the run to the viewer.
-
-    Returns
-    -------
-    dict
-        ``{"ok": True, "kpis", "events", "parameter_changes", "duration_s", "viewer"}``
-        or ``{"ok": False, "error"}``.
-    """
+def run_session_job(spec: SessionSpec) -> SessionOutcome | JobFailure:
+    """Run one whole session, write its files and, with ``spec.viewer_url``, stream it."""
     init_worker()
     try:
-        result = _run(spec)
-        write_session_files(result, Path(spec["out_dir"]), session_id=spec["session_id"])
+        run = spec.build()
+        run.step(len(run.inputs))
+        result = run.finish()
+        write_session_files(result, Path(spec.out_dir), session_id=spec.session_id)
     except EXPECTED_ERRORS as exc:
-        return {"ok": False, "error": one_line(exc)}
-    doc = result_document(result)
-    doc["ok"] = True
-    doc["viewer"] = None
-    if spec.get("viewer_url"):
-        doc["viewer"] = stream_to_viewer(result, session_id=spec["session_id"],
-                                         url=spec["viewer_url"])
-    return doc
+        return JobFailure(one_line(exc))
+    viewer = None
+    if spec.viewer_url:
+        viewer = stream_to_viewer(result, session_id=spec.session_id, url=spec.viewer_url)
+    return outcome_of(result, viewer=viewer)
 
 
-def inspect_lap(path: str) -> dict[str, Any]:
-    """Read and validate an uploaded lever reference.
-
-    Returns
-    -------
-    dict
-        ``{"ok": True, "format", "samples", "duration_s", "rate_hz", "metadata",
-        "has_measured"}`` or ``{"ok": False, "error", "truncated"}``.
-    """
+def inspect_lap(path: str) -> LapInfo | LapRejected:
+    """Read and validate an uploaded lever reference."""
     init_worker()
     try:
         ref = read_lever(path)
     except TruncatedFileError as exc:
-        return {"ok": False, "error": exc.reason, "truncated": True}
+        return LapRejected(exc.reason, truncated=True)
     except SessionsError as exc:
-        return {"ok": False, "error": getattr(exc, "reason", one_line(exc)), "truncated": False}
+        return LapRejected(getattr(exc, "reason", one_line(exc)), truncated=False)
     with open(path, "rb") as file:
         is_mcap = file.read(len(MCAP_MAGIC)) == MCAP_MAGIC
-    return {
-        "ok": True,
-        "format": "mcap" if is_mcap else "csv",
-        "samples": len(ref),
-        "duration_s": ref.duration_s,
-        "rate_hz": ref.rate_hz,
-        "metadata": dict(ref.metadata),
-        "has_measured": ref.measured is not None,
-    }
+    return LapInfo(
+        format="mcap" if is_mcap else "csv", samples=len(ref), duration_s=ref.duration_s,
+        rate_hz=ref.rate_hz, metadata=dict(ref.metadata), has_measured=ref.measured is not None,
+    )

@@ -7,7 +7,7 @@ A :class:`LapJob` names one lever-reference file (docs/design.md §4.3) or one b
 ``ok=False`` with a one-line reason. :func:`run_batch` runs many jobs on all local cores
 (a process pool), on a ``distributed.LocalCluster`` or on a running Dask scheduler - the
 same :func:`run_job` in every case - and returns the outcomes in input order.
-:func:`summarize` condenses them per grid point.
+:func:`bbw.sessions.batch_summary.summarize` condenses them per grid point.
 
 With a Dask scheduler, the workers read the inputs and write the outputs themselves:
 paths must be valid on the workers (absolute paths on a shared file system) and the
@@ -17,15 +17,13 @@ workers need bbw installed.
 from __future__ import annotations
 
 import itertools
-import math
-import multiprocessing
 import os
-from collections.abc import Callable, Sequence
-from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from collections.abc import Callable, Mapping, Sequence
+from concurrent.futures import FIRST_COMPLETED, Future, wait
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, NotRequired, TypedDict
 
 import numpy as np
 
@@ -33,37 +31,60 @@ from bbw.core.errors import CoreError
 from bbw.core.params import Params, flatten, with_overrides
 from bbw.core.simulation import PRESSURE_RATE_HZ
 from bbw.core.telemetry import BrakingEvent, Telemetry
-from bbw.sessions.errors import SessionsError
+from bbw.sessions.errors import SessionsError, one_line
 from bbw.sessions.io.atomic import write_atomically
 from bbw.sessions.io.lever import read_lever, resample
-from bbw.sessions.runner import SessionResult, run_reference, run_scenario
+from bbw.sessions.pool import WorkerPool, pool_context
+from bbw.sessions.runner import RunDocument, SessionResult, run_reference, run_scenario
 from bbw.sessions.scenarios import get_scenario
 from bbw.sessions.version import package_version
 
 __all__ = [
-    "RUN_KPIS",
+    "EventComparison",
+    "LapDocument",
     "LapJob",
     "LapOutcome",
+    "MeasuredComparison",
     "compare_measured",
     "expand_grid",
     "grid_label",
     "run_batch",
     "run_job",
-    "summarize",
 ]
-
-#: Whole-run KPIs that :func:`summarize` aggregates; for each, larger is worse.
-RUN_KPIS: tuple[str, ...] = (
-    "mse_bar2",
-    "max_overshoot_pct",
-    "mean_delay_ms",
-    "max_dead_zone_crossing_ms",
-)
-#: Number of worst braking events :func:`summarize` lists.
-WORST_EVENTS = 5
 
 Progress = Callable[[int, int, "LapOutcome"], None]
 Task = Callable[["LapJob"], "LapOutcome"]
+#: A parameter value as ``--set`` or ``--grid`` gives it (typed, or a string to parse).
+Value = str | float | bool
+
+
+class EventComparison(TypedDict):
+    """Simulated against measured over one braking event."""
+
+    event: int
+    rms_p_error_bar: float | None
+    rms_x_error_mm: float | None
+
+
+class MeasuredComparison(TypedDict):
+    """What :func:`compare_measured` gives."""
+
+    events: list[EventComparison]
+    rms_p_error_bar: float | None
+    rms_x_error_mm: float | None
+    ticks_compared: int
+
+
+class LapDocument(RunDocument):
+    """:class:`~bbw.sessions.runner.RunDocument` of a job, with its ``source``
+    (:attr:`LapJob.source`); for a lever file ``salvaged`` and, if the file carried
+    measured telemetry, ``measured``; ``robustness`` when the task of
+    :mod:`bbw.sessions.robustness` ran it."""
+
+    source: str
+    salvaged: NotRequired[bool]
+    measured: NotRequired[MeasuredComparison]
+    robustness: NotRequired[dict[str, Any]]
 
 
 @dataclass
@@ -100,8 +121,8 @@ class LapJob:
     """
 
     path: str | None = None
-    overrides: dict[str, str | float | bool] = field(default_factory=dict)
-    grid_point: dict[str, str | float | bool] = field(default_factory=dict)
+    overrides: Mapping[str, Value] = field(default_factory=dict)
+    grid_point: Mapping[str, Value] = field(default_factory=dict)
     out_path: str | None = None
     salvage: bool = False
     keep_telemetry: bool = False
@@ -160,17 +181,12 @@ class LapOutcome:
     grid_point: dict[str, Any]
     ok: bool
     error: str | None = None
-    result_json: dict[str, Any] | None = None
+    result_json: LapDocument | None = None
     out_path: str | None = None
     telemetry: np.ndarray | None = None
 
 
 # --- one job --------------------------------------------------------------------------
-
-
-def _one_line(exc: BaseException) -> str:
-    text = " ".join(str(exc).split())
-    return text or type(exc).__name__
 
 
 def _rms(err: np.ndarray) -> float | None:
@@ -188,14 +204,14 @@ def _measured_on(t_s: np.ndarray, measured: dict[str, np.ndarray], name: str) ->
         return None
     order = np.argsort(t_m, kind="stable")
     t_m, y_m = t_m[order], y_m[order]
-    out = np.interp(t_s, t_m, y_m)
+    out: np.ndarray = np.interp(t_s, t_m, y_m)
     out[(t_s < t_m[0]) | (t_s > t_m[-1])] = np.nan
     return out
 
 
 def compare_measured(
     telemetry: Telemetry, events: Sequence[BrakingEvent], measured: dict[str, np.ndarray]
-) -> dict[str, Any]:
+) -> MeasuredComparison:
     """RMS differences between simulated and measured pressure and position.
 
     The measured columns (``t_s``, ``p_bar``, ``x_mm``, as read from a lever file's
@@ -204,7 +220,7 @@ def compare_measured(
 
     Returns
     -------
-    dict
+    MeasuredComparison
         ``events``: per braking event ``{"event", "rms_p_error_bar", "rms_x_error_mm"}``
         over the ticks of the event; ``rms_p_error_bar``, ``rms_x_error_mm``: over the
         ticks of all events; ``ticks_compared``: the number of those ticks with a
@@ -213,7 +229,7 @@ def compare_measured(
     """
     t_s = telemetry["t_s"]
     sim = {"p_bar": telemetry["p_bar"], "x_mm": telemetry["x_mm"]}
-    err = {}
+    err: dict[str, np.ndarray | None] = {}
     for name, values in sim.items():
         on_ticks = _measured_on(t_s, measured, name)
         err[name] = None if on_ticks is None else values - on_ticks
@@ -229,34 +245,35 @@ def compare_measured(
     rows = []
     for event in events:
         mask = (t_s >= event.t_start_s) & (t_s <= event.t_end_s)
-        rows.append(
-            {
-                "event": event.event,
-                "rms_p_error_bar": rms_where("p_bar", mask),
-                "rms_x_error_mm": rms_where("x_mm", mask),
-            }
-        )
+        rows.append(EventComparison(
+            event=event.event, rms_p_error_bar=rms_where("p_bar", mask),
+            rms_x_error_mm=rms_where("x_mm", mask),
+        ))
     p_err = err["p_bar"]
     compared = 0 if p_err is None else int(np.count_nonzero(np.isfinite(p_err[in_event])))
-    return {
-        "events": rows,
-        "rms_p_error_bar": rms_where("p_bar", in_event),
-        "rms_x_error_mm": rms_where("x_mm", in_event),
-        "ticks_compared": compared,
-    }
+    return MeasuredComparison(
+        events=rows, rms_p_error_bar=rms_where("p_bar", in_event),
+        rms_x_error_mm=rms_where("x_mm", in_event), ticks_compared=compared,
+    )
 
 
-def _simulate(job: LapJob, overrides: dict[str, Any]) -> tuple[SessionResult, dict[str, Any]]:
+def _document(run: RunDocument, source: str) -> LapDocument:
+    return LapDocument(
+        scenario=run["scenario"], kpis=run["kpis"], events=run["events"], faults=run["faults"],
+        parameter_changes=run["parameter_changes"], source=source,
+    )
+
+
+def _simulate(job: LapJob, overrides: dict[str, Any]) -> tuple[SessionResult, LapDocument]:
     """Run the job's scenario or lever file; the result and its JSON document."""
     if job.scenario is not None:
         result = run_scenario(job.scenario, overrides)
-        return result, {**result.as_json(), "source": job.source}
+        return result, _document(result.as_json(), job.source)
     assert job.path is not None  # LapJob guarantees one of path and scenario
     ref = read_lever(job.path, salvage=job.salvage)
     _, p_ref_bar = resample(ref, PRESSURE_RATE_HZ)
     result = run_reference(p_ref_bar, source=ref.source, overrides=overrides)
-    document = result.as_json()
-    document["source"] = job.path
+    document = _document(result.as_json(), job.path)
     document["salvaged"] = ref.salvaged
     if ref.measured is not None:
         comparison = compare_measured(result.telemetry, result.events, ref.measured)
@@ -303,7 +320,7 @@ def run_job(job: LapJob) -> LapOutcome:
 
             write_atomically(job.out_path, write)
     except (SessionsError, CoreError, ValueError, OSError) as exc:
-        return LapOutcome(job.source, grid_point, ok=False, error=_one_line(exc))
+        return LapOutcome(job.source, grid_point, ok=False, error=one_line(exc))
     return LapOutcome(
         job.source, grid_point, ok=True, result_json=document, out_path=job.out_path,
         telemetry=result.telemetry.data if job.keep_telemetry else None,
@@ -333,9 +350,9 @@ def grid_label(grid_point: dict[str, Any]) -> str:
 
 def _crash_outcome(job: LapJob, exc: BaseException) -> LapOutcome:
     reason = (
-        f"the worker process died while replaying this lap ({_one_line(exc)})"
+        f"the worker process died while replaying this lap ({one_line(exc)})"
         if isinstance(exc, BrokenProcessPool)
-        else f"replay failed unexpectedly: {type(exc).__name__}: {_one_line(exc)}"
+        else f"replay failed unexpectedly: {type(exc).__name__}: {one_line(exc)}"
     )
     return LapOutcome(job.source, dict(job.grid_point), ok=False, error=reason)
 
@@ -360,69 +377,30 @@ class _Collector:
         return [o for o in self.outcomes if o is not None]
 
 
-def _pool_context() -> multiprocessing.context.BaseContext:
-    """Forkserver (cheap workers with the engine preloaded) where available, else spawn."""
-    if "forkserver" in multiprocessing.get_all_start_methods():
-        ctx = multiprocessing.get_context("forkserver")
-        ctx.set_forkserver_preload(["bbw.sessions.batch"])
-        return ctx
-    return multiprocessing.get_context("spawn")
+def _run_pool(jobs: Sequence[LapJob], workers: int, task: Task, out: _Collector) -> None:
+    """The jobs on a :class:`~bbw.sessions.pool.WorkerPool`, ``workers`` at a time.
 
-
-def _pool_round(
-    pending: list[int], jobs: Sequence[LapJob], workers: int, task: Task, out: _Collector
-) -> tuple[list[int], list[int]]:
-    """Run ``pending`` on one pool until done or a worker dies.
-
-    Returns the jobs that were in flight when a worker died (their futures failed with
-    ``BrokenProcessPool``) and the jobs not submitted yet; both empty if all went well.
-
-    At most ``2 * workers`` jobs are submitted at a time, so a crash takes down only
-    those (the pool fails every submitted future when one worker dies).
+    No more than that many are submitted at once, so a worker death takes down only
+    those; each of them is rerun alone, holding its place, and only the one that kills
+    its worker again is failed.
     """
-    window = 2 * workers
-    queue = list(reversed(pending))
+    pool = WorkerPool(min(workers, len(jobs)), pool_context(["bbw.sessions.batch"]))
+    queue = list(reversed(range(len(jobs))))
     in_flight: dict[Future[LapOutcome], int] = {}
-    suspects: list[int] = []
-    ctx = _pool_context()
-    pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx)
     try:
         while queue or in_flight:
-            broken = bool(suspects)
-            while queue and len(in_flight) < window and not broken:
+            while queue and len(in_flight) < pool.workers:
                 index = queue.pop()
-                try:
-                    in_flight[pool.submit(task, jobs[index])] = index
-                except BrokenProcessPool:
-                    queue.append(index)
-                    broken = True
-            if not in_flight:
-                break
+                in_flight[pool.submit(task, jobs[index])] = index
             finished, _ = wait(in_flight, return_when=FIRST_COMPLETED)
             for future in finished:
                 index = in_flight.pop(future)
                 try:
                     out.put(index, future.result())
-                except BrokenProcessPool:
-                    suspects.append(index)
-                except Exception as exc:  # a bug in the task, not a bad input
+                except Exception as exc:  # a worker died twice, or a bug in the task
                     out.put(index, _crash_outcome(jobs[index], exc))
-        return sorted(suspects), list(reversed(queue))
     finally:
-        pool.shutdown(wait=True, cancel_futures=True)
-
-
-def _run_pool(jobs: Sequence[LapJob], workers: int, task: Task, out: _Collector) -> None:
-    pending = list(range(len(jobs)))
-    while pending:
-        suspects, pending = _pool_round(pending, jobs, min(workers, len(pending)), task, out)
-        # Which of them killed the worker is unknown: rerun each alone on a fresh pool
-        # (the innocent ones succeed, the culprit kills its worker again and is failed).
-        for index in suspects:
-            again, _ = _pool_round([index], jobs, 1, task, out)
-            if again:
-                out.put(index, _crash_outcome(jobs[index], BrokenProcessPool(
-                    "a worker process terminated abruptly, twice")))
+        pool.shutdown(wait=True)
 
 
 def _run_dask(client: Any, jobs: Sequence[LapJob], task: Task, out: _Collector) -> None:
@@ -510,86 +488,3 @@ def run_batch(
     else:
         _run_pool(jobs, workers or os.cpu_count() or 1, _task, out)
     return out.result()
-
-
-# --- summary --------------------------------------------------------------------------
-
-
-def _finite(value: Any) -> float | None:
-    return float(value) if isinstance(value, int | float) and math.isfinite(value) else None
-
-
-def _point_key(grid_point: dict[str, Any]) -> tuple[tuple[str, str], ...]:
-    return tuple((k, str(v)) for k, v in grid_point.items())
-
-
-def summarize(outcomes: Sequence[LapOutcome]) -> dict[str, Any]:
-    """Mean and worst KPIs per grid point, the worst braking events, the failures.
-
-    Returns
-    -------
-    dict
-        ``laps``, ``ok``, ``failed`` (counts);
-        ``grid_points``: per grid point, in order of first appearance, ``{"grid_point",
-        "label", "laps", "ok", "kpis"}`` where ``kpis[name]`` is ``{"mean", "worst",
-        "worst_source"}`` over the laps that succeeded, for each of :data:`RUN_KPIS`
-        (larger is worse; NaN values such as a never-crossed dead zone are left out,
-        None if no lap has a finite value);
-        ``worst_events``: the :data:`WORST_EVENTS` braking events with the largest
-        ``mse_bar2`` over all laps, ``{"source", "grid_point", "event", "mse_bar2",
-        "t_start_s", "peak_p_ref_bar"}``;
-        ``failures``: ``{"source", "grid_point", "error"}`` for each failed job.
-    """
-    points: dict[tuple[tuple[str, str], ...], dict[str, Any]] = {}
-    values: dict[tuple[tuple[str, str], ...], dict[str, list[tuple[float, str]]]] = {}
-    events: list[dict[str, Any]] = []
-    failures = []
-    for outcome in outcomes:
-        key = _point_key(outcome.grid_point)
-        point = points.setdefault(
-            key,
-            {"grid_point": dict(outcome.grid_point), "label": grid_label(outcome.grid_point),
-             "laps": 0, "ok": 0},
-        )
-        per_kpi = values.setdefault(key, {name: [] for name in RUN_KPIS})
-        point["laps"] += 1
-        if not outcome.ok or outcome.result_json is None:
-            failures.append(
-                {"source": outcome.path, "grid_point": dict(outcome.grid_point),
-                 "error": outcome.error}
-            )
-            continue
-        point["ok"] += 1
-        kpis = outcome.result_json["kpis"]
-        for name in RUN_KPIS:
-            value = _finite(kpis.get(name))
-            if value is not None:
-                per_kpi[name].append((value, outcome.path))
-        for event in outcome.result_json["events"]:
-            mse = _finite(event.get("mse_bar2"))
-            if mse is not None:
-                events.append(
-                    {"source": outcome.path, "grid_point": dict(outcome.grid_point),
-                     "event": event["event"], "mse_bar2": mse,
-                     "t_start_s": event.get("t_start_s"),
-                     "peak_p_ref_bar": event.get("peak_p_ref_bar")}
-                )
-    for key, point in points.items():
-        point["kpis"] = {}
-        for name, pairs in values[key].items():
-            if pairs:
-                worst, worst_source = max(pairs, key=lambda pair: pair[0])
-                mean = float(np.mean([v for v, _ in pairs]))
-            else:
-                worst, worst_source, mean = None, None, None
-            point["kpis"][name] = {"mean": mean, "worst": worst, "worst_source": worst_source}
-    events.sort(key=lambda e: -e["mse_bar2"])
-    n_ok = sum(1 for o in outcomes if o.ok)
-    return {
-        "laps": len(outcomes),
-        "ok": n_ok,
-        "failed": len(outcomes) - n_ok,
-        "grid_points": list(points.values()),
-        "worst_events": events[:WORST_EVENTS],
-        "failures": failures,
-    }

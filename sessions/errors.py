@@ -16,7 +16,14 @@ __all__ = [
     "SessionsError",
     "TelemetryFileError",
     "TruncatedFileError",
+    "one_line",
 ]
+
+
+def one_line(exc: BaseException) -> str:
+    """The exception's message on one line (its type's name if it has none)."""
+    text = " ".join(str(exc).split())
+    return text or type(exc).__name__
 
 
 class SessionsError(Exception):

@@ -8,7 +8,7 @@ it, stream each chunk and change parameters between chunks.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, TypedDict
 
 import numpy as np
 
@@ -19,7 +19,36 @@ from bbw.core.supervisor import fault_intervals, fault_label
 from bbw.core.telemetry import BrakingEvent, Telemetry
 from bbw.sessions.scenarios import get_scenario
 
-__all__ = ["ChunkedRun", "SessionResult", "run_reference", "run_scenario", "summary_kpis"]
+__all__ = [
+    "ChunkedRun",
+    "ParameterChange",
+    "RunDocument",
+    "SessionResult",
+    "run_reference",
+    "run_scenario",
+    "summary_kpis",
+]
+
+
+class ParameterChange(TypedDict):
+    """One parameter changed during a run (``/bbw/parameter_changes``, docs/design.md §4.4)."""
+
+    t_s: float
+    name: str
+    old: Any
+    new: Any
+
+
+class RunDocument(TypedDict):
+    """The ``--json`` document of ``bbw run`` (docs/design.md §4.6): KPIs (units in the
+    keys), one row per braking event (``bbw.BrakingEvent``), the fault intervals
+    (``bbw.FaultEvent``) and the parameter changes."""
+
+    scenario: str
+    kpis: dict[str, Any]
+    events: list[dict[str, Any]]
+    faults: list[dict[str, object]]
+    parameter_changes: list[ParameterChange]
 
 
 @dataclass
@@ -47,15 +76,15 @@ class SessionResult:
     telemetry: Telemetry
     events: list[BrakingEvent]
     kpis: dict[str, Any]
-    parameter_changes: list[dict[str, Any]] = field(default_factory=list)
+    parameter_changes: list[ParameterChange] = field(default_factory=list)
 
-    def as_json(self) -> dict[str, Any]:
+    def as_json(self) -> RunDocument:
         """The ``--json`` document of ``bbw run`` (docs/design.md §4.6), with ``faults``: the
         intervals the supervisor reported a fault (``bbw.FaultEvent``, issue 6)."""
         return {
             "scenario": self.scenario,
             "kpis": self.kpis,
-            "events": [e.as_dict() for e in self.events],
+            "events": [dict(e.as_dict()) for e in self.events],
             "faults": fault_intervals(self.telemetry["t_s"], self.telemetry["fault"]),
             "parameter_changes": self.parameter_changes,
         }
@@ -84,7 +113,7 @@ def _finish(
     params: Params,
     telemetry: Telemetry,
     inputs: Inputs,
-    changes: list[dict[str, Any]],
+    changes: list[ParameterChange],
 ) -> SessionResult:
     events = braking_events(telemetry)
     kpis = summary_kpis(telemetry, events)
@@ -118,7 +147,7 @@ class ChunkedRun:
         self.inputs = inputs
         self._sim = Simulation(params, inputs)
         self._parts: list[Telemetry] = []
-        self.parameter_changes: list[dict[str, Any]] = []
+        self.parameter_changes: list[ParameterChange] = []
 
     @classmethod
     def for_scenario(cls, name: str, overrides: dict[str, Any] | None = None) -> ChunkedRun:
@@ -126,6 +155,15 @@ class ChunkedRun:
         scenario = get_scenario(name)
         params, inputs = scenario.build(with_overrides(Params(), overrides or {}))
         return cls(name, params, inputs)
+
+    @classmethod
+    def for_reference(
+        cls, p_ref_bar: np.ndarray, *, source: str, overrides: dict[str, Any] | None = None
+    ) -> ChunkedRun:
+        """Prepare a lever reference sampled at the pressure-loop rate (200 Hz), named
+        ``"replay:<source>"``, from rest with the defaults and dotted-name ``overrides``."""
+        params = with_overrides(Params(), overrides or {})
+        return cls(f"replay:{source}", params, Inputs(np.asarray(p_ref_bar, dtype=float)))
 
     @property
     def done(self) -> bool:
@@ -148,7 +186,7 @@ class ChunkedRun:
         self._parts.append(chunk)
         return chunk
 
-    def set_parameters(self, overrides: dict[str, Any]) -> list[dict[str, Any]]:
+    def set_parameters(self, overrides: dict[str, Any]) -> list[ParameterChange]:
         """Apply dotted-name changes from the next pressure-loop tick on.
 
         Returns the change records ``{"t_s", "name", "old", "new"}``; raises
@@ -158,7 +196,7 @@ class ChunkedRun:
         old_flat, new_flat = flatten(self._sim.params), flatten(new)
         self._sim.set_params(new)
         records = [
-            {"t_s": self.t_s, "name": k, "old": old_flat[k], "new": new_flat[k]}
+            ParameterChange(t_s=self.t_s, name=k, old=old_flat[k], new=new_flat[k])
             for k in overrides
         ]
         self.parameter_changes.extend(records)
@@ -181,7 +219,6 @@ def run_reference(
     p_ref_bar: np.ndarray, *, source: str, overrides: dict[str, Any] | None = None
 ) -> SessionResult:
     """Run a lever reference already sampled at the pressure-loop rate (200 Hz)."""
-    params = with_overrides(Params(), overrides or {})
-    run = ChunkedRun(f"replay:{source}", params, Inputs(np.asarray(p_ref_bar, dtype=float)))
+    run = ChunkedRun.for_reference(p_ref_bar, source=source, overrides=overrides)
     run.step(len(run.inputs))
     return run.finish()

@@ -3,7 +3,7 @@
 Every lap runs once per grid point (the cartesian product of the ``grid`` values, first
 name slowest, on top of ``set`` and the stored defaults). Everything is checked before
 anything runs. ``GET /batches/{id}`` shows the progress, the result of every run as it
-ends, and :func:`bbw.sessions.batch.summarize` over the runs so far (mean and worst KPIs per
+ends, and :func:`bbw.sessions.batch_summary.summarize` over the runs so far (mean and worst KPIs per
 grid point, the worst braking events, the failures).
 """
 
@@ -21,10 +21,19 @@ from bbw.core.errors import ParameterError
 from bbw.core.params import with_overrides
 from bbw.server.deps import State
 from bbw.server.errors import ConflictError, InvalidInputError, NotFoundError, parameter_error
+from bbw.server.records import (
+    ENDED_STATUSES,
+    RESUBMITTABLE_STATUSES,
+    BatchRow,
+    BatchRunRow,
+    Status,
+)
 from bbw.server.routes.meta import LAPS_PARAMETER, check_laps, checked_overrides
 from bbw.server.schemas import (
     BatchCreate,
     BatchPublic,
+    BatchReportPublic,
+    BatchRunPublic,
     BatchSummary,
     Limit,
     Offset,
@@ -33,7 +42,8 @@ from bbw.server.schemas import (
     file_response,
     overrides_of,
 )
-from bbw.sessions.batch import LapOutcome, expand_grid, summarize
+from bbw.sessions.batch import LapDocument, LapOutcome, expand_grid
+from bbw.sessions.batch_summary import summarize
 
 __all__ = ["MAX_RUNS", "router"]
 
@@ -46,42 +56,47 @@ def _time(value: float | None) -> datetime | None:
     return None if value is None else datetime.fromtimestamp(value, UTC)
 
 
-def _summary_fields(row: dict[str, Any]) -> dict[str, Any]:
-    total = row["total"]
+def _summary_fields(row: BatchRow) -> dict[str, Any]:
     return {
-        "id": row["id"], "status": row["status"], "lap_ids": row["lap_ids"],
-        "set": row["request_set"], "overrides": row["overrides"], "grid": row["grid"],
-        "total": total, "done": row["done"], "failed": row["failed"],
-        "progress": row["done"] / total if total else 1.0,
-        "created_at": _time(row["created_at"]), "started_at": _time(row["started_at"]),
-        "finished_at": _time(row["finished_at"]), "error": row["error"],
+        "id": row.id, "status": row.status, "lap_ids": row.lap_ids, "set": row.request_set,
+        "overrides": row.overrides, "grid": row.grid, "total": row.total, "done": row.done,
+        "failed": row.failed, "progress": row.done / row.total if row.total else 1.0,
+        "created_at": _time(row.created_at), "started_at": _time(row.started_at),
+        "finished_at": _time(row.finished_at), "error": row.error,
     }
 
 
-def _summary(runs: list[dict[str, Any]]) -> dict[str, Any]:
+def _document(run: BatchRunRow) -> LapDocument | None:
+    """What summarize reads of a run: its KPIs and events (the lap id as its source)."""
+    if run.status != Status.DONE:
+        return None
+    return LapDocument(scenario=f"replay:{run.lap_id}", kpis=run.kpis or {},
+                       events=run.events or [], faults=[], parameter_changes=[],
+                       source=run.lap_id)
+
+
+def _summary(runs: list[BatchRunRow]) -> BatchReportPublic:
     outcomes = [
-        LapOutcome(
-            path=r["lap_id"], grid_point=r["grid_point"], ok=r["status"] == "done",
-            error=r["error"],
-            result_json={"kpis": r["kpis"] or {}, "events": r["events"] or []}
-            if r["status"] == "done" else None,
-        )
-        for r in runs if r["status"] in ("done", "failed")
+        LapOutcome(path=r.lap_id, grid_point=r.grid_point, ok=r.status == Status.DONE,
+                   error=r.error, result_json=_document(r))
+        for r in runs if r.status in ENDED_STATUSES
     ]
     summary = summarize(outcomes)
-    for item in (*summary["worst_events"], *summary["failures"]):
-        item["lap_id"] = item["source"]
-    return summary
+    return BatchReportPublic.model_validate({
+        **summary,
+        "worst_events": [{**e, "lap_id": e["source"]} for e in summary["worst_events"]],
+        "failures": [{**f, "lap_id": f["source"]} for f in summary["failures"]],
+    })
 
 
-def _batch_public(row: dict[str, Any], runs: list[dict[str, Any]]) -> BatchPublic:
+def _batch_public(row: BatchRow, runs: list[BatchRunRow]) -> BatchPublic:
     results = [
-        {
-            "index": r["idx"], "lap_id": r["lap_id"], "grid_point": r["grid_point"],
-            "status": r["status"], "kpis": r["kpis"], "error": r["error"],
-            "telemetry_mcap": f"/batches/{row['id']}/runs/{r['idx']}/telemetry.mcap"
-            if r["status"] == "done" else None,
-        }
+        BatchRunPublic(
+            index=r.idx, lap_id=r.lap_id, grid_point=r.grid_point, status=r.status,
+            kpis=r.kpis, error=r.error,
+            telemetry_mcap=f"/batches/{row.id}/runs/{r.idx}/telemetry.mcap"
+            if r.status == Status.DONE else None,
+        )
         for r in runs
     ]
     return BatchPublic(**_summary_fields(row), results=results, summary=_summary(runs))
@@ -139,8 +154,8 @@ async def create_batch(body: BatchCreate, state: State) -> Any:
             grid=grid, runs=runs,
         )
     )
-    state.engine.submit_batch(row["id"])
-    return _batch_public(row, state.store.batch_runs(row["id"]))
+    state.engine.submit_batch(row.id)
+    return _batch_public(row, state.store.batch_runs(row.id))
 
 
 @router.get("", response_model=list[BatchSummary], summary="List batches")
@@ -175,12 +190,12 @@ async def get_batch(batch_id: str, state: State) -> Response:
 async def run_telemetry(batch_id: str, index: int, state: State) -> FileResponse:
     """The session telemetry MCAP of one finished run of a batch."""
     state.store.get_batch(batch_id)
-    runs = {r["idx"]: r for r in state.store.batch_runs(batch_id)}
+    runs = {r.idx: r for r in state.store.batch_runs(batch_id)}
     run = runs.get(index)
     if run is None:
         raise NotFoundError("batch run", f"{batch_id}/{index}")
-    if run["status"] != "done":
-        raise ConflictError(f"run {index} is {run['status']}: no telemetry")
+    if run.status != Status.DONE:
+        raise ConflictError(f"run {index} is {run.status}: no telemetry")
     path = state.store.batch_run_file(batch_id, index)
     if not path.is_file():
         raise NotFoundError("batch run file", f"{batch_id}/{index}")
@@ -194,9 +209,9 @@ async def run_telemetry(batch_id: str, index: int, state: State) -> FileResponse
 async def resubmit_batch(batch_id: str, state: State) -> Any:
     """Queue an ``interrupted`` or ``failed`` batch again; finished runs are kept."""
     row = state.store.get_batch(batch_id)
-    if row["status"] not in ("interrupted", "failed"):
+    if row.status not in RESUBMITTABLE_STATUSES:
         raise ConflictError(
-            f"batch is {row['status']}; only interrupted or failed batches are resubmitted"
+            f"batch is {row.status}; only interrupted or failed batches are resubmitted"
         )
     row = await run_in_threadpool(state.store.requeue_batch, batch_id)
     state.engine.submit_batch(batch_id)

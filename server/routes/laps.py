@@ -12,15 +12,17 @@ import os
 import re
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Annotated, Any, BinaryIO
+from typing import Annotated, BinaryIO
 
 from fastapi import APIRouter, File, UploadFile
 from starlette.concurrency import run_in_threadpool
 
 from bbw.server.deps import State
 from bbw.server.errors import InvalidInputError, PayloadTooLargeError
+from bbw.server.records import LapRow
 from bbw.server.schemas import LapPublic, Limit, Offset, error_responses
 from bbw.server.store import new_id
+from bbw.server.worker import LapRejected
 
 __all__ = ["lap_public", "router"]
 
@@ -29,9 +31,9 @@ _UNSAFE = re.compile(r"[\x00-\x1f\x7f/\\]")
 _COPY_CHUNK = 1024 * 1024
 
 
-def lap_public(row: dict[str, Any]) -> LapPublic:
+def lap_public(row: LapRow) -> LapPublic:
     """The API view of a lap row."""
-    return LapPublic(**{**row, "created_at": datetime.fromtimestamp(row["created_at"], UTC)})
+    return LapPublic(**{**vars(row), "created_at": datetime.fromtimestamp(row.created_at, UTC)})
 
 
 def _display_name(name: str | None) -> str:
@@ -81,19 +83,18 @@ async def upload_lap(
     try:
         size = await run_in_threadpool(_copy, file.file, tmp, limit)
         info = await state.engine.inspect_lap(str(tmp))
-        if not info["ok"]:
-            kind = "truncated_file" if info.get("truncated") else "invalid_lap_file"
-            raise InvalidInputError(("body", "file"), info["error"], value=file.filename,
+        if isinstance(info, LapRejected):
+            kind = "truncated_file" if info.truncated else "invalid_lap_file"
+            raise InvalidInputError(("body", "file"), info.error, value=file.filename,
                                     kind=kind)
         lap_id = new_id()
-        dest = state.store.lap_file(lap_id, info["format"])
+        dest = state.store.lap_file(lap_id, info.format)
         os.replace(tmp, dest)
         row = await run_in_threadpool(
             lambda: state.store.create_lap(
-                lap_id, filename=_display_name(file.filename), format=info["format"],
-                size_bytes=size, samples=info["samples"], duration_s=info["duration_s"],
-                rate_hz=info["rate_hz"], metadata=info["metadata"],
-                has_measured=info["has_measured"],
+                lap_id, filename=_display_name(file.filename), format=info.format,
+                size_bytes=size, samples=info.samples, duration_s=info.duration_s,
+                rate_hz=info.rate_hz, metadata=info.metadata, has_measured=info.has_measured,
             )
         )
         dest = None  # recorded: keep it

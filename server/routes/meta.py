@@ -14,12 +14,14 @@ from bbw.server.deps import State
 from bbw.server.errors import InvalidInputError, parameter_error
 from bbw.server.schemas import (
     Health,
+    ParameterRow,
     ParametersPatch,
     ParametersPublic,
     ParametersUpdate,
     ScenarioPublic,
     error_responses,
     overrides_of,
+    parameter_kind,
 )
 from bbw.sessions.scenarios import SCENARIOS
 from bbw.sessions.version import package_version
@@ -31,14 +33,6 @@ _BUILTIN = {row["name"]: row for row in describe()}
 _VERSION = package_version()
 #: The parameter that sets how long a ``stint`` runs (bounded by ``BBW_MAX_SESSION_LAPS``).
 LAPS_PARAMETER = "scenario.laps"
-
-
-def _kind(row: dict[str, Any]) -> str:
-    if "choices" in row:
-        return "choice"
-    if isinstance(row["value"], bool):
-        return "bool"
-    return "int" if isinstance(row["value"], int) else "float"
 
 
 def check_laps(laps: Any, max_laps: int, loc: tuple[str | int, ...]) -> None:
@@ -83,11 +77,11 @@ def _parameters(defaults: dict[str, Any], max_laps: int) -> ParametersPublic:
     out = []
     for row in rows:
         builtin = _BUILTIN.get(row["name"], row)
-        row = {**row, "type": _kind(builtin), "builtin": builtin["value"]}
+        row = {**row, "type": parameter_kind(builtin), "builtin": builtin["value"]}
         if row["name"] == LAPS_PARAMETER:
             row["max"] = min(row["max"], max_laps)
-        out.append(row)
-    return ParametersPublic(overrides=defaults, parameters=out)  # type: ignore[arg-type]
+        out.append(ParameterRow(**row))
+    return ParametersPublic(overrides=defaults, parameters=out)
 
 
 @router.get("/health", response_model=Health, summary="Service status",

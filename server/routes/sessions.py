@@ -18,6 +18,7 @@ from starlette.concurrency import run_in_threadpool
 
 from bbw.server.deps import AppState, State
 from bbw.server.errors import ConflictError, InvalidInputError, NotFoundError
+from bbw.server.records import RESUBMITTABLE_STATUSES, SessionFile, SessionRow, Status
 from bbw.server.routes.meta import checked_overrides
 from bbw.server.schemas import (
     Limit,
@@ -27,28 +28,26 @@ from bbw.server.schemas import (
     SessionCreate,
     SessionPublic,
     SessionSummary,
-    Status,
     error_responses,
     file_response,
     overrides_of,
 )
 from bbw.server.store import check_id
+from bbw.sessions.runner import ParameterChange
 
 __all__ = ["router", "session_public"]
 
 router = APIRouter(prefix="/sessions", tags=["sessions"], responses=error_responses(422, 503))
 _SUMMARIES = TypeAdapter(list[SessionSummary])
-_FILES = {
-    "telemetry.mcap": "application/octet-stream",
-    "telemetry.csv": "text/csv; charset=utf-8",
-    "recording.rrd": "application/octet-stream",
+_MEDIA_TYPES = {
+    SessionFile.TELEMETRY_MCAP: "application/octet-stream",
+    SessionFile.TELEMETRY_CSV: "text/csv; charset=utf-8",
+    SessionFile.RECORDING_RRD: "application/octet-stream",
 }
-
-
 _FILE_RESPONSES = {
     name: {**file_response(media_type.split(";")[0], f"the session's {name}"),
            **error_responses(404, 409)}
-    for name, media_type in _FILES.items()
+    for name, media_type in _MEDIA_TYPES.items()
 }
 
 
@@ -57,36 +56,35 @@ def _time(value: float | None) -> datetime | None:
 
 
 def session_public(
-    row: dict[str, Any], state: AppState, base_url: str, *, detail: bool = True
+    row: SessionRow, state: AppState, base_url: str, *, detail: bool = True
 ) -> SessionPublic | SessionSummary:
     """The API view of a session row (with live progress and viewer links)."""
-    sid = row["id"]
-    progress = row.get("progress_t_s")
+    sid = row.id
+    progress = row.progress_t_s
     handle = state.engine.live_session(sid)
-    if handle is not None and row["status"] == "running":
+    if handle is not None and row.status == Status.RUNNING:
         progress = max(progress or 0.0, handle.t_s)
     viewer = state.viewer
-    streamed = bool((row.get("viewer") or {}).get("streamed"))
+    streamed = row.viewer is not None and row.viewer["streamed"]
     live_now = handle is not None and handle.viewer
+    recording = f"{base_url}sessions/{sid}/{SessionFile.RECORDING_RRD}"
     fields: dict[str, Any] = {
-        "id": sid, "status": row["status"], "scenario": row["scenario"],
-        "lap_id": row["lap_id"], "live": row["live"], "set": row["request_set"],
-        "overrides": row["overrides"], "created_at": _time(row["created_at"]),
-        "started_at": _time(row["started_at"]), "finished_at": _time(row["finished_at"]),
-        "progress_t_s": progress, "duration_s": row["duration_s"], "kpis": row["kpis"],
-        "error": row["error"], "stopped": row["stopped"], "attempts": row["attempts"],
-        "viewer": row.get("viewer"),
+        "id": sid, "status": row.status, "scenario": row.scenario,
+        "lap_id": row.lap_id, "live": row.live, "set": row.request_set,
+        "overrides": row.overrides, "created_at": _time(row.created_at),
+        "started_at": _time(row.started_at), "finished_at": _time(row.finished_at),
+        "progress_t_s": progress, "duration_s": row.duration_s, "kpis": row.kpis,
+        "error": row.error, "stopped": row.stopped, "attempts": row.attempts,
+        "viewer": row.viewer,
         "viewer_url": viewer.web_url() if viewer is not None and (streamed or live_now)
         else None,
-        "recording_viewer_url": viewer.recording_url(f"{base_url}sessions/{sid}/recording.rrd")
-        if viewer is not None and row["status"] == "done" else None,
-        "links": {name.replace(".", "_"): f"/sessions/{sid}/{name}" for name in _FILES},
+        "recording_viewer_url": viewer.recording_url(recording)
+        if viewer is not None and row.status == Status.DONE else None,
+        "links": {name.link: f"/sessions/{sid}/{name}" for name in SessionFile},
     }
     if not detail:
         return SessionSummary(**fields)
-    return SessionPublic(
-        **fields, events=row.get("events"), parameter_changes=row.get("parameter_changes")
-    )
+    return SessionPublic(**fields, events=row.events, parameter_changes=row.parameter_changes)
 
 
 @router.post("", status_code=202, response_model=SessionPublic, summary="Submit a session",
@@ -133,7 +131,7 @@ async def list_sessions(
     def render() -> bytes:
         rows = state.store.list_sessions(status=status, limit=limit, offset=offset)
         items = [session_public(r, state, base, detail=False) for r in rows]
-        return _SUMMARIES.dump_json(items)  # type: ignore[arg-type]
+        return _SUMMARIES.dump_json(items)
 
     body = state.cache.get(("sessions", status, limit, offset, base), render, extra=viewer_up)
     return Response(body, media_type="application/json")
@@ -146,42 +144,41 @@ async def get_session(session_id: str, request: Request, state: State) -> Any:
     return session_public(state.store.get_session(session_id), state, str(request.base_url))
 
 
-def _file(state: AppState, session_id: str, name: str, request: Request) -> FileResponse:
+def _file(state: AppState, session_id: str, name: SessionFile, request: Request) -> FileResponse:
     row = state.store.get_session(session_id)
-    if row["status"] != "done":
-        raise ConflictError(
-            f"session is {row['status']}: its files are written when it is done"
-        )
+    if row.status != Status.DONE:
+        raise ConflictError(f"session is {row.status}: its files are written when it is done")
     path = state.store.session_file(session_id, name)
     if not path.is_file():
         raise NotFoundError("session file", f"{session_id}/{name}")
     headers = {}
     origin = request.headers.get("origin")
-    if name == "recording.rrd" and state.viewer is not None and origin in state.viewer.origins():
+    if (name == SessionFile.RECORDING_RRD and state.viewer is not None
+            and origin in state.viewer.origins()):
         headers = {"Access-Control-Allow-Origin": origin, "Vary": "Origin"}
-    return FileResponse(path, media_type=_FILES[name], headers=headers,
+    return FileResponse(path, media_type=_MEDIA_TYPES[name], headers=headers,
                         filename=f"bbw-{session_id}-{name}")
 
 
 @router.get("/{session_id}/telemetry.mcap", summary="Telemetry (MCAP)",
-            response_class=FileResponse, responses=_FILE_RESPONSES["telemetry.mcap"])
+            response_class=FileResponse, responses=_FILE_RESPONSES[SessionFile.TELEMETRY_MCAP])
 async def telemetry_mcap(session_id: str, request: Request, state: State) -> FileResponse:
     """The session telemetry MCAP (docs/design.md §4.4), once done."""
-    return _file(state, session_id, "telemetry.mcap", request)
+    return _file(state, session_id, SessionFile.TELEMETRY_MCAP, request)
 
 
 @router.get("/{session_id}/telemetry.csv", summary="Telemetry (CSV)",
-            response_class=FileResponse, responses=_FILE_RESPONSES["telemetry.csv"])
+            response_class=FileResponse, responses=_FILE_RESPONSES[SessionFile.TELEMETRY_CSV])
 async def telemetry_csv(session_id: str, request: Request, state: State) -> FileResponse:
     """The ``/bbw/telemetry`` fields as CSV, once done."""
-    return _file(state, session_id, "telemetry.csv", request)
+    return _file(state, session_id, SessionFile.TELEMETRY_CSV, request)
 
 
 @router.get("/{session_id}/recording.rrd", summary="Rerun recording",
-            response_class=FileResponse, responses=_FILE_RESPONSES["recording.rrd"])
+            response_class=FileResponse, responses=_FILE_RESPONSES[SessionFile.RECORDING_RRD])
 async def recording_rrd(session_id: str, request: Request, state: State) -> FileResponse:
     """The Rerun recording, once done (readable cross-origin by the web viewer only)."""
-    return _file(state, session_id, "recording.rrd", request)
+    return _file(state, session_id, SessionFile.RECORDING_RRD, request)
 
 
 @router.patch("/{session_id}/parameters", response_model=list[ParameterChangePublic],
@@ -189,7 +186,7 @@ async def recording_rrd(session_id: str, request: Request, state: State) -> File
               responses=error_responses(401, 404, 409, 413))
 async def patch_session_parameters(
     session_id: str, body: LiveParameterChange, state: State
-) -> Any:
+) -> list[ParameterChange]:
     """Apply the change at the live session's next pressure-loop tick.
 
     Answers with the change records (``t_s`` is the first tick they apply to); they
@@ -199,7 +196,7 @@ async def patch_session_parameters(
     check_id("session", session_id)
     row = state.store.get_session(session_id)
     overrides = overrides_of(body.set)
-    checked_overrides({**row["overrides"], **overrides}, max_laps=state.settings.max_session_laps)
+    checked_overrides({**row.overrides, **overrides}, max_laps=state.settings.max_session_laps)
     return await state.engine.set_live_parameters(session_id, overrides)
 
 
@@ -218,11 +215,11 @@ async def stop_session(session_id: str, request: Request, state: State) -> Any:
 async def resubmit_session(session_id: str, request: Request, state: State) -> Any:
     """Queue the same request again under the same id (``interrupted`` or ``failed``)."""
     row = state.store.get_session(session_id)
-    if row["status"] not in ("interrupted", "failed"):
+    if row.status not in RESUBMITTABLE_STATUSES:
         raise ConflictError(
-            f"session is {row['status']}; only interrupted or failed sessions are resubmitted"
+            f"session is {row.status}; only interrupted or failed sessions are resubmitted"
         )
-    if row["live"]:
+    if row.live:
         state.engine.check_live_capacity()
     row = await run_in_threadpool(state.store.requeue_session, session_id)
     state.engine.submit_session(row)

@@ -1,56 +1,10 @@
 // Batches: list, progress, per-run results, worst events, submission from the laps table.
 
-import { BASE, BATCH_IDS_KEY, ACTIVE, RESUBMITTABLE, SESSION_KPIS, $, state, el, fmt, fmtTime, shortId, asList, statusBadge, setMsg, api, num } from "./lib.js";
+import { BASE, RESUBMITTABLE, SESSION_KPIS, $, state, el, fmt, fmtTime, shortId, statusBadge, setMsg, api } from "./lib.js";
 import { collectOverrides } from "./params.js";
-import { sortNewestFirst, resubmit, lapId, lapName, refresh } from "./dashboard.js";
+import { sortNewestFirst, resubmit, refresh } from "./dashboard.js";
 
 // ------------------------------------------------------------------ batches
-
-export function knownBatchIds() {
-  try {
-    return JSON.parse(localStorage.getItem(BATCH_IDS_KEY) || "[]");
-  } catch {
-    return [];
-  }
-}
-
-export function rememberBatch(id) {
-  const ids = knownBatchIds().filter((x) => x !== id);
-  ids.unshift(id);
-  localStorage.setItem(BATCH_IDS_KEY, JSON.stringify(ids.slice(0, 50)));
-}
-
-export function batchId(b) {
-  return b.id ?? b.batch_id;
-}
-
-export function batchProgress(b) {
-  // accepts {progress: {done, total}}, {progress: 0..1}, or done/total fields
-  const p = b.progress;
-  let done = null;
-  let total = null;
-  if (Number.isFinite(b.done) && Number.isFinite(b.total)) {
-    done = b.done;
-    total = b.total;
-  } else if (p && typeof p === "object") {
-    done = p.done ?? p.completed ?? p.finished;
-    total = p.total ?? p.laps;
-  } else if (typeof p === "number") {
-    total = b.total ?? b.laps_total ?? (Array.isArray(b.lap_ids) ? b.lap_ids.length : null);
-    done = p <= 1 && total ? Math.round(p * total) : p;
-  }
-  done = done ?? b.done ?? b.completed ?? b.laps_done ?? null;
-  total = total ?? b.total ?? b.laps_total ?? (Array.isArray(b.lap_ids) ? b.lap_ids.length : null);
-  if (done === null && Array.isArray(b.results) && total) done = b.results.filter((r) => r && !ACTIVE.has(r.status)).length;
-  return { done: num(done), total: num(total) };
-}
-
-export function batchFailed(b) {
-  if (b.failed !== undefined) return b.failed;
-  if (b.summary && b.summary.failed !== undefined) return b.summary.failed;
-  if (Array.isArray(b.results)) return b.results.filter((r) => r && (r.status === "failed" || r.ok === false)).length;
-  return null;
-}
 
 export function renderBatches() {
   const body = $("batches-body");
@@ -62,18 +16,18 @@ export function renderBatches() {
   }
   body.replaceChildren(
     ...list.map((b) => {
-      const id = batchId(b);
-      const { done, total } = batchProgress(b);
-      const bar = el("progress", { max: total || 1, value: done ?? 0, "aria-label": `batch ${id} progress` });
-      const overrides = pointLabel({ ...(b.set ?? b.request_set ?? {}), ...gridLabelObject(b.grid) }) || "defaults";
+      // GET /batches: {id, status, set, grid, total, done, failed, progress, created_at, error, ...}
+      const id = b.id;
+      const bar = el("progress", { max: b.total || 1, value: b.done, "aria-label": `batch ${id} progress` });
+      const overrides = pointLabel({ ...b.set, ...b.grid }) || "defaults";
       return el(
         "tr",
-        { dataset: { batchId: id, status: b.status ?? "" } },
+        { dataset: { batchId: id, status: b.status } },
         el("td", {}, el("span", { class: "id", title: id, text: shortId(id) }), el("div", { class: "muted", text: fmtTime(b.created_at) })),
         el("td", {}, statusBadge(b.status), b.error ? el("span", { class: "err-text", text: b.error }) : null),
-        el("td", {}, bar, ` ${done ?? "?"} / ${total ?? "?"}`),
-        el("td", { class: "num", text: fmt(total) }),
-        el("td", { class: "num", text: fmt(batchFailed(b)) }),
+        el("td", {}, bar, ` ${b.done} / ${b.total}`),
+        el("td", { class: "num", text: fmt(b.total) }),
+        el("td", { class: "num", text: fmt(b.failed) }),
         el("td", { text: overrides }),
         el(
           "td",
@@ -87,41 +41,34 @@ export function renderBatches() {
 }
 
 export function pointLabel(point) {
-  if (!point || typeof point !== "object") return point ? String(point) : "";
   return Object.entries(point).map(([k, v]) => `${k}=${Array.isArray(v) ? `[${v.join(", ")}]` : v}`).join(", ");
 }
 
-export function gridLabelObject(grid) {
-  return grid && typeof grid === "object" && Object.keys(grid).length ? grid : {};
-}
-
-export function resultRows(b) {
-  if (Array.isArray(b.runs)) return b.runs;
-  if (Array.isArray(b.results)) return b.results;
-  if (b.results && typeof b.results === "object") return Object.entries(b.results).map(([lap_id, r]) => ({ lap_id, ...r }));
-  if (Array.isArray(b.laps)) return b.laps;
-  return [];
+export function lapLabel(lapId) {
+  const lap = state.laps.find((l) => l.id === lapId);
+  return lap ? lap.filename : shortId(lapId);
 }
 
 export async function showBatch(id) {
   const out = $("batch-detail");
   state.shownBatch = id;
   try {
+    // results: [{index, lap_id, grid_point, status, kpis, error, telemetry_mcap}];
+    // summary: {grid_points, worst_events: [{lap_id, event, t_start_s, ...}], failures}
     const b = await api("GET", `/batches/${encodeURIComponent(id)}`);
-    const rows = resultRows(b).map((r) => {
-      const kpis = r.kpis || (r.result && r.result.kpis) || {};
-      const lap = state.laps.find((l) => lapId(l) === (r.lap_id ?? r.lap));
+    const rows = b.results.map((r) => {
+      const kpis = r.kpis ?? {};
       return el(
         "tr",
         {},
-        el("td", { text: lap ? lapName(lap) : shortId(r.lap_id ?? r.lap ?? r.source ?? "") }),
-        el("td", { text: r.grid_label ?? r.label ?? pointLabel(r.grid_point) }),
-        el("td", {}, statusBadge(r.status ?? (r.ok === false ? "failed" : r.ok ? "done" : "queued")), r.error ? el("span", { class: "err-text", text: r.error }) : null),
+        el("td", { text: lapLabel(r.lap_id) }),
+        el("td", { text: pointLabel(r.grid_point) || "defaults" }),
+        el("td", {}, statusBadge(r.status), r.error ? el("span", { class: "err-text", text: r.error }) : null),
         SESSION_KPIS.map(([key]) => el("td", { class: "num", text: fmt(kpis[key]) })),
         el("td", {}, r.telemetry_mcap ? el("a", { href: BASE + r.telemetry_mcap, download: "", text: "MCAP" }) : el("span", { class: "muted", text: "—" })),
       );
     });
-    const worst = (b.summary && b.summary.worst_events) || b.worst_events || [];
+    const worst = b.summary.worst_events;
     out.replaceChildren(
       el(
         "div",
@@ -144,10 +91,7 @@ export async function showBatch(id) {
                 el(
                   "tbody",
                   {},
-                  worst.map((e) => {
-                    const lap = state.laps.find((l) => lapId(l) === e.lap_id);
-                    return el("tr", {}, el("td", { text: lap ? lapName(lap) : e.lap_id ?? e.source ?? "" }), el("td", { text: String(e.event) }), el("td", { class: "num", text: fmt(e.t_start_s) }), el("td", { class: "num", text: fmt(e.peak_p_ref_bar) }), el("td", { class: "num", text: fmt(e.mse_bar2) }));
-                  }),
+                  worst.map((e) => el("tr", {}, el("td", { text: lapLabel(e.lap_id) }), el("td", { text: String(e.event) }), el("td", { class: "num", text: fmt(e.t_start_s) }), el("td", { class: "num", text: fmt(e.peak_p_ref_bar) }), el("td", { class: "num", text: fmt(e.mse_bar2) }))),
                 ),
               ),
             ]
@@ -160,29 +104,7 @@ export async function showBatch(id) {
 }
 
 export async function loadBatches() {
-  if (state.batchListRoute) {
-    try {
-      state.batches = asList(await api("GET", "/batches"), "batches");
-      return;
-    } catch (err) {
-      if (err.status !== 404 && err.status !== 405) throw err;
-      state.batchListRoute = false; // no list route: follow the batches this tab submitted
-    }
-  }
-  const known = knownBatchIds();
-  const previous = new Map(state.batches.map((b) => [batchId(b), b]));
-  const fresh = await Promise.all(
-    known.map(async (id) => {
-      const old = previous.get(id);
-      if (old && !ACTIVE.has(old.status)) return old;
-      try {
-        return await api("GET", `/batches/${encodeURIComponent(id)}`);
-      } catch (err) {
-        return err.status === 404 ? null : old || { id, status: "unknown", error: err.message };
-      }
-    }),
-  );
-  state.batches = fresh.filter(Boolean);
+  state.batches = await api("GET", "/batches");
 }
 
 export function setupBatchForm() {
@@ -201,9 +123,7 @@ export function setupBatchForm() {
     button.disabled = true;
     try {
       const batch = await api("POST", "/batches", body);
-      const id = batchId(batch);
-      if (id) rememberBatch(id);
-      setMsg(msg, `Batch ${id ?? ""} accepted: ${lapIds.length} lap(s).`, true);
+      setMsg(msg, `Batch ${batch.id} accepted: ${lapIds.length} lap(s).`, true);
       await refresh();
     } catch (err) {
       setMsg(msg, err.message, false);

@@ -1,15 +1,13 @@
 // Comparison of two sessions: whole-run KPIs and KPI deltas per braking event.
 
 import { SESSION_KPIS, EVENT_KPIS, $, state, el, fmt, fmtDelta, shortId, setMsg, api, num } from "./lib.js";
-import { sessionId, sessionSource } from "./dashboard.js";
+import { sessionSource } from "./dashboard.js";
 
 // ------------------------------------------------------------------ comparison
 
 export function eventsOf(session) {
-  const events = Array.isArray(session.events) ? session.events : [];
-  const byIndex = new Map();
-  events.forEach((e, k) => byIndex.set(Number.isInteger(e.event) ? e.event : k, e));
-  return byIndex;
+  // GET /sessions/{id}: events [{event, t_start_s, ..., mse_bar2, overshoot_pct, ...}]
+  return new Map((session.events ?? []).map((e) => [e.event, e]));
 }
 
 export function deltaCell(a, b) {
@@ -34,8 +32,8 @@ export function compareCell(a, b, key) {
 
 export function renderComparison(sa, sb) {
   const out = $("compare-result");
-  const idA = sessionId(sa);
-  const idB = sessionId(sb);
+  const idA = sa.id;
+  const idB = sb.id;
   const kpisA = sa.kpis || {};
   const kpisB = sb.kpis || {};
   const summary = el(

@@ -2,31 +2,25 @@
 // REST API of docs/design.md §4.7 on the same origin. Every value from the server is put in the
 // page as text (textContent / attributes), never as HTML.
 
-import { BASE, TOKEN_KEY, FAST_MS, SLOW_MS, ACTIVE, WITH_FILES, RESUBMITTABLE, SESSION_KPIS, $, state, el, fmt, fmtTime, shortId, asList, statusBadge, setMsg, showGlobalError, api, num } from "./lib.js";
-import { loadScenarios, paramKind, allowedText, loadParameters, paramsFromPage, typedValue, setupSessionForm } from "./params.js";
+import { BASE, TOKEN_KEY, FAST_MS, SLOW_MS, ACTIVE, WITH_FILES, RESUBMITTABLE, SESSION_KPIS, SESSION_FILES, $, state, el, fmt, fmtTime, shortId, statusBadge, setMsg, showGlobalError, api, num } from "./lib.js";
+import { loadScenarios, allowedText, loadParameters, paramsFromPage, typedValue, setupSessionForm } from "./params.js";
 import { setupCompare } from "./compare.js";
-import { batchId, renderBatches, showBatch, loadBatches, setupBatchForm } from "./batches.js";
+import { renderBatches, showBatch, loadBatches, setupBatchForm } from "./batches.js";
 
 // ------------------------------------------------------------------ health and token
 
 export async function loadHealth() {
   const node = $("health");
   try {
+    // GET /health: status, version, engine {workers, ...}, viewer {enabled, running, last_error, ...}
     const health = await api("GET", "/health");
-    const parts = [`service ${health && health.status ? health.status : "ok"}`];
-    const viewer = health && (health.viewer ?? health.rerun);
-    if (viewer && typeof viewer === "object") {
-      const running = viewer.running ?? viewer.alive ?? viewer.status;
-      state.viewerRunning = running === true;
-      if (viewer.enabled === false) parts.push("viewer off");
-      else parts.push(`viewer ${running === true ? "running" : running === false ? "not running" : running ?? ""}`.trim());
-      if (viewer.last_error && running === false) parts.push(`viewer error: ${viewer.last_error}`);
-    } else if (typeof viewer === "string" || typeof viewer === "boolean") {
-      parts.push(`viewer ${viewer === true ? "running" : viewer === false ? "off" : viewer}`);
-    }
-    const engine = health && health.engine;
-    if (engine && typeof engine === "object" && engine.workers !== undefined) parts.push(`${engine.workers} workers`);
-    if (health && health.version) parts.push(`v${health.version}`);
+    const parts = [`service ${health.status}`];
+    const viewer = health.viewer;
+    state.viewerRunning = viewer.running === true;
+    if (!viewer.enabled) parts.push("viewer off");
+    else parts.push(`viewer ${viewer.running ? "running" : "not running"}`);
+    if (viewer.enabled && !viewer.running && viewer.last_error) parts.push(`viewer error: ${viewer.last_error}`);
+    parts.push(`${health.engine.workers} workers`, `v${health.version}`);
     node.textContent = parts.join(" · ");
     node.className = "health ok";
   } catch (err) {
@@ -54,43 +48,26 @@ export function setupToken() {
 
 // ------------------------------------------------------------------ sessions
 
-export function sessionId(s) {
-  return s.id ?? s.session_id;
-}
-
 export function sessionSource(s) {
   if (s.lap_id) {
-    const lap = state.laps.find((l) => lapId(l) === s.lap_id);
-    return `lap ${lap ? lapName(lap) : shortId(s.lap_id)}`;
+    const lap = state.laps.find((l) => l.id === s.lap_id);
+    return `lap ${lap ? lap.filename : shortId(s.lap_id)}`;
   }
-  return s.scenario ?? s.source ?? "—";
+  return s.scenario;
 }
 
 export function sortNewestFirst(list) {
-  const key = (x) => x.created_at ?? x.submitted_at ?? x.created ?? null;
-  if (!list.some((x) => key(x) !== null)) return list;
-  const order = (x) => {
-    const k = key(x);
-    if (typeof k === "number") return k;
-    const t = Date.parse(k ?? "");
-    return Number.isNaN(t) ? -Infinity : t / 1000;
-  };
-  return [...list].sort((a, b) => order(b) - order(a));
+  // created_at is an ISO 8601 date-time in every list the API sends
+  return [...list].sort((a, b) => Date.parse(b.created_at) - Date.parse(a.created_at));
 }
 
 export function sessionFiles(s) {
-  const id = encodeURIComponent(sessionId(s));
   if (!WITH_FILES.has(s.status)) return el("span", { class: "muted", text: ACTIVE.has(s.status) ? "when done" : "—" });
-  const links = s.links || {};
   return el(
     "span",
     { class: "files downloads" },
-    [
-      ["telemetry.mcap", "MCAP"],
-      ["telemetry.csv", "CSV"],
-      ["recording.rrd", "RRD"],
-    ].map(([file, label]) =>
-      el("a", { href: BASE + (links[file.replace(".", "_")] ?? `/sessions/${id}/${file}`), download: "", title: `download ${file}`, "aria-label": `${file} of session ${sessionId(s)}`, text: label }),
+    SESSION_FILES.map((file) =>
+      el("a", { href: BASE + s.links[file.link], download: "", title: `download ${file.name}`, "aria-label": `${file.name} of session ${s.id}`, text: file.label }),
     ),
   );
 }
@@ -99,18 +76,14 @@ export function httpUrl(url) {
   return typeof url === "string" && /^https?:\/\//i.test(url) ? url : null;
 }
 
-export function viewerUrl(s) {
-  return httpUrl(s.viewer_url ?? (s.viewer && typeof s.viewer === "object" ? s.viewer.url ?? s.viewer.web_url : null));
-}
-
 export function viewerCell(s) {
-  const live = viewerUrl(s);
+  const live = httpUrl(s.viewer_url);
   const recording = httpUrl(s.recording_viewer_url);
   if (!live && !recording) {
     const why = ACTIVE.has(s.status) && state.viewerRunning ? "when it streams" : "—";
     return el("span", { class: "muted", title: "no Rerun web viewer for this session (is the viewer running?)", text: why });
   }
-  const id = sessionId(s);
+  const id = s.id;
   return el(
     "span",
     { class: "files" },
@@ -154,10 +127,10 @@ export function renderSessions() {
   } else {
     body.replaceChildren(
       ...list.map((s) => {
-        const id = sessionId(s);
+        const id = s.id;
         const kpis = s.kpis || {};
         const status = el("td", {}, statusBadge(s.status), s.live ? el("span", { class: "muted", text: s.stopped ? " live, stopped" : " live" }) : null);
-        if (s.status === "running" && num(s.progress_t_s) !== null) {
+        if (ACTIVE.has(s.status) && num(s.progress_t_s) !== null) {
           status.append(el("div", { class: "muted", text: `t = ${fmt(s.progress_t_s)} s` }));
         }
         if (s.error) status.append(el("span", { class: "err-text", text: s.error }));
@@ -170,7 +143,7 @@ export function renderSessions() {
         }
         return el(
           "tr",
-          { dataset: { sessionId: id, status: s.status ?? "" } },
+          { dataset: { sessionId: id, status: s.status } },
           el("td", {}, el("span", { class: "id", title: id, text: shortId(id) }), el("div", { class: "muted", text: fmtTime(s.created_at) })),
           el("td", { text: sessionSource(s) }),
           status,
@@ -196,7 +169,7 @@ export function fillSelect(select, options, placeholder) {
 
 export function renderCompareOptions(list) {
   const done = list.filter((s) => WITH_FILES.has(s.status));
-  const options = done.map((s) => ({ value: sessionId(s), text: `${shortId(sessionId(s))} · ${sessionSource(s)}` }));
+  const options = done.map((s) => ({ value: s.id, text: `${shortId(s.id)} · ${sessionSource(s)}` }));
   const a = $("compare-a");
   const b = $("compare-b");
   fillSelect(a, options, "(no finished session)");
@@ -212,7 +185,7 @@ export function renderLiveSessionOptions(list) {
   const running = list.filter((s) => s.live && ACTIVE.has(s.status));
   fillSelect(
     $("live-session"),
-    running.map((s) => ({ value: sessionId(s), text: `${shortId(sessionId(s))} · ${sessionSource(s)}` })),
+    running.map((s) => ({ value: s.id, text: `${shortId(s.id)} · ${sessionSource(s)}` })),
     "(no live session running)",
   );
 }
@@ -228,8 +201,7 @@ export function renderLiveParamOptions() {
 
 export function updateLiveUnit() {
   const row = state.params.find((r) => r.name === $("live-param").value);
-  const kind = row ? paramKind(row) : "float";
-  $("live-unit").textContent = row ? `${row.unit ? `[${row.unit}] ` : ""}${allowedText(row, kind)}` : "";
+  $("live-unit").textContent = row ? `${row.unit ? `[${row.unit}] ` : ""}${allowedText(row)}` : "";
 }
 
 export function setupLiveForm() {
@@ -243,12 +215,11 @@ export function setupLiveForm() {
       setMsg(msg, "Choose a running live session and a parameter.", false);
       return;
     }
-    const value = typedValue(paramKind(row), $("live-value").value.trim());
+    const value = typedValue(row.type, $("live-value").value.trim());
     try {
+      // the change records: [{t_s, name, old, new}]
       const changes = await api("PATCH", `/sessions/${encodeURIComponent(id)}/parameters`, { set: { [row.name]: value } });
-      const applied = asList(changes, "changes")
-        .map((c) => `${c.name}: ${fmt(c.old)} → ${fmt(c.new)} from t = ${fmt(c.t_s)} s`)
-        .join("; ");
+      const applied = changes.map((c) => `${c.name}: ${fmt(c.old)} → ${fmt(c.new)} from t = ${fmt(c.t_s)} s`).join("; ");
       setMsg(msg, applied ? `Applied ${applied}.` : `${row.name} = ${value} sent; applied at the next pressure-loop tick.`, true);
     } catch (err) {
       setMsg(msg, err.message, false);
@@ -258,24 +229,10 @@ export function setupLiveForm() {
 
 // ------------------------------------------------------------------ laps
 
-export function lapId(l) {
-  return l.id ?? l.lap_id;
-}
-
-export function lapName(l) {
-  return l.name ?? l.filename ?? l.original_filename ?? shortId(lapId(l));
-}
-
 export function lapMeta(l) {
-  const meta = l.metadata || l.lap || {};
-  const parts = [meta.track ?? l.track, meta.rider ?? l.rider, meta.lap ?? l.lap_index].filter((x) => x !== undefined && x !== null && x !== "");
+  // metadata: the bbw.lap record of the file (track, lap, rider, date), possibly empty
+  const parts = [l.metadata.track, l.metadata.rider, l.metadata.lap].filter((x) => x !== undefined && x !== "");
   return parts.length ? parts.join(" / ") : "—";
-}
-
-export function lapDuration(l) {
-  if (l.duration_s !== undefined) return l.duration_s;
-  if (l.t_end_s !== undefined) return l.t_end_s - (l.t_start_s ?? 0);
-  return null;
 }
 
 export function renderLaps() {
@@ -287,27 +244,27 @@ export function renderLaps() {
   } else {
     body.replaceChildren(
       ...sortNewestFirst(state.laps).map((l) => {
-        const id = lapId(l);
-        const box = el("input", { type: "checkbox", name: "batch-lap", value: id, id: `lap-${id}`, "aria-label": `select lap ${lapName(l)} for a batch` });
+        const id = l.id;
+        const box = el("input", { type: "checkbox", name: "batch-lap", value: id, id: `lap-${id}`, "aria-label": `select lap ${l.filename} for a batch` });
         box.checked = checked.has(String(id));
         return el(
           "tr",
           { dataset: { lapId: id } },
           el("td", {}, box),
           el("td", {}, el("label", { for: `lap-${id}`, class: "id", title: id, text: shortId(id) })),
-          el("td", { text: l.filename ?? l.original_filename ?? l.name ?? "—" }),
+          el("td", { text: l.filename }),
           el("td", { text: lapMeta(l) }),
-          el("td", { class: "num", text: fmt(lapDuration(l)) }),
-          el("td", { class: "num", text: fmt(l.samples ?? l.n_samples ?? l.sample_count) }),
-          el("td", {}, l.status ? statusBadge(l.status) : el("span", { class: "muted", text: "stored" })),
-          el("td", { text: fmtTime(l.created_at ?? l.uploaded_at) }),
+          el("td", { class: "num", text: fmt(l.duration_s) }),
+          el("td", { class: "num", text: fmt(l.samples) }),
+          el("td", {}, el("span", { class: "muted", text: l.has_measured ? "stored, with measured telemetry" : "stored" })),
+          el("td", { text: fmtTime(l.created_at) }),
         );
       }),
     );
   }
   fillSelect(
     $("lap-select"),
-    sortNewestFirst(state.laps).map((l) => ({ value: lapId(l), text: `${lapName(l)} · ${fmt(lapDuration(l))} s` })),
+    sortNewestFirst(state.laps).map((l) => ({ value: l.id, text: `${l.filename} · ${fmt(l.duration_s)} s` })),
     "(no lap uploaded yet)",
   );
 }
@@ -328,10 +285,10 @@ export function setupLapUpload() {
     setMsg(msg, `uploading ${file.name}…`);
     try {
       const lap = await api("POST", "/laps", data);
-      setMsg(msg, `Lap ${lapId(lap) ?? ""} stored (${file.name}).`, true);
+      setMsg(msg, `Lap ${lap.id} stored (${file.name}).`, true);
       $("lap-file").value = "";
       await refresh();
-      if (lapId(lap)) $("lap-select").value = lapId(lap);
+      $("lap-select").value = lap.id;
     } catch (err) {
       setMsg(msg, `Rejected: ${err.message}`, false);
     } finally {
@@ -353,9 +310,9 @@ export async function refresh() {
   clearTimeout(state.timer);
   const errors = [];
   const [sessions, laps] = await Promise.allSettled([api("GET", "/sessions"), api("GET", "/laps")]);
-  if (laps.status === "fulfilled") state.laps = asList(laps.value, "laps");
+  if (laps.status === "fulfilled") state.laps = laps.value;
   else errors.push(`laps: ${laps.reason.message}`);
-  if (sessions.status === "fulfilled") state.sessions = asList(sessions.value, "sessions");
+  if (sessions.status === "fulfilled") state.sessions = sessions.value;
   else errors.push(`sessions: ${sessions.reason.message}`);
   try {
     await loadBatches();
@@ -366,7 +323,7 @@ export async function refresh() {
   if (changed("sessions", [state.sessions, state.laps.length])) renderSessions();
   if (changed("batches", state.batches)) {
     renderBatches();
-    if (state.shownBatch && state.batches.some((b) => batchId(b) === state.shownBatch)) showBatch(state.shownBatch);
+    if (state.shownBatch && state.batches.some((b) => b.id === state.shownBatch)) showBatch(state.shownBatch);
   }
   showGlobalError(errors.length ? `Could not refresh — ${errors.join("; ")}` : "");
   const busy = state.sessions.some((s) => ACTIVE.has(s.status)) || state.batches.some((b) => ACTIVE.has(b.status));

@@ -3,25 +3,18 @@
 
 export const BASE = document.body.dataset.apiBase || "";
 export const TOKEN_KEY = "bbw.apiToken";
-export const BATCH_IDS_KEY = "bbw.batchIds";
 export const FAST_MS = 1500; // while anything is queued or running
 export const SLOW_MS = 10000; // otherwise, to pick up work submitted elsewhere
-export const ACTIVE = new Set(["queued", "running", "pending", "starting", "stopping"]);
-export const WITH_FILES = new Set(["done", "stopped"]);
-export const RESUBMITTABLE = new Set(["interrupted", "failed"]);
-export const SESSION_KPIS = [
-  ["mse_bar2", "MSE", "bar²"],
-  ["max_overshoot_pct", "Max overshoot", "%"],
-  ["mean_delay_ms", "Mean delay", "ms"],
-  ["max_dead_zone_crossing_ms", "Max dead-zone crossing", "ms"],
-  ["faults", "Faults", "-"],
-];
-export const EVENT_KPIS = [
-  ["mse_bar2", "MSE", "bar²"],
-  ["overshoot_pct", "Overshoot", "%"],
-  ["delay_ms", "Delay", "ms"],
-  ["dead_zone_crossing_ms", "Dead-zone crossing", "ms"],
-];
+// What the service's Python defines, rendered into the page (server/dashboard.py,
+// page_facts): the statuses, the KPI columns, the parameter kinds, the session files.
+export const FACTS = JSON.parse(document.getElementById("bbw-facts").textContent);
+export const ACTIVE = new Set(FACTS.active); // queued or running
+export const WITH_FILES = new Set(FACTS.with_files); // done
+export const RESUBMITTABLE = new Set(FACTS.resubmittable); // interrupted or failed
+export const SESSION_KPIS = FACTS.kpi_columns; // [key, header, unit]
+export const EVENT_KPIS = FACTS.event_kpi_columns;
+export const PARAMETER_KINDS = new Set(FACTS.parameter_kinds); // float, int, bool, choice
+export const SESSION_FILES = FACTS.session_files; // {name, link, label}
 
 export const $ = (id) => document.getElementById(id);
 export const state = {
@@ -29,8 +22,6 @@ export const state = {
   laps: [],
   batches: [],
   params: [], // rows of GET /parameters
-  pageKinds: {}, // parameter name -> input kind, as rendered by the server
-  batchListRoute: true, // GET /batches exists (falls back to the ids this tab submitted)
   rendered: {}, // last JSON rendered per table, to re-render only on change
   timer: null,
   viewerRunning: false, // from GET /health
@@ -88,15 +79,8 @@ export function shortId(id) {
   return text.length > 10 ? text.slice(0, 8) + "…" : text;
 }
 
-export function asList(data, key) {
-  if (Array.isArray(data)) return data;
-  if (data && Array.isArray(data[key])) return data[key];
-  if (data && Array.isArray(data.items)) return data.items;
-  return [];
-}
-
 export function statusBadge(status) {
-  const text = String(status ?? "unknown");
+  const text = String(status);
   return el("span", { class: `status ${text.replace(/[^a-z_-]/gi, "")}`, text });
 }
 
@@ -122,27 +106,12 @@ export class ApiError extends Error {
 }
 
 export function detailText(data, status, statusText) {
-  const detail = data && typeof data === "object" ? data.detail : data;
+  // the API's error bodies: {detail: "..."} (ErrorPublic), or for a 422
+  // {detail: [{loc, msg, type, input}], message: "..."} (ValidationErrorPublic)
   let text;
-  if (data && typeof data === "object" && typeof data.message === "string" && data.message) {
-    text = data.message; // the server's one-line summary of a 422
-  } else if (Array.isArray(detail)) {
-    // FastAPI validation errors: [{loc: ["body", "set", "plant.x_dz_mm"], msg: ...}, ...]
-    text = detail
-      .map((d) => {
-        if (!d || typeof d !== "object") return String(d);
-        const loc = (d.loc || []).filter((part) => part !== "body").join(".");
-        return loc ? `${loc}: ${d.msg}` : String(d.msg ?? JSON.stringify(d));
-      })
-      .join("; ");
-  } else if (detail && typeof detail === "object") {
-    text = detail.message || detail.msg || JSON.stringify(detail);
-  } else if (detail) {
-    text = String(detail);
-  } else {
-    text = statusText || "request failed";
-  }
-  if (status === 401 || status === 403) {
+  if (data && typeof data === "object") text = data.message ?? String(data.detail);
+  else text = data || statusText || "request failed"; // not from the API (a proxy, say)
+  if (status === 401) {
     text += " — this server needs an API token: enter it under “API token” at the top.";
   }
   return `${status}: ${text}`;

@@ -1,6 +1,6 @@
 // Scenarios, parameter rows (GET /parameters) and the session form.
 
-import { $, state, el, asList, setMsg, showGlobalError, api } from "./lib.js";
+import { PARAMETER_KINDS, $, state, el, setMsg, showGlobalError, api } from "./lib.js";
 import { renderLiveParamOptions, refresh } from "./dashboard.js";
 
 // ------------------------------------------------------------------ scenarios, parameters
@@ -8,42 +8,31 @@ import { renderLiveParamOptions, refresh } from "./dashboard.js";
 export async function loadScenarios() {
   const select = $("scenario");
   try {
-    const list = asList(await api("GET", "/scenarios"), "scenarios");
+    const list = await api("GET", "/scenarios"); // [{name, description}]
     if (!list.length) return;
     const previous = select.value || "step";
-    select.replaceChildren(
-      ...list.map((s) => {
-        const name = typeof s === "string" ? s : s.name;
-        const description = typeof s === "string" ? "" : s.description || "";
-        return el("option", { value: name, title: description, text: description ? `${name} — ${description}` : name });
-      }),
-    );
+    select.replaceChildren(...list.map((s) => el("option", { value: s.name, title: s.description, text: `${s.name} — ${s.description}` })));
     if ([...select.options].some((o) => o.value === previous)) select.value = previous;
   } catch (err) {
     showGlobalError(`Could not load the scenarios: ${err.message}`);
   }
 }
 
-// JSON cannot tell 2 from 2.0, so integer parameters are known from the kinds the page
-// was rendered with (Python types), or from a "type" field of the row if the API has one.
-export const TYPE_KINDS = { int: "int", integer: "int", float: "float", number: "float", bool: "bool", boolean: "bool" };
-
-export function paramKind(row) {
-  if (Array.isArray(row.choices)) return "choice";
-  if (TYPE_KINDS[row.type]) return TYPE_KINDS[row.type];
-  if (state.pageKinds[row.name]) return state.pageKinds[row.name];
-  if (typeof row.value === "boolean") return "bool";
-  return "float";
+// A row's kind is its "type" (float, int, bool or choice: FACTS.parameter_kinds), as
+// GET /parameters sends it and the page was rendered with: JSON cannot tell 2 from 2.0.
+export function checkKind(kind) {
+  if (!PARAMETER_KINDS.has(kind)) throw new Error(`unknown parameter kind ${kind}`);
+  return kind;
 }
 
-export function allowedText(row, kind) {
-  if (kind === "choice") return row.choices.join(" | ");
-  if (kind === "bool") return "true | false";
-  if (row.min != null || row.max != null) return `[${row.min ?? "−∞"}, ${row.max ?? "∞"}]`;
-  return "";
+export function allowedText(row) {
+  if (row.type === "choice") return row.choices.join(" | ");
+  if (row.type === "bool") return "true | false";
+  return `[${row.min}, ${row.max}]`;
 }
 
-export function paramInput(row, kind, previous) {
+export function paramInput(row, previous) {
+  const kind = checkKind(row.type);
   let input;
   if (kind === "choice" || kind === "bool") {
     const options = kind === "bool" ? ["true", "false"] : row.choices.map(String);
@@ -74,23 +63,17 @@ export function renderParams() {
   const body = $("param-body");
   const previous = collectRawOverrides();
   body.replaceChildren(
-    ...state.params.map((row) => {
-      const kind = paramKind(row);
-      return el(
+    ...state.params.map((row) =>
+      el(
         "tr",
         { dataset: { name: row.name } },
-        el("th", { scope: "row" }, el("code", { text: row.name }), el("div", { class: "doc", text: row.doc || row.description || "" })),
-        el("td", { text: row.unit || "" }),
-        el("td", { text: allowedText(row, kind) }),
-        el(
-          "td",
-          { class: "num" },
-          row.value === undefined ? "" : String(row.value),
-          row.builtin !== undefined && row.builtin !== row.value ? el("div", { class: "doc", text: `built-in ${row.builtin}` }) : null,
-        ),
-        el("td", {}, paramInput(row, kind, previous[row.name])),
-      );
-    }),
+        el("th", { scope: "row" }, el("code", { text: row.name }), el("div", { class: "doc", text: row.doc })),
+        el("td", { text: row.unit ?? "" }),
+        el("td", { text: allowedText(row) }),
+        el("td", { class: "num" }, String(row.value), row.builtin !== row.value ? el("div", { class: "doc", text: `built-in ${row.builtin}` }) : null),
+        el("td", {}, paramInput(row, previous[row.name])),
+      ),
+    ),
   );
   applyParamFilter();
   updateOverrideCount();
@@ -99,47 +82,26 @@ export function renderParams() {
 
 export async function loadParameters() {
   try {
+    // {overrides, parameters: [{name, type, value, builtin, unit, min, max, choices, doc}]}
     const data = await api("GET", "/parameters");
-    let rows = asList(data, "parameters");
-    if (!rows.length && data && typeof data === "object") {
-      // a flat {name: value} map: keep the units and bounds the page was rendered with
-      const rendered = renderedParamRows();
-      rows = Object.entries(data.values || data).map(([name, value]) => ({ ...(rendered[name] || { name }), value }));
-    }
-    if (rows.length) {
-      state.params = rows;
-      renderParams();
-    }
+    state.params = data.parameters;
+    renderParams();
   } catch (err) {
     showGlobalError(`Could not load the parameter defaults: ${err.message}`);
   }
 }
 
-export function renderedParamRows() {
-  const rows = {};
-  for (const tr of $("param-body").querySelectorAll("tr[data-name]")) {
-    const input = tr.querySelector(".param");
-    const row = { name: tr.dataset.name, unit: tr.children[1].textContent, doc: tr.querySelector(".doc")?.textContent };
-    if (input && input.tagName === "INPUT") {
-      row.min = Number(input.min);
-      row.max = Number(input.max);
-    } else if (input && input.dataset.kind === "choice") {
-      row.choices = [...input.options].map((o) => o.value).filter(Boolean);
-    }
-    rows[row.name] = row;
-  }
-  return rows;
-}
-
 export function paramsFromPage() {
   // the rows server-rendered into the page, used until GET /parameters answers
-  for (const input of $("param-body").querySelectorAll(".param")) state.pageKinds[input.dataset.name] = input.dataset.kind;
-  state.params = Object.values(renderedParamRows()).map((row) => {
-    const tr = $("param-body").querySelector(`tr[data-name="${CSS.escape(row.name)}"]`);
+  state.params = [...$("param-body").querySelectorAll("tr[data-name]")].map((tr) => {
+    const input = tr.querySelector(".param");
+    const type = checkKind(input.dataset.kind);
     const text = tr.children[3].textContent.trim();
-    const kind = tr.querySelector(".param").dataset.kind;
-    const value = kind === "bool" ? text === "True" || text === "true" : kind === "choice" ? text : Number(text);
-    return { ...row, value };
+    const value = type === "bool" ? text === "True" : type === "choice" ? text : Number(text);
+    const row = { name: tr.dataset.name, type, value, builtin: value, unit: tr.children[1].textContent || null, doc: tr.querySelector(".doc").textContent };
+    if (type === "choice") row.choices = [...input.options].map((o) => o.value).filter(Boolean);
+    else if (type !== "bool") Object.assign(row, { min: Number(input.min), max: Number(input.max) });
+    return row;
   });
 }
 
@@ -218,9 +180,8 @@ export function setupSessionForm() {
     setMsg(msg, "submitting…");
     try {
       const session = await api("POST", "/sessions", body);
-      const id = session && (session.id ?? session.session_id);
-      setMsg(msg, `Session ${id ?? ""} accepted (${session?.status ?? "queued"}).`, true);
-      msg.dataset.sessionId = id ?? "";
+      setMsg(msg, `Session ${session.id} accepted (${session.status}).`, true);
+      msg.dataset.sessionId = session.id;
       await refresh();
     } catch (err) {
       setMsg(msg, err.message, false);

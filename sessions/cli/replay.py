@@ -25,15 +25,8 @@ from typing import IO, Any
 
 from bbw.core.errors import ParameterError
 from bbw.core.params import Params, with_overrides
-from bbw.sessions.batch import (
-    RUN_KPIS,
-    LapJob,
-    LapOutcome,
-    expand_grid,
-    grid_label,
-    run_batch,
-    summarize,
-)
+from bbw.sessions.batch import LapJob, LapOutcome, expand_grid, grid_label, run_batch
+from bbw.sessions.batch_summary import RUN_KPIS, summarize
 from bbw.sessions.cli import common as bbw_cli
 from bbw.sessions.io.json_safe import dumps
 
@@ -186,7 +179,8 @@ def _plan(args: argparse.Namespace) -> list[LapJob]:
         out_dir = args.out.expanduser().absolute()
         if out_dir.exists() and not out_dir.is_dir():
             raise bbw_cli.UsageError(f"--out {args.out}: exists and is not a directory")
-    jobs, targets = [], {}
+    jobs: list[LapJob] = []
+    targets: dict[Path, Path] = {}
     for path in inputs:
         for point in points:
             out_path = None
@@ -280,7 +274,7 @@ class ProgressBar:
 
 def _document(outcome: LapOutcome) -> dict[str, Any]:
     """The ``--json`` document of one input and grid point."""
-    result = outcome.result_json or {}
+    result: dict[str, Any] = dict(outcome.result_json or {})
     doc = {
         "source": outcome.path,
         "grid_point": outcome.grid_point,
@@ -407,13 +401,16 @@ def _write_recording(outcomes: list[LapOutcome], *, rrd: Path | None, url: str |
 
     keys = {f.name for f in dataclasses.fields(BrakingEvent)}
     laps = []
-    for lap, outcome in enumerate(o for o in outcomes if o.ok and o.telemetry is not None):
-        events = [
-            BrakingEvent(**{k: (float("nan") if v is None else v) for k, v in e.items()
-                            if k in keys})
-            for e in outcome.result_json["events"]
+    kept = [(o.telemetry, o.result_json) for o in outcomes if o.ok]
+    for lap, (telemetry, document) in enumerate(
+        (t, d) for t, d in kept if t is not None and d is not None
+    ):
+        rows: list[dict[str, Any]] = [
+            {k: (float("nan") if v is None else v) for k, v in e.items() if k in keys}
+            for e in document["events"]
         ]
-        laps.append((lap, Telemetry(outcome.telemetry), events))
+        events = [BrakingEvent(**row) for row in rows]
+        laps.append((lap, Telemetry(telemetry), events))
     write_laps_rrd(rrd, laps, session_id=str(uuid.uuid4()), url=url)
 
 

@@ -360,7 +360,7 @@ def log_run(
     events: list[BrakingEvent],
     *,
     lap: int | None = None,
-    parameter_changes: list[dict] | None = None,
+    parameter_changes: Sequence[Mapping[str, Any]] | None = None,
 ) -> None:
     """Send a whole run to ``rec`` in columns (one ``send_columns`` call per entity).
 
@@ -409,7 +409,7 @@ def write_rrd(
     *,
     session_id: str,
     lap: int | None = None,
-    parameter_changes: list[dict] | None = None,
+    parameter_changes: Sequence[Mapping[str, Any]] | None = None,
 ) -> None:
     """Write a whole run to an ``.rrd`` file, with the default blueprint embedded.
 
@@ -580,7 +580,7 @@ class LiveRecording:
         self,
         events: list[BrakingEvent],
         *,
-        parameter_changes: list[dict] | None = None,
+        parameter_changes: Sequence[Mapping[str, Any]] | None = None,
     ) -> None:
         """Send braking events and parameter changes as :func:`log_run` does."""
         self._check_open()

@@ -35,8 +35,6 @@ from bbw.sessions.io.rerun_viewer import rerun_executable
 
 ROOT = Path(__file__).resolve().parents[2]
 PYTHON = sys.executable
-#: The dashboard router is mounted only once its module exists (another part of the work).
-DASHBOARD = (ROOT / "server" / "dashboard.py").exists()
 WINDOW_S = 10.0
 ACTIVE = ("queued", "running")
 TICK_S = 0.005  # the pressure loop runs at 200 Hz: one telemetry row per tick
@@ -158,7 +156,7 @@ def server_env(data_dir: Path, **settings: Any) -> dict[str, str]:
     env = {k: v for k, v in os.environ.items() if not k.startswith("BBW_")}
     env.update(
         BBW_DATA_DIR=str(data_dir), BBW_VIEWER="false", BBW_WORKERS="2",
-        BBW_DASHBOARD=str(DASHBOARD).lower(), PYTHONUNBUFFERED="1",
+        BBW_DASHBOARD="true", PYTHONUNBUFFERED="1",
     )
     env.update({f"BBW_{k.upper()}": str(v) for k, v in settings.items()})
     return env

@@ -14,10 +14,8 @@ from pathlib import Path
 
 import httpx
 import numpy as np
-import pytest
 from rerun.chunk import RrdReader
 from server_harness import (
-    DASHBOARD,
     ServerProcess,
     mcap_topics,
     upload,
@@ -57,7 +55,6 @@ def test_openapi_documents_every_route_with_units_and_bounds(client: httpx.Clien
     assert client.get("/docs").status_code == 200
 
 
-@pytest.mark.skipif(not DASHBOARD, reason="server/dashboard.py is not there yet")
 def test_dashboard_is_served_at_the_root(client: httpx.Client) -> None:
     page = client.get("/")
     assert page.status_code == 200 and page.headers["content-type"].startswith("text/html")

@@ -10,13 +10,14 @@ import pytest
 
 from bbw import server
 from bbw.server.errors import NotFoundError
+from bbw.server.records import Status
 from bbw.server.settings import Settings
 from bbw.server.store import Store, check_id, new_id
 
-#: Modules of this part of the work (the console script and the dashboard are others').
+#: Modules of the server package (the console script is the CLI's).
 MODULES = sorted(
     name for _, name, _ in pkgutil.walk_packages(server.__path__, prefix="bbw.server.")
-    if name not in ("bbw.server.cli", "bbw.server.dashboard")
+    if name != "bbw.server.cli"
 )
 
 
@@ -56,12 +57,13 @@ def test_store_recovers_work_left_running(tmp_path: Path) -> None:
     store = Store(tmp_path)
     row = store.create_session(scenario="step", lap_id=None, live=False, request_set={},
                                overrides={})
-    store.mark_session_running(row["id"])
+    store.mark_session_running(row.id)
     store.close()
     again = Store(tmp_path)
     assert again.recover() == {"sessions": 1, "batches": 0, "batch_runs": 0}
-    recovered = again.get_session(row["id"])
-    assert recovered["status"] == "interrupted" and "server stopped" in recovered["error"]
+    recovered = again.get_session(row.id)
+    assert recovered.status == Status.INTERRUPTED
+    assert recovered.error is not None and "server stopped" in recovered.error
     assert again.integrity_check() == "ok"
     assert check_id("session", new_id())
     with pytest.raises(NotFoundError, match="no session"):

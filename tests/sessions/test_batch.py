@@ -20,15 +20,14 @@ from mcap.writer import CompressionType, Writer
 
 from bbw.core.simulation import PRESSURE_RATE_HZ
 from bbw.sessions.batch import (
-    RUN_KPIS,
     LapJob,
     LapOutcome,
     compare_measured,
     expand_grid,
     run_batch,
     run_job,
-    summarize,
 )
+from bbw.sessions.batch_summary import RUN_KPIS, summarize
 from bbw.sessions.circuit import load_track
 from bbw.sessions.io.lever import LeverReference, resample, write_lever_mcap
 from bbw.sessions.lapgen import generate_stint, riders
