@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import gc
 import logging
-import time
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 
@@ -33,7 +32,6 @@ from bbw.sessions.version import package_version
 __all__ = ["DESCRIPTION", "create_app"]
 
 _log = logging.getLogger("bbw.server")
-_TMP_MAX_AGE_S = 0.0  # nothing in tmp/ survives a restart: no upload is in progress then
 
 DESCRIPTION = """\
 REST API of bbw, the brake-by-wire controller simulator (docs/design.md §4.7).
@@ -45,12 +43,6 @@ REST API of bbw, the brake-by-wire controller simulator (docs/design.md §4.7).
   and bounds. Bad input is a 4xx naming the field, never a 500.
 * With `BBW_API_TOKEN` set, POST/PUT/PATCH/DELETE need `Authorization: Bearer <token>`.
 """
-
-
-def _clean_tmp(store: Store) -> None:
-    for path in (store.data_dir / "tmp").iterdir():
-        if path.is_file() and time.time() - path.stat().st_mtime >= _TMP_MAX_AGE_S:
-            path.unlink(missing_ok=True)
 
 
 def _freeze_heap() -> None:
@@ -88,7 +80,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         recovered = store.recover()
         if any(recovered.values()):
             _log.warning("marked interrupted after the last run: %s", recovered)
-        _clean_tmp(store)
+        store.clear_tmp()
         viewer = None
         if settings.viewer:
             viewer = ViewerSupervisor(

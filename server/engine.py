@@ -32,13 +32,12 @@ from typing import Any
 from bbw.server.batch_runner import BatchProcess, BatchRunSpec, BatchSpec
 from bbw.server.errors import CapacityError, ConflictError, UnavailableError
 from bbw.server.live import LiveSession
-from bbw.server.records import SessionRow, Status
+from bbw.server.records import LapInfo, SessionRow, Status
 from bbw.server.settings import Settings
 from bbw.server.store import Store
 from bbw.server.viewer import ViewerSupervisor
 from bbw.server.worker import (
     JobFailure,
-    LapInfo,
     LapRejected,
     LiveSpec,
     SessionSpec,

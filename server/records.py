@@ -23,6 +23,7 @@ __all__ = [
     "RESUBMITTABLE_STATUSES",
     "BatchRow",
     "BatchRunRow",
+    "LapInfo",
     "LapRow",
     "RunResult",
     "SessionFile",
@@ -156,19 +157,26 @@ class SessionRow(_Row):
 
 
 @dataclass(frozen=True)
-class LapRow(_Row):
-    """A row of ``laps``: an uploaded lever reference (its file is ``laps/<id>.<format>``)."""
+class LapInfo:
+    """What an uploaded lever reference that reads back is (checked in a worker)."""
 
-    id: str
-    created_at: float
-    filename: str
     format: str
-    size_bytes: int
     samples: int
     duration_s: float
     rate_hz: float
     metadata: dict[str, str]
     has_measured: bool
+
+
+@dataclass(frozen=True)
+class LapRow(LapInfo, _Row):
+    """A row of ``laps``: an uploaded lever reference (its file is ``laps/<id>.<format>``),
+    with the name it was uploaded with and its size."""
+
+    id: str
+    created_at: float
+    filename: str
+    size_bytes: int
 
 
 @dataclass(frozen=True)

@@ -46,6 +46,7 @@ from bbw.server.records import (
     ENDED_STATUSES,
     BatchRow,
     BatchRunRow,
+    LapInfo,
     LapRow,
     RunResult,
     SessionFile,
@@ -67,8 +68,12 @@ _BATCH_COUNTS = (
     f" AND r.status = '{Status.FAILED.value}') AS failed"
 )
 
-#: Folder of the files of each kind of work.
-_FOLDERS = {"session": "sessions", "batch": "batches"}
+#: Folder of the files of each kind of item (see the layout above).
+_FOLDERS = {"session": "sessions", "lap": "laps", "batch": "batches"}
+#: Where uploads and files being written wait, on the file system of the data.
+_TMP = "tmp"
+#: The kinds whose folders hold a folder per item, with files written atomically.
+_WRITTEN = ("session", "batch")
 
 
 class Store:
@@ -82,7 +87,7 @@ class Store:
 
     def __init__(self, data_dir: Path) -> None:
         self.data_dir = Path(data_dir).resolve()
-        for sub in ("sessions", "laps", "batches", "tmp"):
+        for sub in (*_FOLDERS.values(), _TMP):
             (self.data_dir / sub).mkdir(parents=True, exist_ok=True)
         self.db_path = self.data_dir / "bbw.sqlite3"
         self.version = 0
@@ -177,25 +182,29 @@ class Store:
 
     # --- paths ------------------------------------------------------------------------
 
+    def _item(self, kind: str, item_id: str) -> Path:
+        """``<folder of kind>/<id>`` for a checked id."""
+        return self.data_dir / _FOLDERS[kind] / check_id(kind, item_id)
+
     def session_dir(self, session_id: str) -> Path:
         """``sessions/<id>`` (created)."""
-        path = self.data_dir / "sessions" / check_id("session", session_id)
+        path = self._item("session", session_id)
         path.mkdir(exist_ok=True)
         return path
 
     def session_file(self, session_id: str, name: SessionFile) -> Path:
         """A file of a session (:class:`SessionFile`)."""
-        return self.data_dir / "sessions" / check_id("session", session_id) / SessionFile(name)
+        return self._item("session", session_id) / SessionFile(name)
 
     def lap_file(self, lap_id: str, fmt: str) -> Path:
         """``laps/<id>.mcap`` or ``laps/<id>.csv``."""
         if fmt not in ("mcap", "csv"):
             raise ValueError(f"fmt={fmt!r} must be 'mcap' or 'csv'")
-        return self.data_dir / "laps" / f"{check_id('lap', lap_id)}.{fmt}"
+        return self._item("lap", lap_id).with_suffix(f".{fmt}")
 
     def batch_run_file(self, batch_id: str, index: int) -> Path:
         """``batches/<id>/<index>.mcap`` (the directory is created)."""
-        folder = self.data_dir / "batches" / check_id("batch", batch_id)
+        folder = self._item("batch", batch_id)
         folder.mkdir(exist_ok=True)
         return folder / f"{int(index)}.mcap"
 
@@ -207,9 +216,15 @@ class Store:
         for partial in (self.data_dir / _FOLDERS[kind]).glob(f"{folder}/.*.tmp"):
             partial.unlink(missing_ok=True)
 
+    def clear_tmp(self) -> None:
+        """Delete what ``tmp/`` holds (at start-up: no upload is in progress then)."""
+        for path in (self.data_dir / _TMP).iterdir():
+            if path.is_file():
+                path.unlink(missing_ok=True)
+
     def tmp_path(self, suffix: str = "") -> Path:
         """A fresh name in ``tmp/`` (same file system as the data, for ``os.replace``)."""
-        return self.data_dir / "tmp" / f"{new_id()}{suffix}"
+        return self.data_dir / _TMP / f"{new_id()}{suffix}"
 
     # --- sessions ---------------------------------------------------------------------
 
@@ -313,26 +328,15 @@ class Store:
 
     # --- laps -------------------------------------------------------------------------
 
-    def create_lap(
-        self,
-        lap_id: str,
-        *,
-        filename: str,
-        format: str,
-        size_bytes: int,
-        samples: int,
-        duration_s: float,
-        rate_hz: float,
-        metadata: dict[str, str],
-        has_measured: bool,
-    ) -> LapRow:
+    def create_lap(self, lap_id: str, info: LapInfo, *, filename: str, size_bytes: int) -> LapRow:
         """Insert an uploaded lap (its file is already in place); returns its row."""
         with self.write("laps") as db:
             db.execute(
                 "INSERT INTO laps (id, created_at, filename, format, size_bytes, samples,"
                 " duration_s, rate_hz, metadata, has_measured) VALUES (?,?,?,?,?,?,?,?,?,?)",
-                (check_id("lap", lap_id), time.time(), filename, format, size_bytes, samples,
-                 duration_s, rate_hz, dumps(metadata), int(has_measured)),
+                (check_id("lap", lap_id), time.time(), filename, info.format, size_bytes,
+                 info.samples, info.duration_s, info.rate_hz, dumps(info.metadata),
+                 int(info.has_measured)),
             )
         return self.get_lap(lap_id)
 
@@ -484,7 +488,7 @@ class Store:
         Files it left half-written are deleted (nothing writes while the server starts).
         Returns the number of sessions, batches and batch runs marked.
         """
-        for kind in _FOLDERS:
+        for kind in _WRITTEN:
             self.remove_partial_files(kind)
         now = time.time()
         with self.write("sessions", "batches") as db:

@@ -27,7 +27,7 @@ from typing import Any
 from bbw.core.errors import CoreError
 from bbw.core.params import flatten
 from bbw.core.simulation import PRESSURE_RATE_HZ
-from bbw.server.records import SessionFile, SessionOutcome, ViewerReport
+from bbw.server.records import LapInfo, SessionFile, SessionOutcome, ViewerReport
 from bbw.sessions.batch import LapJob, LapOutcome, run_job
 from bbw.sessions.errors import SessionsError, TruncatedFileError, one_line
 from bbw.sessions.io.atomic import write_atomically
@@ -43,7 +43,6 @@ __all__ = [
     "WATCH_ENV",
     "WORKER_NICE",
     "JobFailure",
-    "LapInfo",
     "LapRejected",
     "LiveSpec",
     "SessionSpec",
@@ -135,18 +134,6 @@ class JobFailure:
     """A session that could not run: the one-line reason."""
 
     error: str
-
-
-@dataclass(frozen=True)
-class LapInfo:
-    """An uploaded lever reference that reads back: what the store records of it."""
-
-    format: str
-    samples: int
-    duration_s: float
-    rate_hz: float
-    metadata: dict[str, str]
-    has_measured: bool
 
 
 @dataclass(frozen=True)

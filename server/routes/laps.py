@@ -92,9 +92,7 @@ async def upload_lap(
         os.replace(tmp, dest)
         row = await run_in_threadpool(
             lambda: state.store.create_lap(
-                lap_id, filename=_display_name(file.filename), format=info.format,
-                size_bytes=size, samples=info.samples, duration_s=info.duration_s,
-                rate_hz=info.rate_hz, metadata=info.metadata, has_measured=info.has_measured,
+                lap_id, info, filename=_display_name(file.filename), size_bytes=size
             )
         )
         dest = None  # recorded: keep it

@@ -1,6 +1,6 @@
 // Batches: list, progress, per-run results, worst events, submission from the laps table.
 
-import { BASE, RESUBMITTABLE, SESSION_KPIS, $, state, el, fmt, fmtTime, shortId, statusBadge, setMsg, api } from "./lib.js";
+import { BASE, RESUBMITTABLE, SESSION_KPIS, $, state, el, fmt, fmtTime, shortId, lapLabel, statusBadge, setMsg, api } from "./lib.js";
 import { collectOverrides } from "./params.js";
 import { sortNewestFirst, resubmit, refresh } from "./dashboard.js";
 
@@ -44,10 +44,6 @@ export function pointLabel(point) {
   return Object.entries(point).map(([k, v]) => `${k}=${Array.isArray(v) ? `[${v.join(", ")}]` : v}`).join(", ");
 }
 
-export function lapLabel(lapId) {
-  const lap = state.laps.find((l) => l.id === lapId);
-  return lap ? lap.filename : shortId(lapId);
-}
 
 export async function showBatch(id) {
   const out = $("batch-detail");

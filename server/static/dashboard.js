@@ -2,7 +2,7 @@
 // REST API of docs/design.md §4.7 on the same origin. Every value from the server is put in the
 // page as text (textContent / attributes), never as HTML.
 
-import { BASE, TOKEN_KEY, FAST_MS, SLOW_MS, ACTIVE, WITH_FILES, RESUBMITTABLE, SESSION_KPIS, SESSION_FILES, $, state, el, fmt, fmtTime, shortId, statusBadge, setMsg, showGlobalError, api, num } from "./lib.js";
+import { BASE, TOKEN_KEY, FAST_MS, SLOW_MS, ACTIVE, WITH_FILES, RESUBMITTABLE, SESSION_KPIS, SESSION_FILES, $, state, el, fmt, fmtTime, shortId, lapLabel, statusBadge, setMsg, showGlobalError, api, num } from "./lib.js";
 import { loadScenarios, allowedText, loadParameters, paramsFromPage, typedValue, setupSessionForm } from "./params.js";
 import { setupCompare } from "./compare.js";
 import { renderBatches, showBatch, loadBatches, setupBatchForm } from "./batches.js";
@@ -49,11 +49,7 @@ export function setupToken() {
 // ------------------------------------------------------------------ sessions
 
 export function sessionSource(s) {
-  if (s.lap_id) {
-    const lap = state.laps.find((l) => l.id === s.lap_id);
-    return `lap ${lap ? lap.filename : shortId(s.lap_id)}`;
-  }
-  return s.scenario;
+  return s.lap_id ? `lap ${lapLabel(s.lap_id)}` : s.scenario;
 }
 
 export function sortNewestFirst(list) {

@@ -26,6 +26,7 @@ export const state = {
   timer: null,
   viewerRunning: false, // from GET /health
   compareTouched: false, // the user picked A or B: stop defaulting to the two newest
+  shownBatch: null, // the batch whose results are shown
 };
 
 // ------------------------------------------------------------------ small helpers
@@ -48,15 +49,12 @@ export function el(tag, attrs, ...children) {
 }
 
 export function fmt(value) {
-  // the API writes non-finite numbers as strings ("nan": e.g. a dead zone never crossed)
-  if (value === undefined || value === null || value === "" || value === "nan" || value === "NaN") return "—";
-  if (value === "inf" || value === "Infinity") return "∞";
-  if (value === "-inf" || value === "-Infinity") return "−∞";
-  const n = Number(value);
-  if (typeof value === "boolean" || !Number.isFinite(n)) return String(value);
-  if (n === 0) return "0";
-  if (Math.abs(n) >= 1e5 || Math.abs(n) < 1e-3) return n.toExponential(3);
-  return String(parseFloat(n.toPrecision(4)));
+  // numbers from the API are finite or null: NaN (a dead zone never crossed) comes as null
+  if (value === undefined || value === null || value === "") return "—";
+  if (typeof value !== "number") return String(value); // faults, choices, booleans
+  if (value === 0) return "0";
+  if (Math.abs(value) >= 1e5 || Math.abs(value) < 1e-3) return value.toExponential(3);
+  return String(parseFloat(value.toPrecision(4)));
 }
 
 export function fmtDelta(value) {
@@ -77,6 +75,12 @@ export function fmtTime(value) {
 export function shortId(id) {
   const text = String(id ?? "");
   return text.length > 10 ? text.slice(0, 8) + "…" : text;
+}
+
+export function lapLabel(lapId) {
+  // the name an uploaded lap was given, once GET /laps has listed it
+  const lap = state.laps.find((l) => l.id === lapId);
+  return lap ? lap.filename : shortId(lapId);
 }
 
 export function statusBadge(status) {

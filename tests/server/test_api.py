@@ -9,7 +9,9 @@ from __future__ import annotations
 
 import csv
 import io
+import json
 import math
+import re
 from pathlib import Path
 
 import httpx
@@ -55,9 +57,28 @@ def test_openapi_documents_every_route_with_units_and_bounds(client: httpx.Clien
     assert client.get("/docs").status_code == 200
 
 
-def test_dashboard_is_served_at_the_root(client: httpx.Client) -> None:
+def test_dashboard_is_served_at_the_root_with_the_facts_of_the_service(
+    client: httpx.Client,
+) -> None:
     page = client.get("/")
     assert page.status_code == 200 and page.headers["content-type"].startswith("text/html")
+    block = re.search(r'<script type="application/json" id="bbw-facts">(.*?)</script>', page.text)
+    assert block is not None
+    facts = json.loads(block.group(1))
+    # what the script knows is what the API says: the statuses of the OpenAPI document...
+    spec = client.get("/openapi.json").json()["components"]["schemas"]
+    assert facts["statuses"] == spec["Status"]["enum"]
+    assert set(facts["active"]) == {"queued", "running"}
+    assert set(facts["resubmittable"]) == {"interrupted", "failed"}
+    assert facts["parameter_kinds"] == spec["ParameterKind"]["enum"]
+    # ...the session links and the KPIs a session has
+    assert [f["link"] for f in facts["session_files"]] == list(
+        spec["SessionLinks"]["properties"])
+    kpis = {key for key, _, _ in facts["kpi_columns"]}
+    assert kpis == {"mse_bar2", "max_overshoot_pct", "mean_delay_ms",
+                    "max_dead_zone_crossing_ms", "faults"}
+    events = {key for key, _, _ in facts["event_kpi_columns"]}
+    assert events <= set(spec["BrakingEventPublic"]["properties"])
 
 
 def test_scenarios_are_the_built_in_ones(client: httpx.Client) -> None:
