@@ -27,7 +27,7 @@ import asyncio
 import contextlib
 import logging
 from concurrent.futures.process import BrokenProcessPool
-from typing import Any
+from typing import Any, TypedDict
 
 from bbw.server.batch_runner import BatchProcess, BatchRunSpec, BatchSpec
 from bbw.server.errors import CapacityError, ConflictError, UnavailableError
@@ -50,7 +50,7 @@ from bbw.sessions.errors import one_line
 from bbw.sessions.pool import WorkerPool, pool_context
 from bbw.sessions.runner import ParameterChange
 
-__all__ = ["Engine", "SHUTDOWN_REASON", "WORKER_DIED_REASON"]
+__all__ = ["SHUTDOWN_REASON", "WORKER_DIED_REASON", "Engine", "EngineStats"]
 
 _log = logging.getLogger("bbw.engine")
 #: Reason recorded for work that a clean shutdown ended.
@@ -60,6 +60,18 @@ WORKER_DIED_REASON = (
     "the worker process died while running this session, and again when it was rerun alone"
 )
 _PRELOAD = ["bbw.server.worker", "bbw.server.live", "bbw.server.batch_runner", "bbw.server.preload"]
+
+
+class EngineStats(TypedDict):
+    """What the engine is doing (``GET /health``, ``engine``)."""
+
+    workers: int
+    sessions_waiting: int
+    sessions_running: int
+    live_sessions: int
+    batches_queued: int
+    batch_running: str | None
+    db_connections: int
 
 
 class Engine:
@@ -139,17 +151,15 @@ class Engine:
         """The handle of a live session that has not ended, or None."""
         return self._live.get(session_id)
 
-    def stats(self) -> dict[str, Any]:
+    def stats(self) -> EngineStats:
         """Counts for ``GET /health``."""
-        return {
-            "workers": self.settings.workers,
-            "sessions_waiting": len(self._waiting),
-            "sessions_running": len(self._running),
-            "live_sessions": len(self._live),
-            "batches_queued": self._batches.qsize(),
-            "batch_running": self._batch.batch_id if self._batch is not None else None,
-            "db_connections": self.store.connection_count(),
-        }
+        return EngineStats(
+            workers=self.settings.workers, sessions_waiting=len(self._waiting),
+            sessions_running=len(self._running), live_sessions=len(self._live),
+            batches_queued=self._batches.qsize(),
+            batch_running=self._batch.batch_id if self._batch is not None else None,
+            db_connections=self.store.connection_count(),
+        )
 
     def check_live_capacity(self) -> None:
         """:class:`CapacityError` if ``max_live_sessions`` are running."""

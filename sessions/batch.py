@@ -452,8 +452,9 @@ def run_batch(
     -------
     list of LapOutcome
         One per job. A worker that dies fails only the lap it was running: the laps in
-        flight with it are rerun one by one, and the one that kills a worker again is
-        marked failed with the reason; the rest of the batch completes.
+        flight with it are each rerun alone (:class:`bbw.sessions.pool.WorkerPool`), and
+        the one that kills a worker again is marked failed with the reason; the rest of
+        the batch completes.
 
     Raises
     ------
