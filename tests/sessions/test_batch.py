@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import math
 import os
+from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 
 import numpy as np
@@ -31,6 +32,7 @@ from bbw.sessions.batch_summary import RUN_KPIS, summarize
 from bbw.sessions.circuit import load_track
 from bbw.sessions.io.lever import LeverReference, resample, write_lever_mcap
 from bbw.sessions.lapgen import generate_stint, riders
+from bbw.sessions.pool import WorkerPool, pool_context
 from bbw.sessions.runner import run_reference
 from bbw.sessions.scenarios import UnknownScenarioError
 
@@ -334,9 +336,30 @@ def test_a_worker_crash_fails_only_its_lap(laps: list[Path], tmp_path: Path) -> 
     outcomes = run_batch(jobs, workers=2, _task=_crash_on_marker)
     assert [o.path for o in outcomes] == [str(p) for p in paths]
     assert [o.ok for o in outcomes] == [True, True, False, True, True]
-    assert "worker process died" in outcomes[2].error
+    assert "worker process died" in outcomes[2].error and "twice" in outcomes[2].error
     for outcome in outcomes[:2] + outcomes[3:]:
         _assert_sane(outcome)
+
+
+def _square_or_die(x: int) -> int:
+    """Fault injection: the worker process dies on a negative number."""
+    if x < 0:
+        os._exit(13)
+    return x * x
+
+
+def test_the_worker_pool_fails_only_the_job_that_kills_its_worker() -> None:
+    # the pool of the batch replay and of the server's sessions, used alone: the jobs a
+    # worker death takes down with it are rerun alone and complete; the culprit fails
+    pool = WorkerPool(2, pool_context(["bbw.sessions.batch"]))
+    try:
+        futures = [pool.submit(_square_or_die, x) for x in (2, -1, 3, 4)]
+        assert [futures[k].result(timeout=120) for k in (0, 2, 3)] == [4, 9, 16]
+        with pytest.raises(BrokenProcessPool, match="twice"):
+            futures[1].result(timeout=120)
+        assert pool.submit(_square_or_die, 5).result(timeout=120) == 25  # a fresh pool
+    finally:
+        pool.shutdown()
 
 
 def test_run_batch_rejects_bad_options() -> None:
