@@ -11,7 +11,7 @@ Layout of the data directory::
     batches/<id>/<index>.mcap       telemetry of each run of a batch
     tmp/                            uploads and files being written
 
-Ids are generated (``uuid4().hex``) and checked against :data:`ID_PATTERN` before any path
+Ids are generated (``uuid4().hex``) and checked (:func:`~bbw.server.db.check_id`) before any path
 is built from them, so no request can name a path. Each thread has its own connection
 (WAL lets readers run beside the writer), closed once the thread has ended (threads come
 and go: one per live session or batch, and the server's thread pools retire idle ones);

@@ -19,7 +19,8 @@ import logging
 import multiprocessing
 import threading
 from collections.abc import Callable
-from concurrent.futures import Future, InvalidStateError, ProcessPoolExecutor, wait
+from concurrent.futures import Future, InvalidStateError, ProcessPoolExecutor
+from concurrent.futures import wait as wait_for
 from concurrent.futures.process import BrokenProcessPool
 from multiprocessing.context import BaseContext, ForkServerContext, SpawnContext
 from typing import Any, TypeVar
@@ -111,7 +112,7 @@ class WorkerPool:
         try:
             again = alone.submit(fn, *args)
             outer.add_done_callback(lambda f: f.cancelled() and again.cancel())
-            wait([again])
+            wait_for([again])
             if not again.cancelled() and isinstance(again.exception(), BrokenProcessPool):
                 with contextlib.suppress(InvalidStateError):
                     outer.set_exception(BrokenProcessPool(DIED_TWICE))
