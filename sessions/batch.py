@@ -165,7 +165,7 @@ class LapOutcome:
         True if the lap was read, simulated and (if asked) written.
     error : str or None
         One-line reason when ``ok`` is False.
-    result_json : dict or None
+    result_json : LapDocument or None
         :meth:`SessionResult.as_json` (``scenario``, ``kpis``, ``events``,
         ``parameter_changes``) plus ``source`` (:attr:`LapJob.source`) and, for a lever
         file, ``salvaged``; if the file carried measured ``/bbw/telemetry``, each event also has

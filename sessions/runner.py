@@ -67,8 +67,8 @@ class SessionResult:
         Per-braking-event KPIs.
     kpis : dict
         Whole-run and scenario-specific figures (units in the keys).
-    parameter_changes : list of dict
-        ``{"t_s", "name", "old", "new"}`` for each change made during the run.
+    parameter_changes : list of ParameterChange
+        One for each change made during the run.
     """
 
     scenario: str
