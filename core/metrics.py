@@ -7,6 +7,7 @@ they resolve well below the sample period.
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -15,6 +16,10 @@ from scipy import signal
 from bbw.core.telemetry import BrakingEvent, Telemetry
 
 __all__ = [
+    "ABOVE_BAND",
+    "MIN_COHERENCE",
+    "NO_COHERENT_BANDWIDTH",
+    "CoherentBandwidth",
     "FrequencyResponse",
     "StepMetrics",
     "braking_events",
@@ -112,6 +117,44 @@ def step_metrics(
     )
 
 
+#: Coherence below which a frequency-response estimate is not used.
+MIN_COHERENCE = 0.8
+#: ``CoherentBandwidth.status`` when the coherence fails before the -3 dB crossing.
+NO_COHERENT_BANDWIDTH = "no coherent bandwidth"
+#: ``CoherentBandwidth.status`` when the response is coherent over the whole band and
+#: never drops 3 dB in it: the bandwidth is above the band.
+ABOVE_BAND = "above the band"
+
+
+@dataclass(frozen=True)
+class CoherentBandwidth:
+    """Closed-loop bandwidth and resonant peak measured where the coherence holds
+    (:meth:`FrequencyResponse.coherent`).
+
+    Attributes
+    ----------
+    bandwidth_hz : float
+        First -3 dB crossing inside the coherent band, Hz; NaN unless ``status`` is
+        ``"measured"``.
+    peak_db : float
+        Largest magnitude over the coherent band above its low-frequency value, dB
+        (NaN without a coherent band).
+    coherent_to_hz : float
+        Highest frequency of the coherent band, Hz (NaN without one).
+    status : str
+        ``"measured"``, :data:`ABOVE_BAND` or :data:`NO_COHERENT_BANDWIDTH`.
+    """
+
+    bandwidth_hz: float
+    peak_db: float
+    coherent_to_hz: float
+    status: str
+
+    def as_dict(self) -> dict[str, float | str]:
+        """The record as a plain dict."""
+        return asdict(self)
+
+
 @dataclass(frozen=True)
 class FrequencyResponse:
     """Closed-loop frequency response estimated from input/output records.
@@ -150,6 +193,33 @@ class FrequencyResponse:
     def peak_db(self) -> float:
         """Largest magnitude above the low-frequency value, dB (resonant peak)."""
         return float(np.max(self.magnitude_db - self.magnitude_db[0]))
+
+    def coherent(self, *, min_coherence: float = MIN_COHERENCE) -> CoherentBandwidth:
+        """Bandwidth and resonant peak measured only where the estimate is coherent.
+
+        The coherent band runs from the lowest frequency up to (not including) the
+        first whose coherence is below ``min_coherence``. The bandwidth is the first
+        ``-3 dB`` crossing (as :meth:`bandwidth_hz`) inside that band, the peak the
+        largest magnitude over it. When the coherence fails at the lowest frequency,
+        or before the magnitude has dropped 3 dB, the loop is not measured up to its
+        bandwidth: the bandwidth is NaN and ``status`` says why.
+        """
+        if not (0.0 < min_coherence < 1.0):
+            raise ValueError(f"min_coherence={min_coherence} must be in (0, 1)")
+        bad = np.flatnonzero(self.coherence < min_coherence)
+        n = int(bad[0]) if bad.size else self.f_hz.size
+        coherent_to = float(self.f_hz[n - 1]) if n else float("nan")
+        if n == 0:
+            return CoherentBandwidth(float("nan"), float("nan"), coherent_to,
+                                     NO_COHERENT_BANDWIDTH)
+        band = FrequencyResponse(self.f_hz[:n], self.gain[:n], self.coherence[:n])
+        bandwidth = band.bandwidth_hz()
+        peak = band.peak_db()
+        if math.isfinite(bandwidth):
+            return CoherentBandwidth(bandwidth, peak, coherent_to, "measured")
+        if n == self.f_hz.size:
+            return CoherentBandwidth(bandwidth, peak, coherent_to, ABOVE_BAND)
+        return CoherentBandwidth(bandwidth, peak, coherent_to, NO_COHERENT_BANDWIDTH)
 
 
 def frequency_response(

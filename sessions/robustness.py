@@ -166,8 +166,10 @@ class PlantDraw:
         }
 
 
-def sample_plants(n: int, seed: int) -> tuple[PlantDraw, ...]:
-    """``n`` plants drawn from :data:`SPREADS`.
+def sample_plants(n: int, seed: int, spreads: Sequence[Spread] = SPREADS
+                  ) -> tuple[PlantDraw, ...]:
+    """``n`` plants drawn from ``spreads`` (:data:`SPREADS`, or the same spreads with other
+    ranges).
 
     Parameters
     ----------
@@ -184,9 +186,11 @@ def sample_plants(n: int, seed: int) -> tuple[PlantDraw, ...]:
     """
     if not (isinstance(n, int) and n >= 1):
         raise ValueError(f"n={n!r} must be a positive integer")
-    u = np.random.default_rng(seed).random((n, len(SPREADS)))
+    if [s.field for s in spreads] != [s.field for s in SPREADS]:
+        raise ValueError(f"spreads must be those of SPREADS in order, not {spreads}")
+    u = np.random.default_rng(seed).random((n, len(spreads)))
     return tuple(
-        PlantDraw(index=i, **{s.field: s.value(float(u[i, j])) for j, s in enumerate(SPREADS)})
+        PlantDraw(index=i, **{s.field: s.value(float(u[i, j])) for j, s in enumerate(spreads)})
         for i in range(n)
     )
 

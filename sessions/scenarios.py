@@ -15,12 +15,15 @@ from typing import Any
 import numpy as np
 
 from bbw.core.map_drift import dilated_map, stint_dilation
-from bbw.core.metrics import frequency_response, step_metrics
+from bbw.core.metrics import FrequencyResponse, frequency_response, step_metrics
 from bbw.core.params import FAULT_KINDS, Params
 from bbw.core.simulation import PRESSURE_RATE_HZ, Inputs
 from bbw.core.telemetry import Telemetry
 
-__all__ = ["SCENARIOS", "Scenario", "UnknownScenarioError", "get_scenario", "scenario_names"]
+__all__ = [
+    "SCENARIOS", "Scenario", "UnknownScenarioError", "get_scenario", "scenario_names",
+    "sweep_response",
+]
 
 _DT_S = 1.0 / PRESSURE_RATE_HZ
 
@@ -147,24 +150,34 @@ def _build_sweep(params: Params) -> tuple[Params, Inputs]:
     return params, Inputs(p)
 
 
-def _kpis_sweep(tel: Telemetry, inputs: Inputs) -> dict[str, Any]:
+def sweep_response(tel: Telemetry, *, column: str = "p_bar") -> FrequencyResponse:
+    """The closed-loop frequency response ``p_ref -> column`` of a ``sweep`` run, over
+    the measured periods of every realisation (the first period of each settles)."""
     start, period, block = _sweep_block_ticks()
     steady = np.concatenate(
         [np.arange(start + r * block + period, start + (r + 1) * block)
          for r in range(_SWEEP_REALISATIONS)]
     )
-    frf = frequency_response(
+    return frequency_response(
         tel["p_ref_bar"][steady],
-        tel["p_bar"][steady],
+        tel[column][steady],
         fs_hz=PRESSURE_RATE_HZ,
         f_min_hz=_SWEEP_BAND_HZ[0],
         f_max_hz=_SWEEP_BAND_HZ[1],
         segment_s=_SWEEP_PERIOD_S,
         periodic=True,
     )
+
+
+def _kpis_sweep(tel: Telemetry, inputs: Inputs) -> dict[str, Any]:
+    frf = sweep_response(tel)
+    coherent = frf.coherent()
     return {
         "bandwidth_hz": frf.bandwidth_hz(),
         "peak_db": frf.peak_db(),
+        "coherent_bandwidth_hz": coherent.bandwidth_hz,
+        "coherent_peak_db": coherent.peak_db,
+        "coherence": coherent.status,
         "a_drift_pct": _final_error_pct(tel, "a"),
         "b_drift_pct": _final_error_pct(tel, "b"),
     }

@@ -39,9 +39,11 @@ from bbw.core.errors import ParameterError
 from bbw.core.params import Params, PlantParams, with_overrides
 from bbw.sessions.batch import LapJob, run_batch
 from bbw.sessions.cli import common as bbw_cli
+from bbw.sessions.cli import worst_case as wcli
 from bbw.sessions.cli.replay import ProgressBar, batch_mode, check_mode
 from bbw.sessions.io.json_safe import dumps
 from bbw.sessions.scenarios import SCENARIOS, scenario_names
+from bbw.sessions.uncertainty import UNCERTAINTY_SETS, parse_range
 
 __all__ = ["Plan", "add_parser", "campaign_document", "campaign_text", "cmd_robustness",
            "plan_campaign", "session_name"]
@@ -58,8 +60,18 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
         description="Run scenarios on random plants (map scale, lag, damping, play, current "
                     "limit) and check that every run the sampled certificate covers is bounded.",
     )
-    r.add_argument("--plants", default=str(DEFAULT_PLANTS), metavar="N",
-                   help=f"plants to draw (default {DEFAULT_PLANTS})")
+    r.add_argument("--plants", metavar="N",
+                   help=f"plants to draw (default {DEFAULT_PLANTS}; with --uncertainty "
+                        f"{wcli.DEFAULT_PLANTS}, plus the nominal plant and the corners)")
+    r.add_argument("--uncertainty", choices=sorted(UNCERTAINTY_SETS), metavar="SET",
+                   help="campaign over a named uncertainty set (U: docs/design.md §3.1): "
+                        "step, sweep and knock-off on every plant, the worst case of every "
+                        "racing figure against its target")
+    r.add_argument("--set-range", action="append", default=[], metavar="NAME=LO:HI",
+                   help="change a range of the campaign, in its unit, e.g. "
+                        "--set-range pressure_lag_s=0.002:0.012")
+    r.add_argument("--markdown", action="store_true",
+                   help="with --uncertainty: print only the worst-case table (markdown)")
     r.add_argument("--seed", default="0", metavar="N", help="seed of the draw (default 0)")
     r.add_argument("--scenario", action="append", metavar="NAME",
                    help="scenario to run on every plant (repeatable; default "
@@ -89,6 +101,7 @@ class Plan:
     """Everything the campaign will run, checked before anything runs."""
 
     plants: tuple[rob.PlantDraw, ...]
+    spreads: tuple[rob.Spread, ...]
     scenarios: tuple[str, ...]
     overrides: dict[str, str]
     base: PlantParams
@@ -126,7 +139,7 @@ def plan_campaign(args: argparse.Namespace) -> Plan:
         None if args.workers is None else bbw_cli.parse_int("--workers", args.workers, minimum=1)
     )
     mode = batch_mode(workers=workers, scheduler=args.scheduler, dask=args.dask)
-    n = bbw_cli.parse_int("--plants", args.plants, minimum=1)
+    n = bbw_cli.parse_int("--plants", args.plants or str(DEFAULT_PLANTS), minimum=1)
     seed = bbw_cli.parse_int("--seed", args.seed, minimum=0)
     worst = bbw_cli.parse_int("--worst", args.worst, minimum=0)
     scenarios = tuple(dict.fromkeys(args.scenario or rob.DEFAULT_SCENARIOS))
@@ -136,7 +149,10 @@ def plan_campaign(args: argparse.Namespace) -> Plan:
                 f"--scenario {name!r}: unknown; known: {', '.join(scenario_names())}")
     overrides = bbw_cli.parse_overrides(args.set)
     base = _base(overrides).plant
-    plants = rob.sample_plants(n, seed)
+    if args.markdown:
+        raise bbw_cli.UsageError("--markdown: only with --uncertainty")
+    spreads = _spreads(args.set_range)
+    plants = rob.sample_plants(n, seed, spreads)
     for plant in plants:  # a --set base may push a scaled map or damping off its bounds
         try:
             with_overrides(Params(), {**overrides, **plant.overrides(base)})
@@ -150,7 +166,24 @@ def plan_campaign(args: argparse.Namespace) -> Plan:
             out_dir.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
             raise bbw_cli.UsageError(f"--out {args.out}: cannot be created ({exc})") from None
-    return Plan(plants, scenarios, overrides, base, seed, worst, out_dir, mode)
+    return Plan(plants, spreads, scenarios, overrides, base, seed, worst, out_dir, mode)
+
+
+def _spreads(items: list[str]) -> tuple[rob.Spread, ...]:
+    """:data:`bbw.sessions.robustness.SPREADS` with the ``--set-range`` changes."""
+    spreads = {s.field: s for s in rob.SPREADS}
+    for item in items:
+        try:
+            name, lo, hi = parse_range(item)
+        except ValueError as exc:
+            raise bbw_cli.UsageError(f"--set-range {exc}") from None
+        if name not in spreads:
+            raise bbw_cli.UsageError(f"--set-range {name!r}: not a spread of the campaign; "
+                                     f"its spreads: {', '.join(spreads)}")
+        if spreads[name].log and lo <= 0:
+            raise bbw_cli.UsageError(f"--set-range {item}: a log-uniform range must be positive")
+        spreads[name] = dataclasses.replace(spreads[name], lo=lo, hi=hi)
+    return tuple(spreads.values())
 
 
 def session_name(scenario: str, plant: rob.PlantDraw) -> str:
@@ -200,7 +233,7 @@ def campaign_document(plan: Plan, records: list[rob.RunRecord], worst: dict[str,
         "plants": len(plan.plants), "seed": plan.seed, "scenarios_run": list(plan.scenarios),
         "set": plan.overrides, "runs": len(records), "elapsed_s": elapsed_s,
         "spreads": [{"field": s.field, "lo": s.lo, "hi": s.hi, "unit": s.unit,
-                     "law": "log-uniform" if s.log else "uniform"} for s in rob.SPREADS],
+                     "law": "log-uniform" if s.log else "uniform"} for s in plan.spreads],
         "definitions": {
             "pressure_margin_bar": bnd.PRESSURE_MARGIN_BAR,
             "oscillation_bound_bar": bnd.OSCILLATION_BOUND_BAR,
@@ -330,6 +363,8 @@ def _pct(fraction: float | None) -> str:
 
 def cmd_robustness(args: argparse.Namespace) -> int:
     """``bbw analyze robustness``; returns the exit status."""
+    if args.uncertainty is not None:
+        return wcli.cmd_worst_case(args)
     try:
         plan = plan_campaign(args)
     except (bbw_cli.UsageError, ParameterError) as exc:

@@ -1,0 +1,205 @@
+"""``bbw analyze robustness --uncertainty U``: the worst case of the racing figures over
+an uncertainty set (:mod:`bbw.sessions.worst_case`, :mod:`bbw.sessions.uncertainty`).
+
+``bbw analyze robustness --uncertainty U [--plants N] [--seed N] [--set-range
+NAME=LO:HI]... [--set NAME=VALUE]... [--workers N] [--scheduler tcp://HOST:PORT]
+[--dask] [--markdown | --json]``
+
+Runs the nominal plant, the corners of the set and ``N`` random plants (default 300)
+through ``step``, ``sweep`` and ``knock-off`` on the batch engine and prints the worst
+plant of every figure beside its target (``--markdown``: the README table). ``--set``
+changes the base tree (the controller, or plant values the set does not draw);
+``--set-range`` changes a range of the set. Exit 0 when every target is met, 1
+otherwise (or when a run failed), 2 on bad usage.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import bbw.sessions.uncertainty as unc
+import bbw.sessions.worst_case as wc
+from bbw.core.errors import ParameterError
+from bbw.core.params import Params, PlantParams, with_overrides
+from bbw.sessions.batch import LapJob, run_batch
+from bbw.sessions.cli import common as bbw_cli
+from bbw.sessions.cli.replay import ProgressBar, batch_mode, check_mode
+from bbw.sessions.io.json_safe import dumps
+
+__all__ = ["DEFAULT_PLANTS", "WorstCasePlan", "cmd_worst_case", "plan_worst_case",
+           "range_changes"]
+
+#: Default ``--plants`` of a campaign over a set.
+DEFAULT_PLANTS = 300
+
+
+@dataclass(frozen=True)
+class WorstCasePlan:
+    """Everything the campaign will run, checked before anything runs."""
+
+    uset: unc.UncertaintySet
+    plants: tuple[unc.CampaignPlant, ...]
+    overrides: dict[str, str]
+    base: PlantParams
+    seed: int
+    mode: dict[str, Any]
+
+    def job(self, plant: unc.CampaignPlant, scenario: str) -> LapJob:
+        return LapJob(scenario=scenario, overrides=self.overrides,
+                      grid_point=plant.overrides(self.uset, self.base))
+
+    def describe(self, index: int) -> str:
+        """``#3 corner: T_i 10 ms, play 0.05 mm, ...`` (the values off the model's)."""
+        plant = self.plants[index]
+        parts = []
+        for r in self.uset.ranges:
+            value = plant.values.get(r.name, r.model)
+            if plant.kind == "nominal" or math.isclose(value, r.model, rel_tol=1e-9):
+                continue
+            parts.append(_range_text(r, value))
+        return f"#{index} {plant.kind}" + (": " + ", ".join(parts) if parts else "")
+
+
+def _range_text(r: unc.UncertainRange, value: float) -> str:
+    name = r.name.removesuffix("_factor").removesuffix("_s").removesuffix("_mm") \
+        .removesuffix("_bar").removesuffix("_a")
+    if r.factor:
+        return f"{name} ×{value:.2f}"
+    if r.spread.unit == "s":
+        return f"{name} {1e3 * value:.3g} ms"
+    if r.name == "position_noise_mm":
+        return f"{name} {1e3 * value:.2g} µm"
+    return f"{name} {value:.3g} {r.spread.unit}"
+
+
+def range_changes(items: list[str]) -> dict[str, tuple[float, float]]:
+    """``--set-range`` values as name -> (lo, hi); UsageError naming a bad one."""
+    out = {}
+    for item in items:
+        try:
+            name, lo, hi = unc.parse_range(item)
+        except ValueError as exc:
+            raise bbw_cli.UsageError(f"--set-range {exc}") from None
+        out[name] = (lo, hi)
+    return out
+
+
+def plan_worst_case(args: argparse.Namespace) -> WorstCasePlan:
+    """The checked plan; :class:`bbw.sessions.cli.common.UsageError` on bad usage."""
+    check_mode(args)
+    workers = (
+        None if args.workers is None else bbw_cli.parse_int("--workers", args.workers, minimum=1)
+    )
+    mode = batch_mode(workers=workers, scheduler=args.scheduler, dask=args.dask)
+    n = bbw_cli.parse_int("--plants", args.plants or str(DEFAULT_PLANTS), minimum=0)
+    seed = bbw_cli.parse_int("--seed", args.seed, minimum=0)
+    if args.scenario:
+        raise bbw_cli.UsageError(
+            "--scenario: a campaign over a set runs " + ", ".join(wc.SCENARIOS))
+    uset = unc.UNCERTAINTY_SETS[args.uncertainty]
+    try:
+        uset = unc.with_ranges(uset, range_changes(args.set_range))
+    except (KeyError, ValueError) as exc:
+        raise bbw_cli.UsageError(f"--set-range {exc.args[0]}") from None
+    overrides = bbw_cli.parse_overrides(args.set)
+    drawn = sorted({f"plant.{leaf}" for r in uset.ranges for leaf in r.targets}
+                   | set(uset.fixed))
+    clash = sorted(set(overrides) & set(drawn))
+    if clash:
+        raise bbw_cli.UsageError(f"--set {clash[0]}: the set {uset.name} draws it; "
+                                 "change its range with --set-range")
+    try:
+        base = with_overrides(Params(), overrides)
+    except ParameterError as exc:
+        raise bbw_cli.UsageError(f"--set {exc}") from None
+    plants = unc.campaign_plants(uset, n, seed)
+    for plant in plants:  # a range or a --set base may push a plant off its bounds
+        try:
+            with_overrides(base, plant.overrides(uset, base.plant))
+        except ParameterError as exc:
+            raise bbw_cli.UsageError(f"plant {plant.index} of the set has {exc}") from None
+    return WorstCasePlan(uset, plants, overrides, base.plant, seed, mode)
+
+
+def _document(plan: WorstCasePlan, rows: list[wc.WorstRow], faults: dict[str, int],
+              failures: list[dict[str, Any]], elapsed_s: float) -> dict[str, Any]:
+    return {
+        "set": plan.uset.name, "plants": len(plan.plants), "seed": plan.seed,
+        "corners": sum(p.kind == "corner" for p in plan.plants),
+        "scenarios_run": list(wc.SCENARIOS), "base": plan.overrides, "elapsed_s": elapsed_s,
+        "ranges": [{"name": r.name, "lo": r.spread.lo, "hi": r.spread.hi,
+                    "unit": r.spread.unit, "law": "log-uniform" if r.spread.log else "uniform",
+                    "model": r.model, "sets": [f"plant.{t}" for t in r.targets],
+                    "factor": r.factor} for r in plan.uset.ranges],
+        "fixed": dict(plan.uset.fixed),
+        "figures": [{"key": r.figure.key, "label": r.figure.label, "unit": r.figure.unit,
+                     "target": r.figure.target, "worst": r.value, "plant": r.plant,
+                     "worst_plant": None if r.plant is None else plan.describe(r.plant),
+                     "nominal": r.nominal, "best": r.best, "plants": r.plants,
+                     "missed": r.missed, "met": r.met} for r in rows],
+        "faults_reported_on_plants": faults,
+        "targets_met": all(r.met for r in rows) and not failures,
+        "failures": failures,
+    }
+
+
+def _text(doc: dict[str, Any], table: str) -> str:
+    ranges = ", ".join(f"{r['name']} {r['lo']:g}-{r['hi']:g}"
+                       f"{'' if r['unit'] == '1' else ' ' + r['unit']}" for r in doc["ranges"])
+    lines = [
+        f"worst case over {doc['set']}: {doc['plants']} plants (nominal, {doc['corners']} "
+        f"corners, {doc['plants'] - 1 - doc['corners']} drawn, seed {doc['seed']}) x "
+        f"{len(doc['scenarios_run'])} scenarios in {doc['elapsed_s']:.1f} s",
+        f"ranges: {ranges}", "", table, "",
+        "faults the supervisor reported (plants): "
+        + (", ".join(f"{k} {v}" for k, v in doc["faults_reported_on_plants"].items()) or "none"),
+    ]
+    lines += [f"failed: plant #{f['plant']} {f['scenario']}: {f['error']}"
+              for f in doc["failures"]]
+    lines.append("targets: " + ("MET" if doc["targets_met"] else "NOT MET"))
+    return "\n".join(lines)
+
+
+def cmd_worst_case(args: argparse.Namespace) -> int:
+    """The campaign over a set; returns the exit status."""
+    try:
+        plan = plan_worst_case(args)
+    except (bbw_cli.UsageError, ParameterError) as exc:
+        print(f"bbw: error: {exc}", file=sys.stderr)
+        return bbw_cli.EXIT_USAGE
+    pairs = [(plant, name) for plant in plan.plants for name in wc.SCENARIOS]
+    progress = ProgressBar(sys.stderr, len(pairs), unit="runs") if sys.stderr.isatty() else None
+    if progress is not None:
+        progress.draw(0)
+    start_s = time.perf_counter()
+    try:
+        outcomes = run_batch([plan.job(p, s) for p, s in pairs], progress=progress,
+                             _task=wc.worst_case_task, **plan.mode)
+    except (OSError, TimeoutError) as exc:  # the Dask scheduler cannot be reached
+        print(f"bbw: error: cannot run the campaign: {exc}", file=sys.stderr)
+        return bbw_cli.EXIT_FAILED
+    elapsed_s = time.perf_counter() - start_s
+    records, failures = [], []
+    for (plant, name), o in zip(pairs, outcomes, strict=True):
+        doc = (o.result_json or {}).get("worst_case")
+        if o.ok and doc is not None:
+            records.append((plant.index, doc))
+        else:
+            failures.append({"plant": plant.index, "scenario": name,
+                             "error": o.error or "no figures"})
+    figures, play, masks = wc.merge_runs(records)
+    rows = wc.worst_rows(figures, play)
+    doc = _document(plan, rows, wc.fault_counts(masks), failures, elapsed_s)
+    table = wc.markdown_table(rows, plan.describe)
+    if args.json:
+        print(dumps(doc))
+    elif args.markdown:
+        print(table)
+    else:
+        print(_text(doc, table))
+    return bbw_cli.EXIT_OK if doc["targets_met"] else bbw_cli.EXIT_FAILED
