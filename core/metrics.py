@@ -259,7 +259,7 @@ def frequency_response(
         raise ValueError(f"records of {len(u)} samples are shorter than a {nperseg}-sample segment")
     u = u - np.mean(u)
     y = y - np.mean(y)
-    opts = {"fs": fs_hz, "nperseg": nperseg}
+    opts: dict[str, float | int | str] = {"fs": fs_hz, "nperseg": nperseg}
     if periodic:
         opts.update(window="boxcar", noverlap=0)
     f, t_xx = signal.welch(u, **opts)

@@ -24,6 +24,7 @@ from scipy import signal
 import bbw.core.analysis.experiments as exps
 import bbw.core.analysis.identification as ident
 import bbw.core.analysis.stability as stab
+from bbw.core.analysis.design import design_from_identification
 from bbw.core.kernel import S_I
 from bbw.core.metrics import step_metrics
 from bbw.core.params import Params, with_overrides
@@ -171,9 +172,10 @@ def _bode(fig: Figure, frfs: list[ident.WorkingPointFrf], models: list[np.ndarra
 def fig04(ctx: FigureContext) -> tuple[Figure, dict[str, Any]]:
     plant = ctx.params.plant
     frfs = _frfs(exps.current_position_experiment(ctx.params), "i_a", "x_mm", "mm/A", 200.0)
-    fit = ident.fit_damping(frfs, plant)
-    models = [1e3 * ident.position_response_model(r.f_hz, plant, damping_n_s_per_m=(
-        fit.damping_n_s_per_m), slope_bar_per_mm=s, lag_s=fit.lag_s)
+    model = ctx.params.controller.model  # the fit knows the model, not the plant
+    fit = ident.fit_damping(frfs, model)
+    models = [1e3 * ident.position_response_model(r.f_hz, model, damping_n_s_per_m=(
+        fit.damping_n_s_per_m), slope_bar_per_mm=s, lag_s=fit.lag_s, mass_kg=fit.mass_kg)
         for r, s in zip(frfs, fit.slope_bar_per_mm, strict=True)]
     hi, f_hi = ident.frf_spread_db(frfs, 15.0, 100.0)
     lo, f_lo = ident.frf_spread_db(frfs, 0.5, 5.0)
@@ -284,7 +286,7 @@ def fig05(ctx: FigureContext) -> tuple[Figure, dict[str, Any]]:
     raw = _raw_pid_steps(params, target)
     m_tuned = _steps_metrics(tel["t_s"], tel["x_mm"], levels, lead, hold)
     m_raw = _steps_metrics(t_raw, raw[:, 1] * 1e3, levels, lead, hold)
-    design = ident.design_from_identification(
+    design = design_from_identification(
         params.plant, working_points_mm=(2.5, 3.25, 4.0),
         position_crossover_hz=params.controller.position_crossover_hz)
     pos = design.position

@@ -52,12 +52,8 @@ from typing import Any
 
 import numpy as np
 
-from bbw.core.analysis.stability import (
-    certificate,
-    check_sector,
-    largest_certified_sector,
-    step_reference_bar,
-)
+from bbw.core.analysis.monte_carlo import step_reference_bar
+from bbw.core.analysis.stability import certificate, check_sector, largest_certified_sector
 from bbw.core.metrics import step_metrics
 from bbw.core.params import ControllerParams, Params, flatten, with_overrides
 from bbw.core.simulation import Inputs, simulate

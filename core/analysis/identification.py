@@ -1,20 +1,18 @@
-"""Identification of the actuator from records (paper Sections III-IV) and the design
-step that turns the identified models into the loops' figures.
+"""Identification of the actuator from records (paper Sections III-IV).
 
 - :func:`fit_quasi_static_map`: from a slow current ramp up and down (Fig. 2), the two
   branches, their average at equal pressure, ``x_dz, a, b`` of eq. (11) (nonlinear least
   squares on the average curve) and the hysteresis width (the branches' horizontal gap);
 - :func:`estimate_frf`: ``G(jw) = T_yx / T_xx`` of eq. (10) with Welch spectra
   (:func:`bbw.core.metrics.frequency_response`), optionally at the excited lines only;
-- :func:`fit_damping`: gray-box ``K_damp`` from current -> position responses at several
-  working points, eq. (4) with the known mass, force constant, spring and area (and by
-  default the hydraulic lag in the pressure force);
+- :func:`fit_damping`: gray-box ``K_damp`` and mass from current -> position responses
+  at several working points, eq. (4) with the a-priori force constant, spring and area
+  and the measured hydraulic lag in the pressure force;
 - :func:`fit_hammerstein`: reference-position -> pressure responses as the map's slope
-  times ``1 / (T_i s + 1)`` (eq. (12)), per working point and jointly;
-- :func:`design_from_identification`: the position PID's crossover and margins per
-  working point (``control.margin`` on ``position_plant`` times the controller) and the
-  pressure PI ``k_p, T_i*`` with its bandwidth and margins, in continuous time
-  (``control.bandwidth``/``control.margin``) and as it runs at 200 Hz.
+  times ``1 / (T_i s + 1)`` (eq. (12)), per working point and jointly.
+
+The design step that turns the identified models into the loops' figures is
+:mod:`bbw.core.analysis.design`.
 
 Records are in the telemetry's units (mm, bar, A, s); results carry units in their
 field names and convert to plain dicts with ``as_dict()``.
@@ -27,20 +25,17 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-import control
 import numpy as np
 from scipy import optimize
 
 from bbw.core.errors import CoreError
 from bbw.core.metrics import FrequencyResponse, frequency_response
 from bbw.core.params import PlantParams
-from bbw.core.position_loop import design_position_controller, position_plant
 
 __all__ = [
-    "DampingFit", "DesignReport", "HammersteinFit", "IdentificationError", "MapFit",
-    "PositionMargins", "WorkingPointFrf", "design_from_identification",
-    "discrete_bandwidth_hz", "estimate_frf", "fit_damping", "fit_hammerstein",
-    "fit_quasi_static_map", "frf_spread_db", "identified_plant", "position_response_model",
+    "AsDict", "DampingFit", "HammersteinFit", "IdentificationError", "MapFit", "WorkingPointFrf",
+    "estimate_frf", "fit_damping", "fit_hammerstein", "fit_quasi_static_map",
+    "frf_spread_db", "position_response_model",
 ]
 
 
@@ -48,7 +43,9 @@ class IdentificationError(CoreError, ValueError):
     """A record that cannot give the requested model (too short, no excitation, ...)."""
 
 
-class _AsDict:
+class AsDict:
+    """A dataclass record that converts to a plain dict."""
+
     def as_dict(self) -> dict[str, object]:
         """The fields as a plain dict (tuples as lists)."""
         out = dataclasses.asdict(self)  # type: ignore[call-overload]
@@ -317,12 +314,15 @@ def _in_band(frfs: Sequence[WorkingPointFrf], f_min_hz: float, f_max_hz: float,
 
 
 @dataclass(frozen=True)
-class DampingFit(_AsDict):
-    """``K_damp`` (shared) and the map slope ``p'`` at each working point fitted with
-    eq. (4) (``lag_s``: the hydraulic lag in the model, 0 for eq. (4) as printed), over
-    ``[f_min_hz, f_max_hz]``, with the RMS misfit in magnitude and phase."""
+class DampingFit(AsDict):
+    """``K_damp`` and the equivalent mass (shared) and the map slope ``p'`` at each
+    working point fitted with eq. (4) (``lag_s``: the hydraulic lag in the model, 0 for
+    eq. (4) as printed), over ``[f_min_hz, f_max_hz]``, with the RMS misfit in magnitude
+    and phase. ``force_per_amp_n_per_a`` is the a-priori ``Q_eq`` they are scaled by."""
 
     damping_n_s_per_m: float
+    mass_kg: float
+    force_per_amp_n_per_a: float
     working_points_mm: tuple[float, ...]
     slope_bar_per_mm: tuple[float, ...]
     lag_s: float
@@ -333,60 +333,73 @@ class DampingFit(_AsDict):
 
 
 def position_response_model(
-    f_hz: np.ndarray, plant: PlantParams, *, damping_n_s_per_m: float, slope_bar_per_mm: float,
-    lag_s: float = 0.0,
+    f_hz: np.ndarray, model: PlantParams, *, damping_n_s_per_m: float, slope_bar_per_mm: float,
+    lag_s: float = 0.0, mass_kg: float | None = None,
 ) -> np.ndarray:
     """Eq. (4) with the pressure force through a lag, m/A:
-    ``Q / (M s^2 + c s + K_spring + A p' / (T s + 1))``."""
+    ``Q / (M s^2 + c s + K_spring + A p' / (T s + 1))``; ``Q``, ``K_spring``, ``A`` and
+    (unless ``mass_kg``) ``M`` from ``model``."""
     s = 2j * np.pi * np.asarray(f_hz, float)
-    stiff = plant.master_cylinder_area_m2 * slope_bar_per_mm * 1e8 / (lag_s * s + 1.0)
-    return plant.force_per_amp_n_per_a / (
-        plant.equivalent_mass_kg * s**2 + damping_n_s_per_m * s + plant.spring_n_per_m + stiff)
+    mass = model.equivalent_mass_kg if mass_kg is None else mass_kg
+    stiff = model.master_cylinder_area_m2 * slope_bar_per_mm * 1e8 / (lag_s * s + 1.0)
+    return model.force_per_amp_n_per_a / (
+        mass * s**2 + damping_n_s_per_m * s + model.spring_n_per_m + stiff)
 
 
 def fit_damping(
     frfs: Sequence[WorkingPointFrf],
-    plant: PlantParams,
+    model: PlantParams,
     *,
+    lag_s: float | None = None,
     f_min_hz: float = 1.0,
     f_max_hz: float = 40.0,
     include_lag: bool = True,
 ) -> DampingFit:
-    """Gray-box fit of ``K_damp`` to current -> position responses (mm/A).
+    """Gray-box fit of ``K_damp`` and the mass to current -> position responses (mm/A).
 
-    Mass, force constant, spring, area and (``include_lag``) ``plant.pressure_lag_s``
-    are known; ``K_damp`` is shared, ``p'`` free at each working point; the misfit is
-    ``log(G_model / G_measured)``. Without the lag, the pressure force's phase lag reads
-    as a damping deficit of about ``A_mc p' T_i`` (25 % at 2.5 mm past the dead zone).
-    The band stops at 40 Hz: above it the mass dominates, the damping shows in a few
-    degrees of phase only, and 0.1 ms of skew between the current and position samples
-    (the current moves within a 1 ms tick) would read as damping.
+    Only the a-priori ``model`` (``controller.model``: the force constant, spring and
+    area of the data sheet, the mass as a starting value) and the measurements are
+    used. A current -> position response fixes ``M / Q``, ``c / Q`` and
+    ``(K + A p') / Q``: the mass and ``K_damp`` come out in units of the a-priori
+    ``Q_eq`` (a force constant 10 % off scales both by 10 %); ``p'`` is free at each
+    working point. ``lag_s`` is the hydraulic lag in the pressure force: the measured
+    one (:func:`fit_hammerstein` on position -> pressure) or, by default, the model's.
+    Without the lag (``include_lag=False``) the pressure force's phase lag reads as a
+    damping deficit of about ``A_mc p' T_i`` (25 % at 2.5 mm past the dead zone). The
+    misfit is ``log(G_model / G_measured)``; the band stops at 40 Hz: above it the mass
+    dominates, the damping shows in a few degrees of phase only, and 0.1 ms of skew
+    between the current and position samples (the current moves within a 1 ms tick)
+    would read as damping.
     """
-    lag = plant.pressure_lag_s if include_lag else 0.0
-    data = _in_band(frfs, f_min_hz, f_max_hz, 3, 1e-3)  # mm/A -> m/A
+    lag = (model.pressure_lag_s if lag_s is None else float(lag_s)) if include_lag else 0.0
+    if not (lag >= 0 and math.isfinite(lag)):
+        raise IdentificationError(f"lag_s={lag_s} must be a finite lag >= 0")
+    data = _in_band(frfs, f_min_hz, f_max_hz, 4, 1e-3)  # mm/A -> m/A
+    q, mass0 = model.force_per_amp_n_per_a, model.equivalent_mass_kg
     slopes0 = []
     for f, g in data:  # static stiffness from the lowest line, less the mass there
-        k_est = float(np.real(plant.force_per_amp_n_per_a / g[0]
-                              + plant.equivalent_mass_kg * (2 * np.pi * f[0]) ** 2))
-        slopes0.append(max((k_est - plant.spring_n_per_m) / plant.master_cylinder_area_m2
+        k_est = float(np.real(q / g[0] + mass0 * (2 * np.pi * f[0]) ** 2))
+        slopes0.append(max((k_est - model.spring_n_per_m) / model.master_cylinder_area_m2
                            * 1e-8, 0.1))
 
     def models(theta: np.ndarray) -> list[np.ndarray]:
-        return [position_response_model(f, plant, damping_n_s_per_m=math.exp(theta[0]),
+        return [position_response_model(f, model, damping_n_s_per_m=math.exp(theta[0]),
+                                         mass_kg=math.exp(theta[1]),
                                          slope_bar_per_mm=math.exp(ls), lag_s=lag)
-                for (f, _), ls in zip(data, theta[1:], strict=True)]
+                for (f, _), ls in zip(data, theta[2:], strict=True)]
 
     def residual(theta: np.ndarray) -> np.ndarray:
         return np.concatenate([_log_misfit(m, g) for m, (_, g) in
                                zip(models(theta), data, strict=True)])
 
-    sol = optimize.least_squares(residual, np.log([max(plant.damping_n_s_per_m, 100.0),
-                                                   *slopes0]))
+    sol = optimize.least_squares(
+        residual, np.log([max(model.damping_n_s_per_m, 100.0), mass0, *slopes0]))
     db, deg = _misfit_db_deg([m / g for m, (_, g) in zip(models(sol.x), data, strict=True)])
     return DampingFit(
-        damping_n_s_per_m=float(math.exp(sol.x[0])),
+        damping_n_s_per_m=float(math.exp(sol.x[0])), mass_kg=float(math.exp(sol.x[1])),
+        force_per_amp_n_per_a=q,
         working_points_mm=tuple(float(r.working_point_mm) for r in frfs),
-        slope_bar_per_mm=tuple(float(math.exp(v)) for v in sol.x[1:]),
+        slope_bar_per_mm=tuple(float(math.exp(v)) for v in sol.x[2:]),
         lag_s=lag, f_min_hz=f_min_hz, f_max_hz=f_max_hz, rms_error_db=db, rms_error_deg=deg)
 
 
@@ -394,7 +407,7 @@ def fit_damping(
 
 
 @dataclass(frozen=True)
-class HammersteinFit(_AsDict):
+class HammersteinFit(AsDict):
     """Position -> pressure responses as ``p'(x) / (T_i s + 1)``: the static gain at
     each working point (the map's slope), ``T_i`` fitted per working point alone and
     jointly (``lag_s``: one lag, a gain each), the band, and the joint fit's misfit."""
@@ -448,155 +461,3 @@ def fit_hammerstein(
         slope_bar_per_mm=tuple(float(math.exp(v)) for v in theta[1:]),
         lag_s_per_point=tuple(float(v) for v in lags), lag_s=float(math.exp(theta[0])),
         f_min_hz=f_min_hz, f_max_hz=f_max_hz, rms_error_db=db, rms_error_deg=deg)
-
-
-# --- (5) design from the identified models -----------------------------------------------
-
-
-def discrete_bandwidth_hz(sys: control.LTI, *, drop_db: float = 3.0) -> float:
-    """First frequency where a discrete SISO system's gain is ``drop_db`` below its DC
-    gain, Hz (python-control 0.10.2's ``bandwidth`` evaluates discrete systems at
-    ``z = j w`` instead of ``e^{j w dt}``, so it cannot be used for them)."""
-    dt = float(sys.dt)
-    level = abs(complex(np.squeeze(sys(1.0)))) * 10 ** (-drop_db / 20)
-
-    def gap(w: np.ndarray | float) -> np.ndarray:
-        return np.abs(np.squeeze(sys(np.exp(1j * np.asarray(w) * dt)))) - level
-
-    w = np.linspace(1e-3, math.pi / dt, 20000)
-    below = np.flatnonzero(gap(w) < 0)
-    if below.size == 0:
-        return float("inf")
-    k = int(below[0])
-    if k == 0:
-        return float(w[0] / (2 * math.pi))
-    return float(optimize.brentq(lambda x: float(gap(x)), w[k - 1], w[k]) / (2 * math.pi))
-
-
-@dataclass(frozen=True)
-class PositionMargins(_AsDict):
-    """The position loop ``C(z) G(z)`` (1 kHz) at one working point: gain crossover,
-    phase margin, gain margin (``inf`` if the phase never crosses -180 deg) and where,
-    and the closed loop's -3 dB bandwidth."""
-
-    working_point_mm: float
-    slope_bar_per_mm: float
-    crossover_hz: float
-    phase_margin_deg: float
-    gain_margin_db: float
-    gain_margin_hz: float
-    bandwidth_hz: float
-
-
-@dataclass(frozen=True)
-class DesignReport(_AsDict):
-    """Loops designed on the identified model (damping, map, hydraulic lag ``lag_s``).
-
-    ``position``: the position loop at each working point. ``pressure_kp_rad_per_s``
-    (``2 pi`` times the target bandwidth) and ``pressure_ti_s`` (``T_i*``, the
-    Hammerstein lag) are the PI of eq. (14); ``pressure_*`` its figures on the
-    Hammerstein model (``k_p / s``); ``sampled_*`` the worst over the working points of
-    the loop as it runs (200 Hz PI, interpolating hold, 1 kHz position loop, current
-    loop, mechanics and the identified hydraulic lag).
-    """
-
-    damping_n_s_per_m: float
-    x_dz_mm: float
-    a_bar_per_mm2: float
-    b_bar_per_mm: float
-    lag_s: float
-    position_crossover_target_hz: float
-    position: tuple[PositionMargins, ...]
-    pressure_kp_rad_per_s: float
-    pressure_ti_s: float
-    pressure_bandwidth_hz: float
-    pressure_phase_margin_deg: float
-    pressure_gain_margin_db: float
-    sampled_pressure_bandwidth_hz: float
-    sampled_phase_margin_deg: float
-    sampled_gain_margin_db: float
-
-    def as_dict(self) -> dict[str, object]:
-        return {**super().as_dict(), "position": [m.as_dict() for m in self.position],
-                "pressure_ti_ms": 1e3 * self.pressure_ti_s}
-
-
-def identified_plant(
-    nominal: PlantParams, *, map_fit: MapFit | None = None,
-    damping_n_s_per_m: float | None = None, lag_s: float | None = None,
-) -> PlantParams:
-    """``nominal`` with the identified map (and play), damping and lag put in."""
-    changes: dict[str, float] = {}
-    if map_fit is not None:
-        changes.update(x_dz_mm=map_fit.x_dz_mm, a_bar_per_mm2=map_fit.a_bar_per_mm2,
-                       b_bar_per_mm=map_fit.b_bar_per_mm,
-                       hysteresis_mm=max(map_fit.play_half_width_mm, 0.0))
-    if damping_n_s_per_m is not None:
-        changes["damping_n_s_per_m"] = damping_n_s_per_m
-    if lag_s is not None:
-        changes["pressure_lag_s"] = lag_s
-    return dataclasses.replace(nominal, **changes)
-
-
-def _margin(loop: control.LTI) -> tuple[float, float, float, float]:
-    """``(gm_db, pm_deg, w_pc, w_gc)`` from ``control.margin``, inf/nan kept."""
-    gm, pm, wg, wc = control.margin(loop)
-    return (20 * math.log10(gm) if np.isfinite(gm) else float("inf")), float(pm), wg, wc
-
-
-def design_from_identification(
-    model: PlantParams,
-    *,
-    working_points_mm: Sequence[float],
-    ti_star_s: float | None = None,
-    position_crossover_hz: float = 40.0,
-    pressure_bandwidth_hz: float = 15.0,
-) -> DesignReport:
-    """Design the cascade on an identified model and report its figures.
-
-    ``model`` (see :func:`identified_plant`) gives the damping, map and hydraulic lag;
-    the position controller is :func:`bbw.core.position_loop.design_position_controller` at
-    ``position_crossover_hz``, evaluated at ``working_points_mm``. The pressure PI is the
-    paper's: ``k_p = 2 pi pressure_bandwidth_hz`` and its zero on the identified
-    Hammerstein lag ``ti_star_s`` (default ``model.pressure_lag_s``), so that the
-    continuous loop is ``k_p / s``; the sampled figures run it at 200 Hz against the
-    model's explicit position loop and hydraulic lag.
-    """
-    from bbw.core.analysis.stability import sampled_loop  # the 200 Hz loop model lives there
-
-    if not working_points_mm:
-        raise IdentificationError("no working points to evaluate")
-    t_star = model.pressure_lag_s if ti_star_s is None else float(ti_star_s)
-    if not (pressure_bandwidth_hz > 0 and t_star > 0):
-        raise IdentificationError(f"pressure_bandwidth_hz={pressure_bandwidth_hz} and "
-                                  f"ti_star_s={t_star} must be positive")
-    ctrl = design_position_controller(model, crossover_hz=position_crossover_hz)
-    c_z = ctrl.discrete_tf()
-    k_p = 2 * math.pi * pressure_bandwidth_hz
-    margins, sampled = [], []
-    for x in working_points_mm:
-        slope = float(2 * model.a_bar_per_mm2 * max(x - model.x_dz_mm, 0.0) + model.b_bar_per_mm)
-        loop = c_z * position_plant(model, slope)
-        gm_db, pm, wg, wc = _margin(loop)
-        margins.append(PositionMargins(
-            working_point_mm=float(x), slope_bar_per_mm=slope, crossover_hz=wc / (2 * math.pi),
-            phase_margin_deg=pm, gain_margin_db=gm_db,
-            gain_margin_hz=wg / (2 * math.pi) if np.isfinite(wg) else float("nan"),
-            bandwidth_hz=discrete_bandwidth_hz(control.feedback(loop, 1))))
-        lz = sampled_loop(model, ctrl, slope_bar_per_mm=slope, kp_rad_per_s=k_p, ti_star_s=t_star)
-        gmz, pmz, _, _ = _margin(lz)
-        sampled.append((discrete_bandwidth_hz(control.feedback(lz, 1)), pmz, gmz))
-    s = control.tf("s")
-    loop_c = control.minreal(k_p * (1 + t_star * s) / (s * (1 + t_star * s)), verbose=False)
-    gm_db, pm, _, _ = _margin(loop_c)
-    worst = np.min(np.array(sampled), axis=0)
-    return DesignReport(
-        damping_n_s_per_m=model.damping_n_s_per_m, x_dz_mm=model.x_dz_mm,
-        a_bar_per_mm2=model.a_bar_per_mm2, b_bar_per_mm=model.b_bar_per_mm,
-        lag_s=model.pressure_lag_s, position_crossover_target_hz=position_crossover_hz,
-        position=tuple(margins), pressure_kp_rad_per_s=k_p, pressure_ti_s=t_star,
-        pressure_bandwidth_hz=float(control.bandwidth(control.feedback(loop_c, 1)))
-        / (2 * math.pi),
-        pressure_phase_margin_deg=pm, pressure_gain_margin_db=gm_db,
-        sampled_pressure_bandwidth_hz=float(worst[0]), sampled_phase_margin_deg=float(worst[1]),
-        sampled_gain_margin_db=float(worst[2]))

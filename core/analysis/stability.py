@@ -23,8 +23,7 @@ current loop, mass, damping, spring, pressure force) and the hydraulic lag, at w
 points over the operative range, with ``psi`` acting on the 200 Hz command (the inner
 loop's unit DC gain lets it commute with the map). As in the paper, ``u >= 0`` (the
 operative zone; the kernel clamps ``u`` at 0, a sector ``[0, beta]`` for ``u < 0``).
-The Monte-Carlo cross-check by simulation lives in :mod:`bbw.core.analysis.experiments` and is
-re-exported here.
+The Monte-Carlo cross-check by simulation lives in :mod:`bbw.core.analysis.monte_carlo`.
 """
 
 from __future__ import annotations
@@ -43,11 +42,11 @@ from bbw.core.params import Params, PlantParams
 from bbw.core.position_loop import PositionController, design_position_controller
 
 __all__ = [
-    "DEFAULT_SECTOR", "Certificate", "MonteCarloResult", "MonteCarloRun", "StabilityError",
+    "DEFAULT_SECTOR", "Certificate", "StabilityError",
     "certificate", "check_sector", "circle_distance", "continuous_certificate",
     "inner_position_loop", "largest_certified_lag_s", "largest_certified_sector",
-    "monte_carlo", "pressure_loop_tf", "psi", "sampled_certificate", "sampled_loop",
-    "sector_bounds", "spread_plants", "step_reference_bar",
+    "pressure_loop_tf", "psi", "sampled_certificate", "sampled_loop",
+    "sector_bounds", "spread_plants",
 ]
 
 #: Proposition 1's range of the mismatch factors.
@@ -262,7 +261,7 @@ class _LoopFamily:
     mode: str
     w_rad_per_s: np.ndarray
     slopes: tuple[float, ...]
-    mats: list[tuple[np.ndarray, ...]]
+    mats: list[tuple[np.ndarray, np.ndarray, np.ndarray]]
     kp: float
     lag: float
     damping: float = float("nan")
@@ -379,7 +378,7 @@ def _certify(
                 k = int(np.argmin(dist))
                 if dist[k] < best[0]:
                     best = (float(dist[k]), fam, j, float(k3), k)
-    dist, fam, j, k3, k = best
+    margin, fam, j, k3, k = best
     w = fam.w_rad_per_s
     lo_w, hi_w = w[max(k - 1, 0)], w[min(k + 1, len(w) - 1)]
     w_best = float(w[k])
@@ -387,12 +386,12 @@ def _certify(
         res = optimize.minimize_scalar(
             lambda x: float(circle_distance(fam.response(j, k3, np.array([x])), *bounds)[0]),
             bounds=(lo_w, hi_w), method="bounded", options={"xatol": 1e-9 * hi_w})
-        if res.fun < dist:
-            dist, w_best = float(res.fun), float(res.x)
+        if res.fun < margin:
+            margin, w_best = float(res.fun), float(res.x)
     first = families[0]
     return Certificate(
         mode=first.mode, sector=(lo, hi), nonlinearity_sector=(1 / hi, 1 / lo),
-        certified=bool(stable and dist > 0), margin=dist, worst_k1=k1, worst_k2=k2,
+        certified=bool(stable and margin > 0), margin=margin, worst_k1=k1, worst_k2=k2,
         worst_k3=k3, worst_f_hz=w_best / (2 * math.pi),
         worst_slope_bar_per_mm=float(fam.slopes[j]), loops_stable=bool(stable),
         kp_rad_per_s=first.kp, lag_s=first.lag,
@@ -509,11 +508,3 @@ def largest_certified_lag_s(
         mid = math.sqrt(lo * hi)
         lo, hi = (mid, hi) if ok(mid) else (lo, mid)
     return lo
-
-
-from bbw.core.analysis.experiments import (  # noqa: E402  (the cross-check by simulation)
-    MonteCarloResult,
-    MonteCarloRun,
-    monte_carlo,
-    step_reference_bar,
-)

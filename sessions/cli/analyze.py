@@ -22,53 +22,34 @@ the robustness campaign (``bbw analyze robustness``, :mod:`bbw.sessions.cli.robu
 Bad usage (a sector with ``LO >= HI``, a negative factor, an unknown part, a log that
 lacks a needed column or cannot be read) prints one line on stderr and exits with 2.
 
-Wired into the ``bbw`` parser by ``bbw.sessions.cli.main`` through :func:`add_parser`.
+Wired into the ``bbw`` parser by ``bbw.sessions.cli.main`` through :func:`add_parser`;
+``identify`` runs in :mod:`bbw.sessions.cli.identify`.
 """
 
 from __future__ import annotations
 
 import argparse
-import math
-import sys
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
-import bbw.core.analysis.experiments as exps
-import bbw.core.analysis.identification as ident
 import bbw.core.analysis.stability as stab
 import bbw.sessions.cli.faults as faults_cli
+import bbw.sessions.cli.identify as identify_cli
 import bbw.sessions.cli.robustness as robustness_cli
+from bbw.core.analysis.monte_carlo import monte_carlo
 from bbw.core.errors import ParameterError
-from bbw.core.params import Params, with_overrides
+from bbw.core.params import Params
 from bbw.sessions.cli import common as bbw_cli
-from bbw.sessions.errors import SessionsError
 from bbw.sessions.io.json_safe import dumps
 
-__all__ = [
-    "IDENTIFY_PARTS", "LogColumnsError", "add_parser", "cmd_identify", "cmd_stability",
-    "identify_from_log", "identify_simulated", "load_log_columns", "stability_document",
-]
+__all__ = ["add_parser", "cmd_stability", "stability_document"]
 
-#: What ``bbw analyze identify`` can do.
-IDENTIFY_PARTS = ("ramp", "frf-position", "frf-pressure", "design", "all")
-#: Columns each part needs from a log.
-NEEDED_COLUMNS = {
-    "ramp": ("x_mm", "p_bar"),
-    "frf-position": ("t_s", "i_a", "x_mm"),
-    "frf-pressure": ("t_s", "p_bar"),
-}
 #: Spreads of the Monte-Carlo runs (and of the sector they are checked against).
 MC_LAG_SPREAD = (0.8, 1.25)
 MC_DAMPING_SPREAD = (0.8, 1.25)
 MC_HYSTERESIS_MM = (0.0, 0.02)
 #: Proposition 1 of the paper.
 PAPER_SECTOR = (0.25, 4.0)
-
-
-class LogColumnsError(SessionsError, ValueError):
-    """A log that lacks a column an analysis needs."""
 
 
 # --- arguments ------------------------------------------------------------------------
@@ -101,7 +82,8 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     s.set_defaults(func=cmd_stability)
 
     i = sub.add_parser("identify", help="identification experiments and fits")
-    i.add_argument("part", nargs="?", default="all", metavar="|".join(IDENTIFY_PARTS),
+    i.add_argument("part", nargs="?", default="all",
+                   metavar="|".join(identify_cli.IDENTIFY_PARTS),
                    help="what to identify (default all)")
     i.add_argument("--from", dest="source", type=Path, metavar="FILE.mcap",
                    help="a session telemetry MCAP (or lever file with measured telemetry) "
@@ -111,16 +93,11 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
                    help="override a parameter (the plant for the experiments, and the "
                         "physical parameters the gray-box fits assume)")
     i.add_argument("--json", action="store_true", help="print one JSON document")
-    i.set_defaults(func=cmd_identify)
+    i.set_defaults(func=identify_cli.cmd_identify)
 
     robustness_cli.add_parser(sub)
     faults_cli.add_parser(sub)
     return p
-
-
-def _usage(message: str) -> int:
-    print(f"bbw: error: {message}", file=sys.stderr)
-    return bbw_cli.EXIT_USAGE
 
 
 def _sector_arg(items: list[str] | None) -> tuple[float, float]:
@@ -134,10 +111,6 @@ def _sector_arg(items: list[str] | None) -> tuple[float, float]:
         return stab.check_sector((lo, hi))
     except stab.StabilityError as exc:
         raise bbw_cli.UsageError(f"--sector {' '.join(items)}: {exc}") from None
-
-
-def _params(overrides: list[str], base: Params | None = None) -> Params:
-    return with_overrides(base or Params(), bbw_cli.parse_overrides(overrides))
 
 
 # --- stability --------------------------------------------------------------------------
@@ -190,7 +163,7 @@ def stability_document(
                                     damping_spread=MC_DAMPING_SPREAD)
         robust, _ = stab.largest_certified_sector(params, mode=mode, hold=hold, plants=plants)
         doc["largest_certified_sector_over_spreads"] = list(robust)
-        mc = stab.monte_carlo(
+        mc = monte_carlo(
             params, n_runs=monte_carlo_runs, sector=sector,
             certified_sector=robust if robust[1] > robust[0] else None, seed=seed,
             lag_spread=MC_LAG_SPREAD, damping_spread=MC_DAMPING_SPREAD,
@@ -251,380 +224,10 @@ def cmd_stability(args: argparse.Namespace) -> int:
         sector = _sector_arg(args.sector)
         runs = bbw_cli.parse_int("--monte-carlo", args.monte_carlo)
         seed = bbw_cli.parse_int("--seed", args.seed)
-        params = _params(args.set)
+        params = identify_cli.params_from(args.set)
         doc = stability_document(params, mode=args.mode, sector=sector,
                                  monte_carlo_runs=runs, hold=args.hold, seed=seed)
     except (bbw_cli.UsageError, ParameterError, stab.StabilityError) as exc:
-        return _usage(str(exc))
+        return identify_cli.usage(str(exc))
     print(dumps(doc) if args.json else _stability_text(doc))
     return bbw_cli.EXIT_OK
-
-
-# --- identification -------------------------------------------------------------------
-
-
-def load_log_columns(path: Path) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-    """Numeric columns of the measured telemetry in ``path`` and the session's flat
-    parameters (empty for a lever file).
-
-    A session telemetry file (:func:`bbw.sessions.io.telemetry_mcap.read_telemetry_mcap`) is
-    tried first, then a lever file carrying measured ``/bbw/telemetry``
-    (:func:`bbw.sessions.io.lever.read_lever`), which may hold any subset of the columns.
-    """
-    from bbw.sessions.errors import LeverFileError, TelemetryFileError
-    from bbw.sessions.io.lever import read_lever
-    from bbw.sessions.io.telemetry_mcap import read_telemetry_mcap
-
-    try:
-        tf = read_telemetry_mcap(path)
-    except TelemetryFileError as first:
-        try:
-            ref = read_lever(path)
-        except (LeverFileError, ValueError):
-            raise first from None
-        if ref.measured is None:
-            raise first from None
-        return dict(ref.measured), {}
-    columns = {k: v for k, v in tf.columns.items() if v.dtype.kind == "f"}
-    params = tf.session.get("params")
-    return columns, params if isinstance(params, dict) else {}
-
-
-def _require(columns: dict[str, np.ndarray], names: tuple[str, ...], part: str, src: str) -> None:
-    missing = [n for n in names if n not in columns]
-    if missing:
-        raise LogColumnsError(
-            f"{src}: identify {part} needs the column(s) {', '.join(missing)}, which the "
-            f"log does not carry (it has {', '.join(sorted(columns)) or 'none'})"
-        )
-    for n in names:
-        bad = ~np.isfinite(columns[n])
-        if bad.all():
-            raise LogColumnsError(f"{src}: column {n} holds no numbers (all null)")
-
-
-def _map_truth(params: Params) -> dict[str, float]:
-    plant = params.plant
-    return {"x_dz_mm": plant.x_dz_mm, "a_bar_per_mm2": plant.a_bar_per_mm2,
-            "b_bar_per_mm": plant.b_bar_per_mm, "hysteresis_width_mm": 2 * plant.hysteresis_mm}
-
-
-def _errors_pct(found: dict[str, Any], truth: dict[str, float]) -> dict[str, float]:
-    return {f"{k}_error_pct": 100 * (found[k] / v - 1) for k, v in truth.items() if v != 0}
-
-
-def _frfs(records: list[exps.ExperimentRecord], *, inp: str, out: str, unit: str,
-          f_max_hz: float) -> list[ident.WorkingPointFrf]:
-    result = []
-    for r in records:
-        resp = ident.estimate_frf(getattr(r, inp), getattr(r, out), fs_hz=r.fs_hz, f_min_hz=0.5,
-                            f_max_hz=f_max_hz, segment_s=r.period_s, lines_hz=r.lines_hz,
-                            periodic=True)
-        result.append(ident.WorkingPointFrf(r.working_point_mm, resp, unit))
-    return result
-
-
-def _position_doc(
-    frfs: list[ident.WorkingPointFrf], params: Params, *, truth: bool
-) -> dict[str, Any]:
-    damping = ident.fit_damping(frfs, params.plant)
-    doc: dict[str, Any] = {"damping": damping.as_dict(), "frfs": [f.as_dict() for f in frfs]}
-    if len(frfs) >= 2:
-        hi, f_hi = ident.frf_spread_db(frfs, 15.0, 100.0)
-        lo, f_lo = ident.frf_spread_db(frfs, 0.5, 5.0)
-        doc.update(spread_15_100_hz_db=hi, spread_15_100_hz_at_hz=f_hi,
-                   spread_below_5_hz_db=lo, spread_below_5_hz_at_hz=f_lo)
-    if truth:
-        p = params.plant
-        doc["plant"] = {
-            "damping_n_s_per_m": p.damping_n_s_per_m,
-            "slope_bar_per_mm": [2 * p.a_bar_per_mm2 * (x - p.x_dz_mm) + p.b_bar_per_mm
-                                 for x in damping.working_points_mm],
-        }
-        doc["damping_error_pct"] = 100 * (damping.damping_n_s_per_m / p.damping_n_s_per_m - 1)
-    return doc
-
-
-def identify_simulated(params: Params, part: str, *, seed: int = 0) -> dict[str, Any]:
-    """Run the identification experiments on the simulated plant and fit the models."""
-    want = {part} if part != "all" else set(IDENTIFY_PARTS)
-    if part == "design":
-        want |= {"ramp", "frf-position", "frf-pressure"}
-    doc: dict[str, Any] = {"source": "simulation", "part": part}
-    fits: dict[str, Any] = {}
-    if "ramp" in want:
-        rec = exps.ramp_experiment(with_overrides(params, {"scenario.seed": seed}))
-        mf = ident.fit_quasi_static_map(rec["x_mm"], rec["p_bar"], rec["i_a"])
-        fits["map"] = mf
-        d = mf.as_dict()
-        doc["ramp"] = {**d, "plant": _map_truth(params), **_errors_pct(d, _map_truth(params))}
-    if "frf-position" in want:
-        recs = exps.current_position_experiment(params, seed=seed)
-        frfs = _frfs(recs, inp="i_a", out="x_mm", unit="mm/A", f_max_hz=200.0)
-        doc["frf_position"] = _position_doc(frfs, params, truth=True)
-        fits["damping"] = doc["frf_position"]["damping"]["damping_n_s_per_m"]
-    if "frf-pressure" in want:
-        recs = exps.position_pressure_experiment(params, seed=seed)
-        ref = ident.fit_hammerstein(_frfs(recs, inp="x_ref_mm", out="p_bar", unit="bar/mm",
-                                    f_max_hz=100.0))
-        hyd = ident.fit_hammerstein(_frfs(recs, inp="x_mm", out="p_bar", unit="bar/mm",
-                                    f_max_hz=100.0))
-        fits["hammerstein"], fits["hydraulic"] = ref, hyd
-        p = params.plant
-        doc["frf_pressure"] = {
-            "hammerstein": ref.as_dict(),
-            "hydraulic": hyd.as_dict(),
-            "plant": {"lag_ms": 1e3 * p.pressure_lag_s,
-                      "slope_bar_per_mm": [2 * p.a_bar_per_mm2 * (x - p.x_dz_mm)
-                                           + p.b_bar_per_mm for x in ref.working_points_mm]},
-        }
-    if part in ("design", "all"):
-        doc["design"] = _design(params, fits)
-    return doc
-
-
-def _design(params: Params, fits: dict[str, Any]) -> dict[str, Any]:
-    model = ident.identified_plant(
-        params.plant, map_fit=fits["map"], damping_n_s_per_m=fits["damping"],
-        lag_s=fits["hydraulic"].lag_s,
-    )
-    report = ident.design_from_identification(
-        model, working_points_mm=fits["hammerstein"].working_points_mm,
-        ti_star_s=fits["hammerstein"].lag_s,
-        position_crossover_hz=params.controller.position_crossover_hz,
-        pressure_bandwidth_hz=params.controller.pressure_bandwidth_hz,
-    )
-    return report.as_dict()
-
-
-def _rate_hz(t_s: np.ndarray, src: str) -> float:
-    dt = np.diff(t_s)
-    if dt.size == 0 or not np.all(dt > 0):
-        raise LogColumnsError(f"{src}: t_s must increase")
-    return float(1.0 / np.median(dt))
-
-
-#: Share of the input's variance that must lie in the band of a response from a log.
-_MIN_BAND_POWER = 0.01
-
-
-def _log_frf(u: np.ndarray, y: np.ndarray, fs: float, f_max_hz: float) -> Any:
-    from scipy import signal
-
-    duration = len(u) / fs
-    segment = min(2.0, duration / 4)
-    if segment * fs < 16:
-        raise ident.IdentificationError(f"the log is too short ({duration:.3g} s) for a response")
-    f_lo, f_hi = max(1.0 / segment, 0.5), min(f_max_hz, 0.45 * fs)
-    # in-band power left after removing each segment's trend, against the variance:
-    # a slow ramp or a held value carries none however clean the record is
-    f, pxx = signal.welch(u, fs=fs, nperseg=int(segment * fs), detrend="linear")
-    band = (f >= f_lo) & (f <= f_hi)
-    share = float(pxx[band].sum() * (f[1] - f[0]) / max(float(np.var(u)), 1e-300))
-    if share < _MIN_BAND_POWER:
-        raise ident.IdentificationError(
-            f"the input carries {100 * share:.2g} % of its power in {f_lo:.3g}-{f_hi:.3g} Hz: "
-            "no excitation to estimate a response from (a sweep or multisine is needed)"
-        )
-    return ident.estimate_frf(u, y, fs_hz=fs, f_min_hz=f_lo, f_max_hz=f_hi, segment_s=segment,
-                        min_coherence=0.5)
-
-
-def identify_from_log(
-    columns: dict[str, np.ndarray], params: Params, part: str, *, source: str
-) -> dict[str, Any]:
-    """Fit the models to measured columns (mm, bar, A, s).
-
-    ``ramp`` needs ``x_mm, p_bar`` (``i_a`` splits the branches if present);
-    ``frf-position`` needs ``t_s, i_a, x_mm`` (one working point: the log's mean
-    position); ``frf-pressure`` needs ``t_s, p_bar`` and ``x_ref_mm`` or ``x_mm``;
-    ``design`` needs all three. With ``all``, each part is tried on its own and one that
-    the log cannot give is reported as ``{"error": ...}`` (an error is raised only if
-    none can be done).
-    """
-    doc: dict[str, Any] = {"source": source, "part": part}
-    fits: dict[str, Any] = {}
-    steps = (("ramp", "ramp", _log_ramp), ("frf-position", "frf_position", _log_position),
-             ("frf-pressure", "frf_pressure", _log_pressure))
-    wanted = [s for s in steps if part in (s[0], "all", "design")]
-    errors: list[Exception] = []
-    for name, key, run in wanted:
-        try:
-            _require(columns, NEEDED_COLUMNS[name], name, source)
-            try:
-                doc[key] = run(columns, params, fits, source)
-            except ident.IdentificationError as exc:
-                raise ident.IdentificationError(f"{source}: identify {name}: {exc}") from exc
-        except (LogColumnsError, ident.IdentificationError) as exc:
-            if part != "all":
-                raise
-            errors.append(exc)
-            doc[key] = {"error": str(exc)}
-    if len(errors) == len(wanted):
-        raise errors[0]
-    if part in ("design", "all") and {"map", "damping", "hammerstein"} <= fits.keys():
-        doc["design"] = _design(params, fits)
-    elif part == "all":
-        doc["design"] = {"error": "needs the ramp, frf-position and frf-pressure parts"}
-    return doc
-
-
-def _finite(columns: dict[str, np.ndarray], *names: str) -> list[np.ndarray]:
-    keep = np.all([np.isfinite(columns[n]) for n in names], axis=0)
-    return [columns[n][keep] for n in names]
-
-
-def _log_ramp(columns: dict[str, np.ndarray], params: Params, fits: dict[str, Any],
-              source: str) -> dict[str, Any]:
-    if "i_a" in columns:
-        x, p, i = _finite(columns, "x_mm", "p_bar", "i_a")
-    else:
-        (x, p), i = _finite(columns, "x_mm", "p_bar"), None
-    fits["map"] = ident.fit_quasi_static_map(x, p, i)
-    return fits["map"].as_dict()
-
-
-#: Below this log rate the current moves too much between samples for the
-#: current -> position response (the position loop runs at 1 kHz).
-_MIN_POSITION_RATE_HZ = 500.0
-
-
-def _log_position(columns: dict[str, np.ndarray], params: Params, fits: dict[str, Any],
-                  source: str) -> dict[str, Any]:
-    t, i, x = _finite(columns, "t_s", "i_a", "x_mm")
-    fs = _rate_hz(t, source)
-    frf = ident.WorkingPointFrf(float(np.mean(x)), _log_frf(i, x, fs, 100.0), "mm/A")
-    doc = _position_doc([frf], params, truth=False)
-    doc["rate_hz"] = fs
-    if fs < _MIN_POSITION_RATE_HZ:
-        doc["warning"] = (
-            f"the log is sampled at {fs:.3g} Hz: the current changes within a sample "
-            "(position loop at 1 kHz), which biases the response and K_damp; log current "
-            f"and position at {_MIN_POSITION_RATE_HZ:g} Hz or more"
-        )
-    fits["damping"] = doc["damping"]["damping_n_s_per_m"]
-    return doc
-
-
-def _log_pressure(columns: dict[str, np.ndarray], params: Params, fits: dict[str, Any],
-                  source: str) -> dict[str, Any]:
-    x_name = "x_ref_mm" if "x_ref_mm" in columns else "x_mm"
-    if x_name not in columns:
-        raise LogColumnsError(f"{source}: identify frf-pressure needs x_ref_mm or x_mm")
-    t, xr, p = _finite(columns, "t_s", x_name, "p_bar")
-    fs = _rate_hz(t, source)
-    ref = ident.fit_hammerstein(
-        [ident.WorkingPointFrf(float(np.mean(xr)), _log_frf(xr, p, fs, 40.0), "bar/mm")])
-    fits["hammerstein"] = fits["hydraulic"] = ref
-    doc: dict[str, Any] = {"input": x_name, "rate_hz": fs, "hammerstein": ref.as_dict()}
-    if x_name != "x_mm" and "x_mm" in columns:
-        t, x, p = _finite(columns, "t_s", "x_mm", "p_bar")
-        hyd = ident.fit_hammerstein(
-            [ident.WorkingPointFrf(float(np.mean(x)), _log_frf(x, p, fs, 40.0), "bar/mm")])
-        fits["hydraulic"] = hyd
-        doc["hydraulic"] = hyd.as_dict()
-    return doc
-
-
-def _session_params(flat: dict[str, Any]) -> Params:
-    """The plant of a session's parameter tree (unknown or bad entries are skipped)."""
-    params = Params()
-    for name, value in flat.items():
-        if name.startswith("plant.") or name.startswith("controller.position_crossover") \
-                or name.startswith("controller.pressure_bandwidth"):
-            try:
-                params = with_overrides(params, {name: value})
-            except ParameterError:
-                continue
-    return params
-
-
-def _g(value: Any) -> str:
-    return "nan" if value is None or (isinstance(value, float) and math.isnan(value)) \
-        else f"{value:.4g}"
-
-
-def _identify_text(doc: dict[str, Any]) -> str:
-    lines = [f"source: {doc['source']}"]
-    for key in ("ramp", "frf_position", "frf_pressure", "design"):
-        if isinstance(doc.get(key), dict) and "error" in doc[key]:
-            lines.append(f"{key.replace('_', '-')}: not identified: {doc[key]['error']}")
-            doc = {k: v for k, v in doc.items() if k != key}
-    if "ramp" in doc:
-        r = doc["ramp"]
-        lines.append(
-            f"map: x_dz {_g(r['x_dz_mm'])} mm, a {_g(r['a_bar_per_mm2'])} bar/mm^2, "
-            f"b {_g(r['b_bar_per_mm'])} bar/mm, hysteresis width "
-            f"{_g(r['hysteresis_width_mm'])} mm, residual {_g(r['rms_residual_bar'])} bar"
-        )
-        if "plant" in r:
-            t = r["plant"]
-            lines.append(
-                f"     plant: x_dz {_g(t['x_dz_mm'])} mm, a {_g(t['a_bar_per_mm2'])}, "
-                f"b {_g(t['b_bar_per_mm'])}, width {_g(t['hysteresis_width_mm'])} mm"
-            )
-    if "frf_position" in doc:
-        f = doc["frf_position"]
-        d = f["damping"]
-        slopes = ", ".join(_g(v) for v in d["slope_bar_per_mm"])
-        line = (f"current->position: K_damp {_g(d['damping_n_s_per_m'])} N s/m, slopes "
-                f"{slopes} bar/mm at {', '.join(_g(v) for v in d['working_points_mm'])} mm")
-        if "plant" in f:
-            line += f" (plant K_damp {_g(f['plant']['damping_n_s_per_m'])})"
-        lines.append(line)
-        if "warning" in f:
-            lines.append(f"     warning: {f['warning']}")
-        if "spread_15_100_hz_db" in f:
-            lines.append(
-                f"     responses agree within {_g(f['spread_15_100_hz_db'])} dB over "
-                f"15-100 Hz and differ by up to {_g(f['spread_below_5_hz_db'])} dB below 5 Hz"
-            )
-    if "frf_pressure" in doc:
-        h = doc["frf_pressure"]["hammerstein"]
-        lines.append(
-            f"x_ref->pressure (Hammerstein): T_i {_g(h['lag_ms'])} ms, slopes "
-            f"{', '.join(_g(v) for v in h['slope_bar_per_mm'])} bar/mm"
-        )
-        hyd = doc["frf_pressure"].get("hydraulic")
-        if hyd is not None:
-            lines.append(f"     position->pressure (hydraulic lag): {_g(hyd['lag_ms'])} ms")
-    if "design" in doc:
-        d = doc["design"]
-        for m in d["position"]:
-            lines.append(
-                f"position loop @ {_g(m['working_point_mm'])} mm: crossover "
-                f"{_g(m['crossover_hz'])} Hz, PM {_g(m['phase_margin_deg'])} deg, GM "
-                f"{_g(m['gain_margin_db'])} dB"
-            )
-        lines.append(
-            f"pressure PI: k_p {_g(d['pressure_kp_rad_per_s'])} 1/s, T_i* "
-            f"{_g(d['pressure_ti_ms'])} ms; continuous bandwidth "
-            f"{_g(d['pressure_bandwidth_hz'])} Hz, PM {_g(d['pressure_phase_margin_deg'])} deg; "
-            f"at 200 Hz: PM {_g(d['sampled_phase_margin_deg'])} deg, GM "
-            f"{_g(d['sampled_gain_margin_db'])} dB"
-        )
-    return "\n".join(lines)
-
-
-def cmd_identify(args: argparse.Namespace) -> int:
-    """``bbw analyze identify``."""
-    from bbw.sessions.errors import LeverFileError, TelemetryFileError
-
-    try:
-        if args.part not in IDENTIFY_PARTS:
-            raise bbw_cli.UsageError(
-                f"unknown part {args.part!r}; expected one of {', '.join(IDENTIFY_PARTS)}"
-            )
-        seed = bbw_cli.parse_int("--seed", args.seed)
-        if args.source is None:
-            doc = identify_simulated(_params(args.set), args.part, seed=seed)
-        else:
-            columns, flat = load_log_columns(args.source)
-            params = _params(args.set, _session_params(flat))
-            doc = identify_from_log(columns, params, args.part, source=args.source.name)
-    except (bbw_cli.UsageError, ParameterError, ident.IdentificationError, LogColumnsError,
-            TelemetryFileError, LeverFileError) as exc:
-        return _usage(str(exc))
-    print(dumps(doc) if args.json else _identify_text(doc))
-    return bbw_cli.EXIT_OK
-

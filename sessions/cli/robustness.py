@@ -112,8 +112,10 @@ class Plan:
 
     def job(self, plant: rob.PlantDraw, scenario: str, out_path: str | None = None) -> LapJob:
         """The job of ``plant`` in ``scenario``: the draw is its grid point."""
-        return LapJob(scenario=scenario, overrides=self.overrides,
-                      grid_point=plant.overrides(self.base), out_path=out_path)
+        overrides: dict[str, str | float | bool] = dict(self.overrides)
+        grid_point: dict[str, str | float | bool] = dict(plant.overrides(self.base))
+        return LapJob(scenario=scenario, overrides=overrides, grid_point=grid_point,
+                      out_path=out_path)
 
 
 def _base(overrides: dict[str, str]) -> Params:

@@ -50,8 +50,9 @@ class WorstCasePlan:
     mode: dict[str, Any]
 
     def job(self, plant: unc.CampaignPlant, scenario: str) -> LapJob:
-        return LapJob(scenario=scenario, overrides=self.overrides,
-                      grid_point=plant.overrides(self.uset, self.base))
+        overrides: dict[str, str | float | bool] = dict(self.overrides)
+        grid_point: dict[str, str | float | bool] = dict(plant.overrides(self.uset, self.base))
+        return LapJob(scenario=scenario, overrides=overrides, grid_point=grid_point)
 
     def describe(self, index: int) -> str:
         """``#3 corner: T_i 10 ms, play 0.05 mm, ...`` (the values off the model's)."""

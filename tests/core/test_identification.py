@@ -27,6 +27,11 @@ import control
 import numpy as np
 import pytest
 
+from bbw.core.analysis.design import (
+    design_from_identification,
+    discrete_bandwidth_hz,
+    identified_plant,
+)
 from bbw.core.analysis.experiments import (
     DEFAULT_WORKING_POINTS_MM,
     current_position_experiment,
@@ -37,14 +42,11 @@ from bbw.core.analysis.experiments import (
 from bbw.core.analysis.identification import (
     IdentificationError,
     WorkingPointFrf,
-    design_from_identification,
-    discrete_bandwidth_hz,
     estimate_frf,
     fit_damping,
     fit_hammerstein,
     fit_quasi_static_map,
     frf_spread_db,
-    identified_plant,
 )
 from bbw.core.params import Params, with_overrides
 from bbw.core.simulation import simulate
@@ -155,23 +157,43 @@ def test_position_frfs_converge_above_10_hz_and_differ_below(position_frfs):
 
 
 def test_damping_gray_box_fit_within_10_pct(position_frfs):
-    plant = Params().plant
-    fit = fit_damping(position_frfs, plant)
+    params = Params()
+    plant, model = params.plant, params.controller.model  # the fit sees the model only
+    fit = fit_damping(position_frfs, model)
     assert _rel(fit.damping_n_s_per_m, plant.damping_n_s_per_m) < 0.10
     for x, slope in zip(fit.working_points_mm, fit.slope_bar_per_mm, strict=True):
         true = 2 * plant.a_bar_per_mm2 * (x - plant.x_dz_mm) + plant.b_bar_per_mm
         assert _rel(slope, true) < 0.05
     # eq. (4) as printed (no hydraulic lag) reads the pressure force's phase lag as a
     # damping deficit of about A p' T_i: the lag belongs in the gray box
-    no_lag = fit_damping(position_frfs, plant, include_lag=False)
+    no_lag = fit_damping(position_frfs, model, include_lag=False)
     assert no_lag.damping_n_s_per_m < 0.85 * plant.damping_n_s_per_m
 
 
 def test_damping_fit_recovers_another_plant_from_noisy_data():
     params = with_overrides(Params(), {**OTHER, **NOISY})
     records = current_position_experiment(params, working_points_mm=(3.4, 4.1, 4.8), seed=3)
-    fit = fit_damping(_frfs(records, "i_a", "x_mm", "mm/A", 200.0), params.plant)
+    fit = fit_damping(_frfs(records, "i_a", "x_mm", "mm/A", 200.0), params.controller.model)
     assert _rel(fit.damping_n_s_per_m, 3500.0) < 0.10
+
+
+def test_damping_and_mass_come_out_in_units_of_the_a_priori_force_constant():
+    """Motor inertia +10 %, torque constant -10 % against a nominal model: the mass is
+    identified, and a response fixes ``M / Q`` and ``c / Q`` only, so both come out
+    scaled by ``Q_model / Q_plant``; the measured hydraulic lag goes into the fit."""
+    params = with_overrides(Params(), {"plant.motor_inertia_kg_m2": 1.1 * 1.37e-5,
+                                       "plant.torque_constant_nm_per_a": 0.9 * 0.0168})
+    plant, model = params.plant, params.controller.model
+    hydraulic = fit_hammerstein(
+        _frfs(position_pressure_experiment(params, seed=4), "x_mm", "p_bar", "bar/mm", 100.0))
+    records = current_position_experiment(params, seed=4)
+    fit = fit_damping(_frfs(records, "i_a", "x_mm", "mm/A", 200.0), model,
+                      lag_s=hydraulic.lag_s)
+    scale = model.force_per_amp_n_per_a / plant.force_per_amp_n_per_a  # 1/0.9
+    assert fit.lag_s == hydraulic.lag_s
+    # within the 10 % of the nominal fit (which the play's extra lag biases by ~3 %)
+    assert _rel(fit.mass_kg, scale * plant.equivalent_mass_kg) < 0.03
+    assert _rel(fit.damping_n_s_per_m, scale * plant.damping_n_s_per_m) < 0.10
 
 
 def test_experiments_are_pure_functions_of_params_and_seed():
@@ -184,6 +206,26 @@ def test_experiments_are_pure_functions_of_params_and_seed():
     # the hold loop keeps the working point
     assert np.mean(a.x_mm) == pytest.approx(3.5, abs=0.01)
     assert np.mean(a.i_a) == pytest.approx(equilibrium_current_a(params, 3.5), rel=0.02)
+
+
+def test_experiments_start_at_rest_and_reach_a_working_point_the_model_misplaces():
+    """The plant's map differs from the model's (OTHER: dead zone 2.4 mm, a and b off):
+    the runs start retracted, the hold loop is designed on the model, and its integrator
+    finds the plant's own current before the kept periods: the record is that of an
+    experimenter who knew the plant."""
+    params = with_overrides(Params(), OTHER)
+    knew = with_overrides(params, {k.replace("plant.", "controller.model."): v
+                                   for k, v in OTHER.items()})
+    assert abs(equilibrium_current_a(params, 3.6)
+               / equilibrium_current_a(params.controller.model, 3.6) - 1) > 0.1
+    cp = current_position_experiment(params, working_points_mm=(3.6,), periods=2, seed=1)[0]
+    ref = current_position_experiment(knew, working_points_mm=(3.6,), periods=2, seed=1)[0]
+    assert np.mean(cp.x_mm) == pytest.approx(3.6, abs=0.01)
+    # the mean current over the record (above the static equilibrium by the play and
+    # the map's curvature under the excitation) agrees to 0.1 % (measured 0.03 %)
+    assert np.mean(cp.i_a) == pytest.approx(np.mean(ref.i_a), rel=1e-3)
+    pp = position_pressure_experiment(params, working_points_mm=(3.6,), periods=2, seed=1)[0]
+    assert np.mean(pp.x_mm) == pytest.approx(3.6, abs=0.02)
 
 
 def test_experiments_reject_working_points_outside_the_operative_zone():

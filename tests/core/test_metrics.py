@@ -277,3 +277,85 @@ def test_estimation_error_pct() -> None:
     err = estimation_error_pct(_telemetry(np.zeros(n), np.zeros(n), np.full(n, -1.0)))
     np.testing.assert_allclose(err["a_err_pct"], 10.0, rtol=1e-12)  # 2.2 against 2
     np.testing.assert_allclose(err["b_err_pct"], -5.0, rtol=1e-12)  # 1.9 against 2
+
+
+# ---------------------------------------------------------------------------------------
+# coherence-gated bandwidth
+
+
+def _multisine_record(b: np.ndarray, a: np.ndarray, *, noise_rms: float = 0.0,
+                      seed: int = 2) -> tuple[np.ndarray, np.ndarray]:
+    """Ten steady periods (2 s) of a 1-40 Hz multisine through the filter ``b/a``, the
+    output with white noise of ``noise_rms`` (the sweep scenario's layout)."""
+    n_per = int(2.0 * FS_HZ)
+    lines = np.arange(2, 81)  # 1 .. 40 Hz every 0.5 Hz
+    phases = np.random.default_rng(seed).uniform(0, 2 * np.pi, len(lines))
+    k = np.arange(n_per * 11)
+    u = np.sum(np.cos(2 * np.pi * np.outer(k, lines) / n_per + phases), axis=1)
+    u *= 0.5 / np.max(np.abs(u))  # +-0.5 bar, as the sweep
+    y = signal.lfilter(b, a, u) + noise_rms * np.random.default_rng(seed + 1).standard_normal(
+        u.size)
+    return u[n_per:], y[n_per:]
+
+
+def _resonant(f_n_hz: float, zeta: float) -> tuple[np.ndarray, np.ndarray]:
+    """A unit-DC-gain second-order low-pass, discretised (bilinear, prewarped at f_n)."""
+    wn = 2 * math.pi * f_n_hz
+    return signal.bilinear([wn**2], [1, 2 * zeta * wn, wn**2], fs=FS_HZ)
+
+
+def test_coherent_bandwidth_of_a_clean_resonant_loop_is_its_bandwidth() -> None:
+    b, a = _resonant(25.0, 0.5)
+    u, y = _multisine_record(b, a)
+    fr = frequency_response(u, y, fs_hz=FS_HZ, f_min_hz=1.0, f_max_hz=40.0, segment_s=2.0,
+                            periodic=True)
+    c = fr.coherent()
+    assert c.status == "measured"
+    assert c.coherent_to_hz == 40.0, "noise-free and linear: coherent everywhere"
+    # the same numbers as the ungated estimate, and those of the filter itself: the
+    # -3 dB point from its exact response on a 0.01 Hz grid (within 1 %: the estimate
+    # interpolates between 0.5 Hz lines)
+    assert c.bandwidth_hz == fr.bandwidth_hz()
+    f = np.linspace(1.0, 40.0, 3901)
+    _, h = signal.freqz(b, a, worN=f, fs=FS_HZ)
+    mag = 20 * np.log10(np.abs(h))
+    exact = f[np.argmax(mag - mag[0] <= -3.0)]
+    assert c.bandwidth_hz == pytest.approx(exact, rel=0.01)
+    # zeta = 0.5: peak 1.25 dB at f_n sqrt(1 - 2 zeta^2); the 0.5 Hz lines catch it to 0.05 dB
+    assert c.peak_db == pytest.approx(float(np.max(mag - mag[0])), abs=0.05)
+
+
+def test_noise_that_drowns_the_response_leaves_no_coherent_bandwidth() -> None:
+    b, a = _resonant(25.0, 0.5)
+    # output noise of 0.3 bar RMS against a 0.5 bar multisine of 79 lines (each line
+    # ~0.06 bar, so the per-line signal-to-noise ratio is well under 1 over 10 periods)
+    u, y = _multisine_record(b, a, noise_rms=0.3)
+    fr = frequency_response(u, y, fs_hz=FS_HZ, f_min_hz=1.0, f_max_hz=40.0, segment_s=2.0,
+                            periodic=True)
+    c = fr.coherent()
+    assert c.status == "no coherent bandwidth"
+    assert math.isnan(c.bandwidth_hz)
+    # the coherence fails before the loop rolls off (here at the first line: NaN)
+    assert not c.coherent_to_hz >= 20.0
+    assert np.median(fr.coherence) < 0.8
+
+
+def test_mild_noise_keeps_the_bandwidth_and_a_wide_loop_is_above_the_band() -> None:
+    b, a = _resonant(25.0, 0.5)
+    clean = frequency_response(*_multisine_record(b, a), fs_hz=FS_HZ, f_min_hz=1.0,
+                               f_max_hz=40.0, segment_s=2.0, periodic=True).coherent()
+    # 0.002 bar RMS: per-line SNR ~ 30 dB, coherence > 0.99 up to the bandwidth
+    noisy = frequency_response(*_multisine_record(b, a, noise_rms=0.002), fs_hz=FS_HZ,
+                               f_min_hz=1.0, f_max_hz=40.0, segment_s=2.0,
+                               periodic=True).coherent()
+    assert noisy.status == "measured"
+    assert noisy.bandwidth_hz == pytest.approx(clean.bandwidth_hz, rel=0.02)
+    wide_b, wide_a = _resonant(90.0, 0.7)  # -3 dB far above 40 Hz
+    wide = frequency_response(*_multisine_record(wide_b, wide_a), fs_hz=FS_HZ, f_min_hz=1.0,
+                              f_max_hz=40.0, segment_s=2.0, periodic=True).coherent()
+    assert wide.status == "above the band" and math.isnan(wide.bandwidth_hz)
+    assert wide.coherent_to_hz == 40.0
+    wide_fr = frequency_response(*_multisine_record(wide_b, wide_a), fs_hz=FS_HZ,
+                                 f_min_hz=1.0, f_max_hz=40.0, segment_s=2.0, periodic=True)
+    with pytest.raises(ValueError, match="min_coherence"):
+        wide_fr.coherent(min_coherence=1.5)

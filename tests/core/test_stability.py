@@ -21,6 +21,7 @@ import control
 import numpy as np
 import pytest
 
+from bbw.core.analysis.monte_carlo import monte_carlo
 from bbw.core.analysis.stability import (
     DEFAULT_SECTOR,
     StabilityError,
@@ -29,7 +30,6 @@ from bbw.core.analysis.stability import (
     continuous_certificate,
     largest_certified_lag_s,
     largest_certified_sector,
-    monte_carlo,
     pressure_loop_tf,
     psi,
     sampled_certificate,
