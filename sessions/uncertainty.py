@@ -52,12 +52,15 @@ class UncertainRange:
     model : float
         The value the controller's model assumes (where the corners put the quantities
         that are not corners).
+    symbol : str
+        Short name in tables (``T_i``, ``play``, ...).
     """
 
     spread: Spread
     targets: tuple[str, ...]
     factor: bool
     model: float
+    symbol: str
 
     @property
     def name(self) -> str:
@@ -101,29 +104,29 @@ class UncertaintySet:
                        + ", ".join(r.name for r in self.ranges))
 
 
-def _factor(name: str, lo: float, hi: float, targets: tuple[str, ...]) -> UncertainRange:
-    return UncertainRange(Spread(name, lo, hi, True, "1"), targets, True, 1.0)
+def _factor(name: str, lo: float, hi: float, target: str, symbol: str) -> UncertainRange:
+    return UncertainRange(Spread(name, lo, hi, True, "1"), (target,), True, 1.0, symbol)
 
 
-def _value(name: str, lo: float, hi: float, unit: str, target: str,
-           model: float) -> UncertainRange:
-    return UncertainRange(Spread(name, lo, hi, False, unit), (target,), False, model)
+def _value(name: str, lo: float, hi: float, unit: str, model: float,
+           symbol: str) -> UncertainRange:
+    return UncertainRange(Spread(name, lo, hi, False, unit), (name,), False, model, symbol)
 
 
 #: The set U of docs/design.md §3.1 and issue 11.
 U = UncertaintySet(
     name="U",
     ranges=(
-        _value("pressure_lag_s", 0.003, 0.010, "s", "pressure_lag_s", 0.005),
-        _value("hysteresis_mm", 0.0, 0.05, "mm", "hysteresis_mm", 0.01),
-        _value("position_noise_mm", 0.0, 0.002, "mm", "position_noise_mm", 0.0),
-        _value("pressure_noise_bar", 0.0, 0.05, "bar", "pressure_noise_bar", 0.0),
-        _factor("a_factor", 0.5, 2.0, ("a_bar_per_mm2",)),
-        _factor("b_factor", 0.5, 2.0, ("b_bar_per_mm",)),
-        _factor("damping_factor", 0.5, 2.0, ("damping_n_s_per_m",)),
-        _factor("inertia_factor", 0.9, 1.1, ("motor_inertia_kg_m2",)),
-        _factor("torque_constant_factor", 0.9, 1.1, ("torque_constant_nm_per_a",)),
-        _value("current_limit_a", 8.0, 10.0, "A", "current_limit_a", 10.0),
+        _value("pressure_lag_s", 0.003, 0.010, "s", 0.005, "T_i"),
+        _value("hysteresis_mm", 0.0, 0.05, "mm", 0.01, "play"),
+        _value("position_noise_mm", 0.0, 0.002, "mm", 0.0, "x noise"),
+        _value("pressure_noise_bar", 0.0, 0.05, "bar", 0.0, "p noise"),
+        _factor("a_factor", 0.5, 2.0, "a_bar_per_mm2", "a"),
+        _factor("b_factor", 0.5, 2.0, "b_bar_per_mm", "b"),
+        _factor("damping_factor", 0.5, 2.0, "damping_n_s_per_m", "K_damp"),
+        _factor("inertia_factor", 0.9, 1.1, "motor_inertia_kg_m2", "J"),
+        _factor("torque_constant_factor", 0.9, 1.1, "torque_constant_nm_per_a", "K_T"),
+        _value("current_limit_a", 8.0, 10.0, "A", 10.0, "I_max"),
     ),
     corners=(("pressure_lag_s",), ("hysteresis_mm",), ("position_noise_mm",),
              ("a_factor", "b_factor")),
@@ -197,10 +200,6 @@ class CampaignPlant:
         for name, value in self.values.items():
             out.update(uset.range(name).overrides(value, base))
         return out
-
-    def label(self) -> str:
-        """``#12 corner`` with the values that differ from the model's."""
-        return f"#{self.index} {self.kind}"
 
 
 def _corners(uset: UncertaintySet) -> list[dict[str, float]]:

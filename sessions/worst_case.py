@@ -45,10 +45,11 @@ __all__ = [
     "Figure",
     "WorstRow",
     "extract_figures",
-    "fault_counts",
+    "fault_plants",
     "knock_off_figures",
     "markdown_table",
     "merge_runs",
+    "no_coherent_counts",
     "reference_steps",
     "step_figures",
     "sweep_figures",
@@ -315,13 +316,24 @@ def markdown_table(rows: Sequence[WorstRow], describe: Callable[[int], str]) -> 
     return "\n".join(lines)
 
 
-def fault_counts(masks: Mapping[int, int]) -> dict[str, int]:
-    """Per fault name, the plants on which the supervisor reported it."""
-    counts: dict[str, int] = {}
-    for mask in masks.values():
-        for name in fault_names(mask):
-            counts[name] = counts.get(name, 0) + 1
-    return counts
+def fault_plants(masks: Mapping[int, int]) -> dict[str, list[int]]:
+    """Per fault name, the plants on which the supervisor reported it (in order)."""
+    out: dict[str, list[int]] = {}
+    for index in sorted(masks):
+        for name in fault_names(masks[index]):
+            out.setdefault(name, []).append(index)
+    return out
+
+
+def no_coherent_counts(figures: Mapping[int, Mapping[str, float]],
+                       play_mm: Mapping[int, float]) -> dict[str, int]:
+    """Plants whose sweep had no coherent bandwidth, by play (up to and above
+    :data:`TIGHT_PLAY_MM`)."""
+    out = {f"<= {TIGHT_PLAY_MM:g} mm": 0, f"> {TIGHT_PLAY_MM:g} mm": 0}
+    for k, f in figures.items():
+        if f.get("no_coherent_bandwidth", 0.0) == 1.0:
+            out[f"{'<=' if play_mm[k] <= TIGHT_PLAY_MM + 1e-12 else '>'} {TIGHT_PLAY_MM:g} mm"] += 1
+    return out
 
 
 def merge_runs(records: Sequence[tuple[int, dict[str, Any]]]

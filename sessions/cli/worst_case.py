@@ -67,15 +67,13 @@ class WorstCasePlan:
 
 
 def _range_text(r: unc.UncertainRange, value: float) -> str:
-    name = r.name.removesuffix("_factor").removesuffix("_s").removesuffix("_mm") \
-        .removesuffix("_bar").removesuffix("_a")
     if r.factor:
-        return f"{name} ×{value:.2f}"
+        return f"{r.symbol} ×{value:.2f}"
     if r.spread.unit == "s":
-        return f"{name} {1e3 * value:.3g} ms"
-    if r.name == "position_noise_mm":
-        return f"{name} {1e3 * value:.2g} µm"
-    return f"{name} {value:.3g} {r.spread.unit}"
+        return f"{r.symbol} {1e3 * value:.3g} ms"
+    if r.spread.unit == "mm" and r.spread.hi <= 0.01:  # a sensor's noise: micrometres
+        return f"{r.symbol} {1e3 * value:.2g} µm"
+    return f"{r.symbol} {value:.2g} {r.spread.unit}"
 
 
 def range_changes(items: list[str]) -> dict[str, tuple[float, float]]:
@@ -127,8 +125,9 @@ def plan_worst_case(args: argparse.Namespace) -> WorstCasePlan:
     return WorstCasePlan(uset, plants, overrides, base.plant, seed, mode)
 
 
-def _document(plan: WorstCasePlan, rows: list[wc.WorstRow], faults: dict[str, int],
-              failures: list[dict[str, Any]], elapsed_s: float) -> dict[str, Any]:
+def _document(plan: WorstCasePlan, rows: list[wc.WorstRow], faults: dict[str, list[int]],
+              no_coherent: dict[str, int], failures: list[dict[str, Any]],
+              elapsed_s: float) -> dict[str, Any]:
     return {
         "set": plan.uset.name, "plants": len(plan.plants), "seed": plan.seed,
         "corners": sum(p.kind == "corner" for p in plan.plants),
@@ -144,9 +143,14 @@ def _document(plan: WorstCasePlan, rows: list[wc.WorstRow], faults: dict[str, in
                      "nominal": r.nominal, "best": r.best, "plants": r.plants,
                      "missed": r.missed, "met": r.met} for r in rows],
         "faults_reported_on_plants": faults,
+        "no_coherent_bandwidth_plants": no_coherent,
         "targets_met": all(r.met for r in rows) and not failures,
         "failures": failures,
     }
+
+
+def _first(plants: list[int], n: int = 5) -> str:
+    return ", ".join(f"#{k}" for k in plants[:n]) + (", ..." if len(plants) > n else "")
 
 
 def _text(doc: dict[str, Any], table: str) -> str:
@@ -157,8 +161,11 @@ def _text(doc: dict[str, Any], table: str) -> str:
         f"corners, {doc['plants'] - 1 - doc['corners']} drawn, seed {doc['seed']}) x "
         f"{len(doc['scenarios_run'])} scenarios in {doc['elapsed_s']:.1f} s",
         f"ranges: {ranges}", "", table, "",
-        "faults the supervisor reported (plants): "
-        + (", ".join(f"{k} {v}" for k, v in doc["faults_reported_on_plants"].items()) or "none"),
+        "sweeps without a coherent bandwidth: " + ", ".join(
+            f"{n} plants (play {k})" for k, n in doc["no_coherent_bandwidth_plants"].items()),
+        "faults the supervisor reported: " + (", ".join(
+            f"{k} on {len(v)} plants ({_first(v)})"
+            for k, v in doc["faults_reported_on_plants"].items()) or "none"),
     ]
     lines += [f"failed: plant #{f['plant']} {f['scenario']}: {f['error']}"
               for f in doc["failures"]]
@@ -195,7 +202,8 @@ def cmd_worst_case(args: argparse.Namespace) -> int:
                              "error": o.error or "no figures"})
     figures, play, masks = wc.merge_runs(records)
     rows = wc.worst_rows(figures, play)
-    doc = _document(plan, rows, wc.fault_counts(masks), failures, elapsed_s)
+    doc = _document(plan, rows, wc.fault_plants(masks), wc.no_coherent_counts(figures, play),
+                    failures, elapsed_s)
     table = wc.markdown_table(rows, plan.describe)
     if args.json:
         print(dumps(doc))
