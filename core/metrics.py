@@ -1,5 +1,6 @@
-"""Performance figures of a run: step metrics, frequency response and bandwidth,
-per-braking-event KPIs and estimation error.
+"""Performance figures of a run: step metrics, frequency response and bandwidth (also
+gated by the coherence, :meth:`FrequencyResponse.coherent`), per-braking-event KPIs and
+estimation error.
 
 Crossing times are linearly interpolated between telemetry samples (5 ms apart), so
 they resolve well below the sample period.

@@ -3,18 +3,23 @@
 
 ``bbw analyze robustness [--plants N] [--seed N] [--scenario NAME]... [--workers N]
 [--scheduler tcp://HOST:PORT] [--dask] [--out DIR] [--worst K] [--set NAME=VALUE]...
-[--json]``
+[--set-range NAME=LO:HI]... [--json]``
+
+(With ``--uncertainty U`` the command is the worst-case campaign over a named set,
+:mod:`bbw.sessions.cli.worst_case`.)
 
 Draws ``N`` plants (default 1000) and runs every ``--scenario`` (default
 ``sharp-braking`` and ``adaptation``) on each, one job per run through
-:func:`bbw.sessions.batch.run_batch` (a local pool, a Dask ``LocalCluster`` with ``--dask``
-or a running scheduler). ``--set`` changes the base tree the spreads start from (the
-map and ``K_damp`` are scaled from it; the lag, play and current limit are drawn and
-cannot be set). Per scenario it reports the runs inside and outside the sector the
-sampled-data certificate covers, the runs the continuous certificate covers, and the
-``K`` worst runs (``--worst``, default 5); with ``--out DIR`` those are run again and
-saved as session telemetry (``DIR/<scenario>__plant<NNNN>.mcap``, the parameter tree
-in the ``bbw.session`` metadata). A progress bar shows on a terminal.
+:func:`bbw.sessions.batch.run_batch` (a local pool, a Dask ``LocalCluster`` with
+``--dask`` or a running scheduler). ``--set`` changes the base tree the spreads start
+from (the map and ``K_damp`` are scaled from it; the lag, play and current limit are
+drawn and cannot be set); ``--set-range NAME=LO:HI`` changes a spread of
+:data:`bbw.sessions.robustness.SPREADS` (in its unit). Per scenario it reports the runs
+inside and outside the sector the sampled-data certificate covers, the runs the
+continuous certificate covers, and the ``K`` worst runs (``--worst``, default 5); with
+``--out DIR`` those are run again and saved as session telemetry
+(``DIR/<scenario>__plant<NNNN>.mcap``, the parameter tree in the ``bbw.session``
+metadata). A progress bar shows on a terminal.
 
 Exit status 0 when every job ran and every run inside the sampled certificate is
 bounded, 1 otherwise, 2 on bad usage (one line on stderr naming the option).
