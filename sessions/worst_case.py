@@ -32,12 +32,13 @@ import numpy as np
 
 from bbw.core.analysis.time_optimal import time_optimal_step
 from bbw.core.metrics import ABOVE_BAND, NO_COHERENT_BANDWIDTH, step_metrics
-from bbw.core.params import Params, with_overrides
+from bbw.core.params import Params
 from bbw.core.supervisor import fault_names
 from bbw.core.telemetry import Telemetry
 from bbw.sessions.batch import LapJob, LapOutcome, run_job
 from bbw.sessions.boundedness import detected_faults
-from bbw.sessions.scenarios import get_scenario, sweep_response
+from bbw.sessions.robustness import run_params
+from bbw.sessions.scenarios import sweep_response
 
 __all__ = [
     "FIGURES",
@@ -136,11 +137,10 @@ def worst_case_task(job: LapJob) -> LapOutcome:
     outcome = run_job(dataclasses.replace(job, keep_telemetry=True))
     if not outcome.ok or outcome.result_json is None or outcome.telemetry is None:
         return outcome
-    assert job.scenario is not None
-    params, _ = get_scenario(job.scenario).build(with_overrides(Params(), job.effective_overrides))
+    params = run_params(job)
     tel = Telemetry(outcome.telemetry)
     outcome.result_json["worst_case"] = {
-        "figures": extract_figures(job.scenario, tel, params),
+        "figures": extract_figures(str(job.scenario), tel, params),
         "faults_detected": detected_faults(tel),
         "play_mm": params.plant.hysteresis_mm,
     }

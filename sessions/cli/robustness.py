@@ -45,10 +45,10 @@ from bbw.core.params import Params, PlantParams, with_overrides
 from bbw.sessions.batch import LapJob, run_batch
 from bbw.sessions.cli import common as bbw_cli
 from bbw.sessions.cli import worst_case as wcli
-from bbw.sessions.cli.replay import ProgressBar, batch_mode, check_mode
+from bbw.sessions.cli.replay import ProgressBar
 from bbw.sessions.io.json_safe import dumps
 from bbw.sessions.scenarios import SCENARIOS, scenario_names
-from bbw.sessions.uncertainty import UNCERTAINTY_SETS, parse_range
+from bbw.sessions.uncertainty import UNCERTAINTY_SETS
 
 __all__ = ["Plan", "add_parser", "campaign_document", "campaign_text", "cmd_robustness",
            "plan_campaign", "session_name"]
@@ -141,11 +141,7 @@ def _base(overrides: dict[str, str]) -> Params:
 
 def plan_campaign(args: argparse.Namespace) -> Plan:
     """The checked plan of the command; :class:`bbw.sessions.cli.main.UsageError` on bad usage."""
-    check_mode(args)
-    workers = (
-        None if args.workers is None else bbw_cli.parse_int("--workers", args.workers, minimum=1)
-    )
-    mode = batch_mode(workers=workers, scheduler=args.scheduler, dask=args.dask)
+    mode = wcli.campaign_mode(args)
     n = bbw_cli.parse_int("--plants", args.plants or str(DEFAULT_PLANTS), minimum=1)
     seed = bbw_cli.parse_int("--seed", args.seed, minimum=0)
     worst = bbw_cli.parse_int("--worst", args.worst, minimum=0)
@@ -179,16 +175,13 @@ def plan_campaign(args: argparse.Namespace) -> Plan:
 def _spreads(items: list[str]) -> tuple[rob.Spread, ...]:
     """:data:`bbw.sessions.robustness.SPREADS` with the ``--set-range`` changes."""
     spreads = {s.field: s for s in rob.SPREADS}
-    for item in items:
-        try:
-            name, lo, hi = parse_range(item)
-        except ValueError as exc:
-            raise bbw_cli.UsageError(f"--set-range {exc}") from None
+    for name, (lo, hi) in wcli.range_changes(items).items():
         if name not in spreads:
             raise bbw_cli.UsageError(f"--set-range {name!r}: not a spread of the campaign; "
                                      f"its spreads: {', '.join(spreads)}")
         if spreads[name].log and lo <= 0:
-            raise bbw_cli.UsageError(f"--set-range {item}: a log-uniform range must be positive")
+            raise bbw_cli.UsageError(
+                f"--set-range {name}={lo:g}:{hi:g}: a log-uniform range must be positive")
         spreads[name] = dataclasses.replace(spreads[name], lo=lo, hi=hi)
     return tuple(spreads.values())
 

@@ -31,8 +31,8 @@ from bbw.sessions.cli import common as bbw_cli
 from bbw.sessions.cli.replay import ProgressBar, batch_mode, check_mode
 from bbw.sessions.io.json_safe import dumps
 
-__all__ = ["DEFAULT_PLANTS", "WorstCasePlan", "cmd_worst_case", "plan_worst_case",
-           "range_changes"]
+__all__ = ["DEFAULT_PLANTS", "WorstCasePlan", "campaign_mode", "cmd_worst_case",
+           "plan_worst_case", "range_changes"]
 
 #: Default ``--plants`` of a campaign over a set.
 DEFAULT_PLANTS = 300
@@ -88,13 +88,19 @@ def range_changes(items: list[str]) -> dict[str, tuple[float, float]]:
     return out
 
 
-def plan_worst_case(args: argparse.Namespace) -> WorstCasePlan:
-    """The checked plan; :class:`bbw.sessions.cli.common.UsageError` on bad usage."""
+def campaign_mode(args: argparse.Namespace) -> dict[str, Any]:
+    """The :func:`bbw.sessions.batch.run_batch` keywords of ``--workers``, ``--scheduler``
+    and ``--dask`` (checked; UsageError otherwise)."""
     check_mode(args)
     workers = (
         None if args.workers is None else bbw_cli.parse_int("--workers", args.workers, minimum=1)
     )
-    mode = batch_mode(workers=workers, scheduler=args.scheduler, dask=args.dask)
+    return batch_mode(workers=workers, scheduler=args.scheduler, dask=args.dask)
+
+
+def plan_worst_case(args: argparse.Namespace) -> WorstCasePlan:
+    """The checked plan; :class:`bbw.sessions.cli.common.UsageError` on bad usage."""
+    mode = campaign_mode(args)
     n = bbw_cli.parse_int("--plants", args.plants or str(DEFAULT_PLANTS), minimum=0)
     seed = bbw_cli.parse_int("--seed", args.seed, minimum=0)
     if args.scenario:
