@@ -159,6 +159,8 @@ class Figure:
     ----------
     key : str
         The figure's name in the runs' figures.
+    scenario : str
+        The scenario whose run measures it.
     label : str
     unit : str
     worst : str
@@ -171,6 +173,7 @@ class Figure:
     """
 
     key: str
+    scenario: str
     label: str
     unit: str
     worst: str
@@ -198,27 +201,31 @@ class Figure:
 
 #: What the table reports, in order (issue 11, docs/design.md §3.1).
 FIGURES: tuple[Figure, ...] = (
-    Figure("rise_5_10_ms", "5→10 bar rise, 10–90 %", "ms", "max", 40.0),
-    Figure("rise_ratio", "5→10 bar rise / the plant's time-optimal rise", "", "max", 1.4),
-    Figure("overshoot_5_10_pct", "5→10 bar overshoot", "%", "max", 3.0),
-    Figure("reach_0_5_bar_ms", "from rest: 0.5 bar reached", "ms", "max", 75.0),
-    Figure("first_contact_overshoot_pct", "from rest: first-contact overshoot (step)", "%",
-           "max", 10.0),
-    Figure("knock_off_first_overshoot_pct", "first event of knock-off: overshoot", "%",
-           "max", 10.0),
-    Figure("later_overshoot_pct", "later events (knock-off and the one after): overshoot",
+    Figure("rise_5_10_ms", "step", "5→10 bar rise, 10–90 %", "ms", "max", 40.0),
+    Figure("rise_ratio", "step", "5→10 bar rise / the plant's time-optimal rise", "", "max",
+           1.4),
+    Figure("overshoot_5_10_pct", "step", "5→10 bar overshoot", "%", "max", 3.0),
+    Figure("reach_0_5_bar_ms", "step", "from rest: 0.5 bar reached", "ms", "max", 75.0),
+    Figure("first_contact_overshoot_pct", "step", "from rest: first-contact overshoot (step)",
+           "%", "max", 10.0),
+    Figure("knock_off_first_overshoot_pct", "knock-off", "first event of knock-off: overshoot",
+           "%", "max", 10.0),
+    Figure("later_overshoot_pct", "knock-off",
+           "later events (knock-off and the one after): overshoot", "%", "max", 5.0),
+    Figure("knock_off_excess_pct", "knock-off", "knock-off: any event over its peak reference",
            "%", "max", 5.0),
-    Figure("knock_off_excess_pct", "knock-off: any event over its peak reference", "%",
-           "max", 5.0),
-    Figure("bandwidth_hz", "sweep bandwidth, play ≤ 0.02 mm (coherence ≥ 0.8)", "Hz", "min",
-           15.0, "tight"),
-    Figure("peak_db", "sweep resonant peak, play ≤ 0.02 mm", "dB", "max", 2.0, "tight"),
-    Figure("bandwidth_hz", "sweep bandwidth, play 0.02–0.05 mm (coherence ≥ 0.8)", "Hz",
-           "min", 10.0, "wide"),
-    Figure("peak_db", "sweep resonant peak, play 0.02–0.05 mm", "dB", "max", 6.0, "wide"),
-    Figure("optimal_rise_ms", "time-optimal 5→10 bar rise (bang-bang)", "ms", "max", None),
-    Figure("optimal_reach_ms", "time-optimal 0.5 bar from rest (bang-bang)", "ms", "max",
+    Figure("bandwidth_hz", "sweep", "sweep bandwidth, play ≤ 0.02 mm (coherence ≥ 0.8)", "Hz",
+           "min", 15.0, "tight"),
+    Figure("peak_db", "sweep", "sweep resonant peak, play ≤ 0.02 mm", "dB", "max", 2.0,
+           "tight"),
+    Figure("bandwidth_hz", "sweep", "sweep bandwidth, play 0.02–0.05 mm (coherence ≥ 0.8)",
+           "Hz", "min", 10.0, "wide"),
+    Figure("peak_db", "sweep", "sweep resonant peak, play 0.02–0.05 mm", "dB", "max", 6.0,
+           "wide"),
+    Figure("optimal_rise_ms", "step", "time-optimal 5→10 bar rise (bang-bang)", "ms", "max",
            None),
+    Figure("optimal_reach_ms", "step", "time-optimal 0.5 bar from rest (bang-bang)", "ms",
+           "max", None),
 )
 
 

@@ -3,13 +3,15 @@ an uncertainty set (:mod:`bbw.sessions.worst_case`, :mod:`bbw.sessions.uncertain
 
 ``bbw analyze robustness --uncertainty U [--plants N] [--seed N] [--set-range
 NAME=LO:HI]... [--set NAME=VALUE]... [--workers N] [--scheduler tcp://HOST:PORT]
-[--dask] [--markdown | --json]``
+[--dask] [--out DIR] [--markdown | --json]``
 
 Runs the nominal plant, the corners of the set and ``N`` random plants (default 300)
 through ``step``, ``sweep`` and ``knock-off`` on the batch engine and prints the worst
 plant of every figure beside its target (``--markdown``: the README table). ``--set``
 changes the base tree (the controller, or plant values the set does not draw);
-``--set-range`` changes a range of the set. Exit 0 when every target is met, 1
+``--set-range`` changes a range of the set. ``--out DIR`` runs the worst plant of every
+figure again and saves its telemetry (``DIR/<scenario>__plant<NNNN>.mcap``; the
+``--json`` figures name it as ``session``). Exit 0 when every target is met, 1
 otherwise (or when a run failed), 2 on bad usage.
 """
 
@@ -20,6 +22,7 @@ import math
 import sys
 import time
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import bbw.sessions.uncertainty as unc
@@ -48,11 +51,14 @@ class WorstCasePlan:
     base: PlantParams
     seed: int
     mode: dict[str, Any]
+    out_dir: Path | None
 
-    def job(self, plant: unc.CampaignPlant, scenario: str) -> LapJob:
+    def job(self, plant: unc.CampaignPlant, scenario: str, out_path: str | None = None
+            ) -> LapJob:
         overrides: dict[str, str | float | bool] = dict(self.overrides)
         grid_point: dict[str, str | float | bool] = dict(plant.overrides(self.uset, self.base))
-        return LapJob(scenario=scenario, overrides=overrides, grid_point=grid_point)
+        return LapJob(scenario=scenario, overrides=overrides, grid_point=grid_point,
+                      out_path=out_path)
 
     def describe(self, index: int) -> str:
         """``#3 corner: T_i 10 ms, play 0.05 mm, ...`` (the values off the model's)."""
@@ -128,7 +134,37 @@ def plan_worst_case(args: argparse.Namespace) -> WorstCasePlan:
             with_overrides(base, plant.overrides(uset, base.plant))
         except ParameterError as exc:
             raise bbw_cli.UsageError(f"plant {plant.index} of the set has {exc}") from None
-    return WorstCasePlan(uset, plants, overrides, base.plant, seed, mode)
+    out_dir = None
+    if args.out is not None:
+        out_dir = args.out.expanduser().absolute()
+        try:
+            out_dir.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise bbw_cli.UsageError(f"--out {args.out}: cannot be created ({exc})") from None
+    return WorstCasePlan(uset, plants, overrides, base.plant, seed, mode, out_dir)
+
+
+Saved = dict[tuple[int, str], str]
+
+
+def _save_worst(plan: WorstCasePlan, rows: list[wc.WorstRow]
+                ) -> tuple[Saved, list[dict[str, Any]]]:
+    """Run the worst plant of every figure again (one batch, each (plant, scenario) once)
+    with its telemetry written to ``--out``: the files by (plant, scenario), and the
+    failures."""
+    assert plan.out_dir is not None
+    pairs = sorted({(r.plant, r.figure.scenario) for r in rows if r.plant is not None})
+    jobs = [plan.job(plan.plants[k], s, str(plan.out_dir / f"{s}__plant{k:04d}.mcap"))
+            for k, s in pairs]
+    files: Saved = {}
+    failures = []
+    for (k, s), outcome in zip(pairs, run_batch(jobs, **plan.mode), strict=True):
+        if outcome.ok and outcome.out_path is not None:
+            files[(k, s)] = outcome.out_path
+        else:
+            failures.append({"plant": k, "scenario": s,
+                             "error": f"saving the session: {outcome.error}"})
+    return files, failures
 
 
 def _document(plan: WorstCasePlan, rows: list[wc.WorstRow], faults: dict[str, list[int]],
@@ -208,8 +244,19 @@ def cmd_worst_case(args: argparse.Namespace) -> int:
                              "error": o.error or "no figures"})
     figures, play, masks = wc.merge_runs(records)
     rows = wc.worst_rows(figures, play)
+    sessions: Saved = {}
+    if plan.out_dir is not None:
+        try:
+            sessions, saving = _save_worst(plan, rows)
+        except (OSError, TimeoutError) as exc:
+            print(f"bbw: error: cannot run the campaign: {exc}", file=sys.stderr)
+            return bbw_cli.EXIT_FAILED
+        failures += saving
     doc = _document(plan, rows, wc.fault_plants(masks), wc.no_coherent_counts(figures, play),
                     failures, elapsed_s)
+    for row, fig in zip(rows, doc["figures"], strict=True):
+        fig["session"] = sessions.get((row.plant, row.figure.scenario)) \
+            if row.plant is not None else None
     table = wc.markdown_table(rows, plan.describe)
     if args.json:
         print(dumps(doc))

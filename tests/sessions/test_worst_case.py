@@ -18,6 +18,7 @@ from bbw.core.params import Params, with_overrides
 from bbw.core.simulation import PRESSURE_RATE_HZ
 from bbw.core.telemetry import COLUMN_INDEX, COLUMNS, Telemetry
 from bbw.sessions.cli.analyze import add_parser
+from bbw.sessions.io.telemetry_mcap import read_telemetry_mcap
 from bbw.sessions.scenarios import get_scenario
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
@@ -256,12 +257,18 @@ def test_bad_usage_is_one_line_and_exit_2(argv: list[str], phrase: str, capsys) 
 
 
 @pytest.mark.slow
-def test_the_campaign_over_u_reports_the_nominal_plant_and_the_corners(capsys) -> None:
+def test_the_campaign_over_u_reports_the_nominal_plant_and_the_corners(capsys, tmp_path
+                                                                       ) -> None:
     """Nominal and 16 corners (51 runs on 2 workers, ~10 s quiet): the nominal column
-    is the README's figures of the tuned preset; the worst case is far worse."""
+    is the README's figures of the tuned preset; the worst case is far worse, and the
+    worst plant of every figure is saved as a session."""
     status = bbw(["analyze", "robustness", "--uncertainty", "U", "--plants", "0",
-                  "--workers", "2", "--json"])
+                  "--workers", "2", "--out", str(tmp_path), "--json"])
     doc = json.loads(capsys.readouterr().out)
+    for f in doc["figures"]:
+        plant, session = f["plant"], f["session"]
+        assert session is not None and session.endswith(f"__plant{plant:04d}.mcap")
+        assert read_telemetry_mcap(session).session["scenario"] in wc.SCENARIOS
     assert status in (EXIT_OK, EXIT_FAILED) and doc["plants"] == 17 and not doc["failures"]
     assert status == (EXIT_OK if doc["targets_met"] else EXIT_FAILED)
     rows = {(f["key"], f["label"]): f for f in doc["figures"]}
