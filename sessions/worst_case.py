@@ -38,6 +38,7 @@ from bbw.core.telemetry import Telemetry
 from bbw.sessions.batch import LapJob, LapOutcome, run_job
 from bbw.sessions.boundedness import detected_faults
 from bbw.sessions.robustness import run_params
+from bbw.sessions.runner import run_scenario
 from bbw.sessions.scenarios import sweep_response
 
 __all__ = [
@@ -52,6 +53,7 @@ __all__ = [
     "merge_runs",
     "no_coherent_counts",
     "reference_steps",
+    "run_figures",
     "step_figures",
     "sweep_figures",
     "worst_case_task",
@@ -128,6 +130,14 @@ _EXTRACTORS: dict[str, Callable[[Telemetry, Params], dict[str, float]]] = {
 def extract_figures(scenario: str, tel: Telemetry, params: Params) -> dict[str, float]:
     """The figures of one run of ``scenario`` (one of :data:`SCENARIOS`)."""
     return _EXTRACTORS[scenario](tel, params)
+
+
+def run_figures(scenario: str, overrides: Mapping[str, Any] | None = None) -> dict[str, float]:
+    """Run ``scenario`` (one of :data:`SCENARIOS`) in this process on the tree with
+    ``overrides`` and return its figures, as the campaign measures them (for tests at
+    one plant of the set)."""
+    result = run_scenario(scenario, dict(overrides or {}))
+    return extract_figures(scenario, result.telemetry, result.params)
 
 
 def worst_case_task(job: LapJob) -> LapOutcome:

@@ -210,6 +210,18 @@ def test_sweep_figures_are_gated_by_the_coherence() -> None:
     assert _sweep_through(bw, aw)["bandwidth_hz"] == 40.0
 
 
+def test_run_figures_measure_a_scenario_run_as_the_campaign_does() -> None:
+    # ideal sensors: the reading is the plant's pressure, so the campaign's figure (on
+    # p_true_bar) is the scenario's coherence-gated KPI (on p_bar) exactly
+    from bbw.sessions.runner import run_scenario
+
+    kpis = run_scenario("sweep").kpis
+    figures = wc.run_figures("sweep")
+    assert kpis["coherence"] == "measured"
+    assert figures["bandwidth_hz"] == kpis["coherent_bandwidth_hz"] > 20.0
+    assert figures["peak_db"] == kpis["coherent_peak_db"]
+
+
 # --- the table -----------------------------------------------------------------------------
 
 
