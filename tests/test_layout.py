@@ -91,7 +91,11 @@ def _is_cli(name: str) -> bool:
     return any(name == c or name.startswith(c + ".") for c in _CLI)
 
 
-GRAPH: dict[str, set[str]] = {name: _project_imports(path) for name, path in FILES.items()}
+#: who imports whom; a package's ``from pkg import mod`` names the package itself too,
+#: which is no edge
+GRAPH: dict[str, set[str]] = {
+    name: _project_imports(path) - {name} for name, path in FILES.items()
+}
 IDS = {"ids": lambda name: name.removeprefix("bbw.")}
 
 
@@ -157,7 +161,6 @@ def _cycle() -> list[str]:
 
 
 def test_the_import_graph_has_no_cycle() -> None:
-    # a package's __init__ importing its own modules is not a cycle of concepts
     cycle = _cycle()
     assert not cycle, "import cycle: " + " -> ".join(cycle)
 
