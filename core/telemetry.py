@@ -3,50 +3,213 @@
 The simulation kernel writes one row per pressure-loop tick (200 Hz) into a float
 array whose columns are listed in :data:`COLUMNS`; :class:`Telemetry` gives named,
 unit-carrying access to it. Zones are stored as integer codes (:data:`ZONE_NAMES`).
+
+:data:`FIELDS` is the one table of the telemetry fields: the column order and
+indices the kernel writes, the ``bbw.Telemetry`` JSON schema and file encoding
+(:mod:`bbw.sessions.io.message_schemas`, :mod:`bbw.sessions.io.telemetry_mcap`) and
+the Rerun series (:mod:`bbw.sessions.io.rerun_output`) are derived from it. A new
+field is one :class:`TelemetryField` row here plus the code that computes it.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from enum import StrEnum
 
 import numpy as np
 
 __all__ = [
     "COLUMNS",
+    "COLUMN_INDEX",
+    "FIELDS",
     "ZONE_DEAD",
     "ZONE_NAMES",
     "ZONE_OPERATIVE",
     "BrakingEvent",
+    "FieldKind",
+    "RerunSeries",
+    "SeriesRole",
     "Telemetry",
+    "TelemetryField",
 ]
-
-#: Column names of the telemetry array, in order. Units are in the names.
-COLUMNS: tuple[str, ...] = (
-    "t_s",
-    "p_ref_bar",
-    "p_bar",
-    "x_ref_mm",
-    "x_mm",
-    "i_ref_a",
-    "i_a",
-    "zone",
-    "a_hat_bar_per_mm2",
-    "b_hat_bar_per_mm",
-    "a_true_bar_per_mm2",
-    "b_true_bar_per_mm",
-    "event",
-    "current_saturated",
-    "p_true_bar",
-    "force_residual_bar",
-    "fault",
-    "fault_injected",
-)
-COLUMN_INDEX: dict[str, int] = {name: k for k, name in enumerate(COLUMNS)}
 
 ZONE_DEAD = 0
 ZONE_OPERATIVE = 1
 #: Zone code -> the name used in files and APIs.
 ZONE_NAMES: dict[int, str] = {ZONE_DEAD: "dead_zone", ZONE_OPERATIVE: "operative_zone"}
+
+
+class FieldKind(StrEnum):
+    """How a column (always float64 in the array) is typed in files.
+
+    ``number``: a JSON number (float64 when read); ``index``: a JSON integer (int64);
+    ``zone``: a zone code written as its name (:data:`ZONE_NAMES`); ``faults``: a mask
+    of :data:`bbw.core.supervisor.FAULT_BITS` written as its label (``"none"``,
+    ``"pressure_sensor+map_change"``...).
+    """
+
+    NUMBER = "number"
+    INDEX = "index"
+    ZONE = "zone"
+    FAULTS = "faults"
+
+
+class SeriesRole(StrEnum):
+    """The look of a Rerun series: what the line shows (colour and width follow)."""
+
+    REFERENCE = "reference"
+    MEASURED = "measured"
+    ESTIMATE = "estimate"
+    TRUTH = "truth"
+    STATE = "state"  # a discrete state drawn as steps
+
+
+@dataclass(frozen=True)
+class RerunSeries:
+    """The Rerun entity of a telemetry field (docs/design.md §4.8).
+
+    Attributes
+    ----------
+    entity : str
+        Entity path of the scalar series.
+    legend : str
+        Legend name with its unit.
+    view : str
+        Title of the time-series view that shows it (views in table order).
+    role : SeriesRole
+        What the line shows: sets its colour and width.
+    """
+
+    entity: str
+    legend: str
+    view: str
+    role: SeriesRole
+
+
+@dataclass(frozen=True)
+class TelemetryField:
+    """One column of the telemetry array and, unless ``in_file`` is false, one field
+    of the ``bbw.Telemetry`` message.
+
+    Attributes
+    ----------
+    name : str
+        Column and JSON key, unit in the name.
+    unit : str
+        Unit as written in the schema's description (``-`` for none).
+    description : str
+        What it is; ``{faults}`` stands for the list of fault names.
+    kind : FieldKind
+        The type in files (and how it is encoded and decoded).
+    nullable : bool
+        JSON ``null`` is allowed (NaN, e.g. the plant truth of real data).
+    optional : bool
+        Added after the first files: not required when read; a file without it reads
+        it as NaN (numbers) or ``"none"`` (faults).
+    in_file : bool
+        False for a column of the kernel's only (not in files or schemas).
+    rerun : RerunSeries or None
+        Its Rerun series, if any.
+    """
+
+    name: str
+    unit: str
+    description: str
+    kind: FieldKind = FieldKind.NUMBER
+    nullable: bool = True
+    optional: bool = False
+    in_file: bool = True
+    rerun: RerunSeries | None = None
+
+
+def _series(entity: str, legend: str, view: str, role: SeriesRole) -> RerunSeries:
+    return RerunSeries(entity, legend, view, role)
+
+
+_P, _X, _I = "pressure [bar]", "position [mm]", "current [A]"
+_A, _B = "estimate a [bar/mm²]", "estimate b [bar/mm]"
+_REF, _MEAS = SeriesRole.REFERENCE, SeriesRole.MEASURED
+_EST, _TRUE = SeriesRole.ESTIMATE, SeriesRole.TRUTH
+_ZONE_LEGEND = (
+    f"zone ({ZONE_DEAD} = {ZONE_NAMES[ZONE_DEAD]}, {ZONE_OPERATIVE} = {ZONE_NAMES[ZONE_OPERATIVE]})"
+)
+
+#: The telemetry fields, in column (and file) order.
+FIELDS: tuple[TelemetryField, ...] = (
+    TelemetryField("t_s", "s", "time from session start", nullable=False),
+    TelemetryField(
+        "p_ref_bar", "bar", "brake pressure requested by the lever",
+        rerun=_series("/pressure/reference", "p_ref [bar]", _P, _REF),
+    ),
+    TelemetryField(
+        "p_bar", "bar", "caliper pressure",
+        rerun=_series("/pressure/measured", "p [bar]", _P, _MEAS),
+    ),
+    TelemetryField(
+        "x_ref_mm", "mm", "piston position reference",
+        rerun=_series("/position/reference", "x_ref [mm]", _X, _REF),
+    ),
+    TelemetryField(
+        "x_mm", "mm", "piston position",
+        rerun=_series("/position/measured", "x [mm]", _X, _MEAS),
+    ),
+    TelemetryField(
+        "i_ref_a", "A", "motor current command",
+        rerun=_series("/current/reference", "i_ref [A]", _I, _REF),
+    ),
+    TelemetryField(
+        "i_a", "A", "motor current",
+        rerun=_series("/current/measured", "i [A]", _I, _MEAS),
+    ),
+    TelemetryField(
+        "zone", "-", "supervisor (FSM) zone", kind=FieldKind.ZONE, nullable=False,
+        rerun=_series("/zone", _ZONE_LEGEND, "FSM zone", SeriesRole.STATE),
+    ),
+    TelemetryField(
+        "a_hat_bar_per_mm2", "bar/mm^2",
+        "estimated quadratic coefficient a of the pressure map",
+        rerun=_series("/estimates/a", "a_hat [bar/mm²]", _A, _EST),
+    ),
+    TelemetryField(
+        "b_hat_bar_per_mm", "bar/mm", "estimated linear coefficient b of the pressure map",
+        rerun=_series("/estimates/b", "b_hat [bar/mm]", _B, _EST),
+    ),
+    TelemetryField(
+        "a_true_bar_per_mm2", "bar/mm^2", "plant a, null for real data",
+        rerun=_series("/estimates/a_true", "a_true [bar/mm²]", _A, _TRUE),
+    ),
+    TelemetryField(
+        "b_true_bar_per_mm", "bar/mm", "plant b, null for real data",
+        rerun=_series("/estimates/b_true", "b_true [bar/mm]", _B, _TRUE),
+    ),
+    TelemetryField(
+        "event", "-", "braking-event index from 0, -1 between events",
+        kind=FieldKind.INDEX, nullable=False,
+    ),
+    TelemetryField(
+        "current_saturated", "-", "1.0 where the current command hit its limit in the tick",
+        in_file=False,
+    ),
+    TelemetryField("p_true_bar", "bar", "plant pressure, null for real data", optional=True),
+    TelemetryField(
+        "force_residual_bar", "bar",
+        "low-passed pressure reading minus the pressure the force balance infers",
+        optional=True,
+    ),
+    TelemetryField(
+        "fault", "-", "faults the supervisor reports: {faults}",
+        kind=FieldKind.FAULTS, nullable=False, optional=True,
+    ),
+    TelemetryField(
+        "fault_injected", "-", "faults the simulation injects: {faults}; null for real data",
+        kind=FieldKind.FAULTS, optional=True,
+    ),
+)
+
+#: Column names of the telemetry array, in order. Units are in the names.
+COLUMNS: tuple[str, ...] = tuple(f.name for f in FIELDS)
+#: Column name -> its index in the telemetry array (the kernel writes by these).
+COLUMN_INDEX: dict[str, int] = {name: k for k, name in enumerate(COLUMNS)}
 
 
 @dataclass(frozen=True)

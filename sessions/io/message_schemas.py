@@ -7,11 +7,12 @@ from collections.abc import Iterable
 from typing import Any
 
 from bbw.core.supervisor import FAULT_BITS
-from bbw.core.telemetry import COLUMNS, ZONE_NAMES
+from bbw.core.telemetry import FIELDS, ZONE_NAMES, FieldKind, TelemetryField
 
 __all__ = [
     "EVENT_SCHEMA",
     "FAULT_EVENT_SCHEMA",
+    "FILE_FIELDS",
     "OPTIONAL_TELEMETRY_FIELDS",
     "PARAMETER_CHANGE_KEYS",
     "PARAMETER_CHANGE_SCHEMA",
@@ -19,14 +20,13 @@ __all__ = [
     "telemetry_schema",
 ]
 
-#: Fields of a ``bbw.Telemetry`` message, in file order (docs/design.md §4.4): the telemetry
-#: columns less the kernel's internal saturation flag.
-TELEMETRY_FIELDS: tuple[str, ...] = tuple(c for c in COLUMNS if c != "current_saturated")
-#: Fields added by the fault supervisor (issue 6): written always, not required when
-#: read, so that files from before them stay readable.
-OPTIONAL_TELEMETRY_FIELDS: tuple[str, ...] = (
-    "p_true_bar", "force_residual_bar", "fault", "fault_injected",
-)
+#: The records of :data:`bbw.core.telemetry.FIELDS` that go into files, in file order.
+FILE_FIELDS: tuple[TelemetryField, ...] = tuple(f for f in FIELDS if f.in_file)
+#: Fields of a ``bbw.Telemetry`` message, in file order (docs/design.md §4.4).
+TELEMETRY_FIELDS: tuple[str, ...] = tuple(f.name for f in FILE_FIELDS)
+#: Fields added after the first files (the fault supervisor's, issue 6): written always,
+#: not required when read, so that files from before them stay readable.
+OPTIONAL_TELEMETRY_FIELDS: tuple[str, ...] = tuple(f.name for f in FILE_FIELDS if f.optional)
 _FAULT_LIST = "'+'-joined names of " + ", ".join(FAULT_BITS.values()) + ", or 'none'"
 
 _JSON_SCHEMA_DIALECT = "https://json-schema.org/draft/2020-12/schema"
@@ -59,33 +59,19 @@ def _object_schema(
     return schema
 
 
+def _telemetry_property(f: TelemetryField) -> dict[str, Any]:
+    """The jsonschema property of a telemetry field, typed by its kind."""
+    description = f"{f.description.format(faults=_FAULT_LIST)} [{f.unit}]"
+    if f.kind is FieldKind.ZONE:
+        return _prop("string", description, enum=sorted(ZONE_NAMES.values()))
+    if f.kind is FieldKind.INDEX:
+        return _prop("integer", description, minimum=-1)
+    base = "string" if f.kind is FieldKind.FAULTS else "number"
+    return _prop([base, "null"] if f.nullable else base, description)
+
+
 _TELEMETRY_PROPERTIES: dict[str, dict[str, Any]] = {
-    "t_s": _prop("number", "time from session start [s]"),
-    "p_ref_bar": _prop(_NUMBER_OR_NULL, "brake pressure requested by the lever [bar]"),
-    "p_bar": _prop(_NUMBER_OR_NULL, "caliper pressure [bar]"),
-    "x_ref_mm": _prop(_NUMBER_OR_NULL, "piston position reference [mm]"),
-    "x_mm": _prop(_NUMBER_OR_NULL, "piston position [mm]"),
-    "i_ref_a": _prop(_NUMBER_OR_NULL, "motor current command [A]"),
-    "i_a": _prop(_NUMBER_OR_NULL, "motor current [A]"),
-    "zone": _prop("string", "supervisor (FSM) zone [-]", enum=sorted(ZONE_NAMES.values())),
-    "a_hat_bar_per_mm2": _prop(
-        _NUMBER_OR_NULL, "estimated quadratic coefficient a of the pressure map [bar/mm^2]"
-    ),
-    "b_hat_bar_per_mm": _prop(
-        _NUMBER_OR_NULL, "estimated linear coefficient b of the pressure map [bar/mm]"
-    ),
-    "a_true_bar_per_mm2": _prop(_NUMBER_OR_NULL, "plant a, null for real data [bar/mm^2]"),
-    "b_true_bar_per_mm": _prop(_NUMBER_OR_NULL, "plant b, null for real data [bar/mm]"),
-    "event": _prop("integer", "braking-event index from 0, -1 between events [-]", minimum=-1),
-    "p_true_bar": _prop(_NUMBER_OR_NULL, "plant pressure, null for real data [bar]"),
-    "force_residual_bar": _prop(
-        _NUMBER_OR_NULL,
-        "low-passed pressure reading minus the pressure the force balance infers [bar]",
-    ),
-    "fault": _prop("string", f"faults the supervisor reports: {_FAULT_LIST} [-]"),
-    "fault_injected": _prop(
-        ["string", "null"], f"faults the simulation injects: {_FAULT_LIST}; null for real data [-]"
-    ),
+    f.name: _telemetry_property(f) for f in FILE_FIELDS
 }
 
 EVENT_SCHEMA = _object_schema(

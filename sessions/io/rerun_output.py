@@ -1,6 +1,7 @@
 """Session telemetry to the Rerun viewer: default blueprint, ``.rrd`` files, live streams.
 
-The layout follows docs/design.md §4.8. One :class:`rerun.RecordingStream` per session
+The layout follows docs/design.md §4.8 (entities, styles and the blueprint in
+:mod:`bbw.sessions.io.rerun_layout`, derived from :data:`bbw.core.telemetry.FIELDS`). One :class:`rerun.RecordingStream` per session
 (application id ``"bbw"``, recording id = session id) carries a ``sim_time`` timeline
 (a duration, seconds from session start) and the entities
 
@@ -42,10 +43,21 @@ from typing import Any
 
 import numpy as np
 import rerun as rr
-import rerun.blueprint as rrb
 
 from bbw.core.supervisor import fault_intervals
-from bbw.core.telemetry import ZONE_DEAD, ZONE_NAMES, ZONE_OPERATIVE, BrakingEvent, Telemetry
+from bbw.core.telemetry import BrakingEvent, Telemetry
+from bbw.sessions.io.rerun_layout import (
+    APPLICATION_ID,
+    EVENTS_ENTITY,
+    KPI_ENTITY,
+    LAP_PALETTE,
+    LAP_SERIES,
+    LAP_TIMELINE,
+    SERIES,
+    TIMELINE,
+    build_blueprint,
+    check_lap,
+)
 
 __all__ = [
     "APPLICATION_ID",
@@ -59,143 +71,10 @@ __all__ = [
     "write_rrd",
 ]
 
-#: Application id of every bbw recording.
-APPLICATION_ID = "bbw"
-#: Session timeline: duration since session start.
-TIMELINE = "sim_time"
-#: Lap timeline: duration since the lap's start (only under ``/laps``).
-LAP_TIMELINE = "lap_time"
-
-# Okabe-Ito colours: distinguishable for colour-blind readers.
-_BLUE = (0, 114, 178)
-_ORANGE = (230, 159, 0)
-_GREEN = (0, 158, 115)
-_GREY = (110, 110, 110)
-_PURPLE = (204, 121, 167)
-_LAP_PALETTE = (
-    (0, 114, 178),
-    (213, 94, 0),
-    (0, 158, 115),
-    (204, 121, 167),
-    (230, 159, 0),
-    (86, 180, 233),
-    (240, 228, 66),
-    (0, 0, 0),
-)
-
-#: entity -> (telemetry column, legend name with unit, colour, line width in ui points)
-_SERIES: dict[str, tuple[str, str, tuple[int, int, int], float]] = {
-    "/pressure/reference": ("p_ref_bar", "p_ref [bar]", _ORANGE, 1.5),
-    "/pressure/measured": ("p_bar", "p [bar]", _BLUE, 1.5),
-    "/position/reference": ("x_ref_mm", "x_ref [mm]", _ORANGE, 1.5),
-    "/position/measured": ("x_mm", "x [mm]", _BLUE, 1.5),
-    "/current/reference": ("i_ref_a", "i_ref [A]", _ORANGE, 1.5),
-    "/current/measured": ("i_a", "i [A]", _BLUE, 1.5),
-    "/estimates/a": ("a_hat_bar_per_mm2", "a_hat [bar/mm²]", _GREEN, 1.5),
-    "/estimates/a_true": ("a_true_bar_per_mm2", "a_true [bar/mm²]", _GREY, 1.0),
-    "/estimates/b": ("b_hat_bar_per_mm", "b_hat [bar/mm]", _GREEN, 1.5),
-    "/estimates/b_true": ("b_true_bar_per_mm", "b_true [bar/mm]", _GREY, 1.0),
-}
-_ZONE_ENTITY = "/zone"
-_ZONE_LABEL = (
-    f"zone ({ZONE_DEAD} = {ZONE_NAMES[ZONE_DEAD]}, {ZONE_OPERATIVE} = {ZONE_NAMES[ZONE_OPERATIVE]})"
-)
-_EVENTS_ENTITY = "/events"
-_KPI_ENTITY = "/events/kpis"
-#: Entities repeated under /laps/{lap}/ on the lap timeline.
-_LAP_SERIES = (
-    "/pressure/reference",
-    "/pressure/measured",
-    "/position/reference",
-    "/position/measured",
-)
 _PARAMETER_CHANGE_KEYS = ("t_s", "name", "old", "new")
 
 
-# --------------------------------------------------------------------------- blueprint
-
-
-def _time_series_view(
-    name: str, contents: Sequence[str], *, y_range: tuple[float, float] | None = None
-) -> rrb.TimeSeriesView:
-    return rrb.TimeSeriesView(
-        name=name,
-        origin="/",
-        contents=list(contents),
-        axis_x=rrb.TimeAxis(link=rrb.components.LinkAxis.LinkToGlobal),
-        axis_y=None if y_range is None else rrb.ScalarAxis(range=y_range, zoom_lock=True),
-        plot_legend=rrb.PlotLegend(corner="LeftTop"),
-    )
-
-
-def build_blueprint(*, laps: Sequence[int] = ()) -> rrb.Blueprint:
-    """The default viewer layout of a session.
-
-    A stack of time-series views, one per quantity (pressure, position, current,
-    estimate a with its true value, estimate b with its true value, FSM zone as a 0/1
-    step track), all linked to the global ``sim_time`` axis so they zoom and pan
-    together; beside it the event log and the KPI table.
-
-    Parameters
-    ----------
-    laps : sequence of int, optional
-        Lap numbers logged under ``/laps/{lap}``. When given, the session stack becomes
-        the first tab and a second tab overlays pressure and position of those laps on
-        the ``lap_time`` timeline.
-
-    Returns
-    -------
-    rerun.blueprint.Blueprint
-    """
-    session = rrb.Vertical(
-        _time_series_view("pressure [bar]", ["/pressure/**"]),
-        _time_series_view("position [mm]", ["/position/**"]),
-        _time_series_view("current [A]", ["/current/**"]),
-        _time_series_view("estimate a [bar/mm²]", ["/estimates/a", "/estimates/a_true"]),
-        _time_series_view("estimate b [bar/mm]", ["/estimates/b", "/estimates/b_true"]),
-        _time_series_view("FSM zone", [_ZONE_ENTITY], y_range=(-0.15, 1.15)),
-        row_shares=[3, 2, 2, 1.5, 1.5, 1],
-        name="session (sim_time)",
-    )
-    left: rrb.Container = session
-    if laps:
-        lap_numbers = [_check_lap(lap) for lap in laps]
-        by_lap = rrb.Vertical(
-            rrb.TimeSeriesView(
-                name="pressure by lap [bar] (lap_time)",
-                origin="/laps",
-                contents=[f"/laps/{lap}/pressure/**" for lap in lap_numbers],
-            ),
-            rrb.TimeSeriesView(
-                name="position by lap [mm] (lap_time)",
-                origin="/laps",
-                contents=[f"/laps/{lap}/position/**" for lap in lap_numbers],
-            ),
-            name="laps (lap_time)",
-        )
-        left = rrb.Tabs(session, by_lap, active_tab=0)
-    events = rrb.Vertical(
-        rrb.TextLogView(name="events", origin=_EVENTS_ENTITY),
-        rrb.TextDocumentView(name="braking-event KPIs", origin=_KPI_ENTITY),
-        row_shares=[2, 1],
-    )
-    return rrb.Blueprint(
-        rrb.Horizontal(left, events, column_shares=[3, 1]),
-        rrb.TimePanel(timeline=TIMELINE),
-        rrb.BlueprintPanel(state="collapsed"),
-        rrb.SelectionPanel(state="collapsed"),
-        auto_layout=False,
-        auto_views=False,
-    )
-
-
 # --------------------------------------------------------------------------- logging
-
-
-def _check_lap(lap: int) -> int:
-    if isinstance(lap, bool) or not isinstance(lap, int | np.integer) or lap < 0:
-        raise ValueError(f"lap={lap!r} must be a non-negative integer")
-    return int(lap)
 
 
 def _send_series(
@@ -219,18 +98,17 @@ def _send_series(
 
 
 def _log_styles(rec: rr.RecordingStream) -> None:
-    for entity, (_, name, color, width) in _SERIES.items():
-        rec.log(entity, rr.SeriesLines(names=name, colors=color, widths=width), static=True)
-    rec.log(
-        _ZONE_ENTITY,
-        rr.SeriesLines(
-            names=_ZONE_LABEL,
-            colors=_PURPLE,
-            widths=1.5,
-            interpolation_mode=rr.components.InterpolationMode.StepAfter,
-        ),
-        static=True,
-    )
+    for entity, (_, name, color, width, steps) in SERIES.items():
+        rec.log(
+            entity,
+            rr.SeriesLines(
+                names=name,
+                colors=color,
+                widths=width,
+                interpolation_mode=rr.components.InterpolationMode.StepAfter if steps else None,
+            ),
+            static=True,
+        )
 
 
 def _send_telemetry(rec: rr.RecordingStream, telemetry: Telemetry) -> None:
@@ -240,11 +118,9 @@ def _send_telemetry(rec: rr.RecordingStream, telemetry: Telemetry) -> None:
     if not np.isfinite(t_s).all():
         raise ValueError("telemetry column t_s contains non-finite times")
     time_column = rr.TimeColumn(TIMELINE, duration=t_s)
-    for entity, (column, *_) in _SERIES.items():
+    for entity, (column, *_) in SERIES.items():
         values = np.ascontiguousarray(telemetry[column], dtype=np.float64)
         _send_series(rec, entity, TIMELINE, t_s, values, time_column)
-    zone = np.ascontiguousarray(telemetry["zone"], dtype=np.float64)
-    _send_series(rec, _ZONE_ENTITY, TIMELINE, t_s, zone, time_column)
 
 
 def _send_lap(rec: rr.RecordingStream, telemetry: Telemetry, lap: int) -> None:
@@ -253,9 +129,9 @@ def _send_lap(rec: rr.RecordingStream, telemetry: Telemetry, lap: int) -> None:
     t_s = np.ascontiguousarray(telemetry["t_s"], dtype=np.float64)
     lap_t_s = t_s - t_s[0]
     time_column = rr.TimeColumn(LAP_TIMELINE, duration=lap_t_s)
-    color = _LAP_PALETTE[lap % len(_LAP_PALETTE)]
-    for entity in _LAP_SERIES:
-        column, name, _, _ = _SERIES[entity]
+    color = LAP_PALETTE[lap % len(LAP_PALETTE)]
+    for entity in LAP_SERIES:
+        column, name, *_ = SERIES[entity]
         path = f"/laps/{lap}{entity}"
         measured = entity.endswith("/measured")
         rec.log(
@@ -318,7 +194,7 @@ def _send_text_log(
     if not entries:
         return
     rec.send_columns(
-        _EVENTS_ENTITY,
+        EVENTS_ENTITY,
         indexes=[rr.TimeColumn(TIMELINE, duration=[t for t, _ in entries])],
         columns=rr.TextLog.columns(
             text=[text for _, text in entries], level=[level] * len(entries)
@@ -336,22 +212,41 @@ def _check_run(
         raise ValueError("telemetry column t_s contains non-finite times")
     for change in parameter_changes or ():
         _parameter_change_text(change)
-    return None if lap is None else _check_lap(lap)
+    return None if lap is None else check_lap(lap)
 
 
 def _send_events(
     rec: rr.RecordingStream,
     events: Sequence[BrakingEvent],
     parameter_changes: Sequence[Mapping[str, Any]] | None,
+    t_s: np.ndarray,
+    fault_mask: np.ndarray,
 ) -> None:
+    """The ``/events`` log (braking events, parameter changes, the faults of the
+    ``fault`` column ``fault_mask`` at ``t_s``) and the KPI table."""
     changes = [_parameter_change_text(change) for change in parameter_changes or ()]
     _send_text_log(rec, ((e.t_start_s, _event_text(e)) for e in events), level="INFO")
     _send_text_log(rec, changes, level="WARN")
+    faults = fault_intervals(t_s, fault_mask)
+    _send_text_log(rec, ((f["t_start_s"], _fault_text(f)) for f in faults), level="ERROR")
     rec.log(
-        _KPI_ENTITY,
+        KPI_ENTITY,
         rr.TextDocument(_kpi_markdown(events), media_type=rr.MediaType.MARKDOWN),
         static=True,
     )
+
+
+def _fault_text(fault: Mapping[str, Any]) -> str:
+    end = "still active at the end" if fault["active_at_end"] else f"until {fault['t_end_s']:.3f} s"
+    return f"fault {fault['fault']} reported at {fault['t_start_s']:.3f} s, {end}"
+
+
+def _fault_changes(t_s: np.ndarray, fault_mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The ticks of a ``fault`` column where it changes, with its first and last tick:
+    all :func:`bbw.core.supervisor.fault_intervals` needs to find the same intervals."""
+    keep = np.ones(len(t_s), dtype=bool)
+    keep[1:-1] = fault_mask[1:-1] != fault_mask[:-2]
+    return t_s[keep], fault_mask[keep]
 
 
 def log_run(
@@ -392,14 +287,7 @@ def log_run(
     _send_telemetry(rec, telemetry)
     if lap_number is not None:
         _send_lap(rec, telemetry, lap_number)
-    _send_events(rec, events, parameter_changes)
-    faults = fault_intervals(telemetry["t_s"], telemetry["fault"])
-    _send_text_log(rec, ((f["t_start_s"], _fault_text(f)) for f in faults), level="ERROR")
-
-
-def _fault_text(fault: Mapping[str, Any]) -> str:
-    end = "still active at the end" if fault["active_at_end"] else f"until {fault['t_end_s']:.3f} s"
-    return f"fault {fault['fault']} reported at {fault['t_start_s']:.3f} s, {end}"
+    _send_events(rec, events, parameter_changes, telemetry["t_s"], telemetry["fault"])
 
 
 def write_rrd(
@@ -449,7 +337,7 @@ def log_laps(
             "| dead-zone crossing [ms] | overshoot [%] | delay [ms] |",
             "|---|---|---|---|---|---|---|---|"]
     for lap, telemetry, events in laps:
-        _send_lap(rec, telemetry, _check_lap(lap))
+        _send_lap(rec, telemetry, check_lap(lap))
         for e in events:
             rec.log(
                 f"/laps/{lap}/events",
@@ -461,7 +349,7 @@ def log_laps(
                 f"{_fmt(e.dead_zone_crossing_ms, '.1f')} | {_fmt(e.overshoot_pct, '.2f')} | "
                 f"{_fmt(e.delay_ms, '.1f')} |"
             )
-    rec.log(_KPI_ENTITY, rr.TextDocument("\n".join(rows), media_type="text/markdown"),
+    rec.log(KPI_ENTITY, rr.TextDocument("\n".join(rows), media_type="text/markdown"),
             static=True)
 
 
@@ -541,6 +429,9 @@ class LiveRecording:
         self.rrd_path = None if rrd_path is None else Path(rrd_path)
         self._flush_timeout_s = float(flush_timeout_s)
         self._closed = False
+        # the fault column where it changes, so far (for the fault log at send_events)
+        self._fault_t_s = np.zeros(0)
+        self._fault_mask = np.zeros(0)
         self._rec = rr.RecordingStream(APPLICATION_ID, recording_id=session_id)
         if self.rrd_path is None:
             self._rec.connect_grpc(url)
@@ -568,6 +459,10 @@ class LiveRecording:
         """
         self._check_open()
         _send_telemetry(self._rec, telemetry_chunk)
+        self._fault_t_s, self._fault_mask = _fault_changes(
+            np.concatenate([self._fault_t_s, telemetry_chunk["t_s"]]),
+            np.concatenate([self._fault_mask, telemetry_chunk["fault"]]),
+        )
 
     def mark(self, t_s: float, text: str, *, level: str = "INFO") -> None:
         """Add an ``/events`` text-log entry at ``t_s`` (seconds from session start)."""
@@ -582,9 +477,10 @@ class LiveRecording:
         *,
         parameter_changes: list[dict] | None = None,
     ) -> None:
-        """Send braking events and parameter changes as :func:`log_run` does."""
+        """Send braking events, parameter changes and the faults reported in the chunks
+        sent so far, as :func:`log_run` does."""
         self._check_open()
-        _send_events(self._rec, events, parameter_changes)
+        _send_events(self._rec, events, parameter_changes, self._fault_t_s, self._fault_mask)
 
     def close(self) -> None:
         """Flush to the viewer (and file) and close the stream; idempotent.

@@ -38,13 +38,13 @@ from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
 from bbw.core.supervisor import fault_intervals, fault_label
-from bbw.core.telemetry import ZONE_NAMES, BrakingEvent, Telemetry
+from bbw.core.telemetry import ZONE_NAMES, BrakingEvent, FieldKind, Telemetry
 from bbw.sessions.errors import TelemetryFileError
 from bbw.sessions.io.mcap_scan import MCAP_MAGIC, MCAP_READ_ERRORS, McapScan, chunk_records
 from bbw.sessions.io.message_schemas import (
     EVENT_SCHEMA,
     FAULT_EVENT_SCHEMA,
-    OPTIONAL_TELEMETRY_FIELDS,
+    FILE_FIELDS,
     PARAMETER_CHANGE_KEYS,
     PARAMETER_CHANGE_SCHEMA,
     TELEMETRY_FIELDS,
@@ -74,9 +74,8 @@ EVENTS_TOPIC = "/bbw/events"
 FAULTS_TOPIC = "/bbw/faults"
 PARAMETER_CHANGES_TOPIC = "/bbw/parameter_changes"
 SESSION_METADATA_NAME = "bbw.session"
-
-
-
+#: The topics of a session file, all JSON-encoded.
+_TOPICS = (TELEMETRY_TOPIC, EVENTS_TOPIC, FAULTS_TOPIC, PARAMETER_CHANGES_TOPIC)
 
 #: printf format of floats in files: 12 significant digits (relative error <= 5e-12,
 #: far below any sensor or model resolution; twice as fast to write as ``repr``).
@@ -225,14 +224,20 @@ def _fault_strings(masks: np.ndarray) -> np.ndarray:
     return np.array([fault_label(int(c)) for c in codes], dtype=object)[inverse]
 
 
+def _file_column(kind: FieldKind, values: np.ndarray) -> np.ndarray:
+    """A telemetry column as it goes into files (by its :class:`FieldKind`)."""
+    if kind is FieldKind.ZONE:
+        return _zone_strings(values)
+    if kind is FieldKind.INDEX:
+        return values.astype(np.int64)
+    if kind is FieldKind.FAULTS:
+        return _fault_strings(values)
+    return values
+
+
 def _file_columns(telemetry: Telemetry) -> dict[str, np.ndarray]:
     """The §4.4 fields of ``telemetry``: zone and faults as strings, event as integers."""
-    columns = {name: telemetry[name] for name in TELEMETRY_FIELDS}
-    columns["zone"] = _zone_strings(telemetry["zone"])
-    columns["event"] = telemetry.event_index
-    columns["fault"] = _fault_strings(telemetry["fault"])
-    columns["fault_injected"] = _fault_strings(telemetry["fault_injected"])
-    return columns
+    return {f.name: _file_column(f.kind, telemetry[f.name]) for f in FILE_FIELDS}
 
 
 def _json_plain(value: object) -> object:
@@ -385,7 +390,8 @@ class TelemetryFile:
         ``"dead_zone"``/``"operative_zone"``; ``event`` is int64; ``fault`` and
         ``fault_injected`` are the file's strings (``"none"``, ``"pressure_sensor"``,
         ``"pressure_sensor+map_change"``...). A file from before the supervisor's fields
-        (:data:`OPTIONAL_TELEMETRY_FIELDS`) reads them as NaN and ``"none"``.
+        (:data:`bbw.sessions.io.message_schemas.OPTIONAL_TELEMETRY_FIELDS`) reads them as
+        NaN and ``"none"``.
     events : list of dict
         The ``bbw.BrakingEvent`` messages in file order, ``null`` read back as NaN (the
         same keys and values as :meth:`BrakingEvent.as_dict`).
@@ -431,8 +437,7 @@ def _read_records(raw: bytes) -> McapScan:
 
 def _check_encodings(path: str | os.PathLike[str], records: McapScan) -> None:
     for channel in records.channels.values():
-        ours = channel.topic in (TELEMETRY_TOPIC, EVENTS_TOPIC, PARAMETER_CHANGES_TOPIC)
-        if ours and channel.message_encoding != "json":
+        if channel.topic in _TOPICS and channel.message_encoding != "json":
             raise TelemetryFileError(
                 path,
                 f"{channel.topic} has message encoding {channel.message_encoding!r};"
@@ -455,15 +460,16 @@ def _decode_objects(
     return rows
 
 
-def _column(name: str, values: list[Any]) -> np.ndarray:
-    if name == "zone":
+def _column(kind: FieldKind, values: list[Any]) -> np.ndarray:
+    """A telemetry column read from a file (by its :class:`FieldKind`)."""
+    if kind is FieldKind.ZONE:
         unknown = set(values) - set(ZONE_NAMES.values())
         if unknown:
             raise ValueError(f"unknown zone {sorted(map(str, unknown))[0]!r}")
         return np.array(values, dtype=str)
-    if name == "event":
+    if kind is FieldKind.INDEX:
         return np.array(values, dtype=np.int64)
-    if name in ("fault", "fault_injected"):
+    if kind is FieldKind.FAULTS:
         # null (real data: nothing was injected, or unknown) reads as "none"
         return np.array(["none" if v is None else str(v) for v in values], dtype=object)
     return np.array(values, dtype=np.float64)
@@ -473,9 +479,10 @@ def _telemetry_columns(
     path: str | os.PathLike[str], rows: list[dict[str, Any]]
 ) -> dict[str, np.ndarray]:
     columns = {}
-    for name in TELEMETRY_FIELDS:
+    for f in FILE_FIELDS:
+        name = f.name
         missing = next((k for k, row in enumerate(rows) if name not in row), None)
-        if missing is not None and name in OPTIONAL_TELEMETRY_FIELDS and (
+        if missing is not None and f.optional and (
             not rows or all(name not in row for row in rows)
         ):
             # a file from before the field: what it did not record reads as null
@@ -483,7 +490,7 @@ def _telemetry_columns(
         elif missing is not None:
             raise TelemetryFileError(path, f"{TELEMETRY_TOPIC} message {missing} has no {name!r}")
         try:
-            columns[name] = _column(name, [row[name] for row in rows])
+            columns[name] = _column(f.kind, [row[name] for row in rows])
         except (TypeError, ValueError, OverflowError) as exc:
             raise TelemetryFileError(path, f"{TELEMETRY_TOPIC} field {name!r}: {exc}") from exc
     return columns

@@ -25,6 +25,7 @@ import rerun.blueprint as rrb
 from rerun.chunk import RrdReader
 
 import bbw.sessions.io.rerun_output as ro
+from bbw.core.supervisor import FAULT_MAP, FAULT_PRESSURE
 from bbw.core.telemetry import (
     COLUMN_INDEX,
     COLUMNS,
@@ -33,6 +34,7 @@ from bbw.core.telemetry import (
     BrakingEvent,
     Telemetry,
 )
+from bbw.sessions.io import rerun_layout
 from bbw.sessions.io.rerun_output import LiveRecording, build_blueprint, write_rrd
 from bbw.sessions.io.rerun_viewer import grpc_url, spawn_viewer_command, web_viewer_url
 
@@ -251,7 +253,7 @@ def test_every_series_carries_its_column(
     rrd_file: tuple[Path, Telemetry], store: dict[str, list[pa.RecordBatch]]
 ) -> None:
     telemetry = rrd_file[1]
-    for entity, (name, *_) in ro._SERIES.items():
+    for entity, (name, *_) in rerun_layout.SERIES.items():
         _, values = scalars(store[entity])
         expected = telemetry[name][np.isfinite(telemetry[name])]
         np.testing.assert_array_equal(values, expected, err_msg=entity)
@@ -310,7 +312,7 @@ def test_lap_series_start_at_zero_on_lap_time(tmp_path: Path) -> None:
     telemetry = make_telemetry(600, t0_s=90.0)
     write_rrd(path, telemetry, [], session_id="stint", lap=7)
     got = read_store(path)
-    for entity in ro._LAP_SERIES:
+    for entity in rerun_layout.LAP_SERIES:
         assert f"/laps/7{entity}" in got
     t_ns, values = scalars(got["/laps/7/pressure/measured"], timeline="lap_time")
     np.testing.assert_array_equal(values, telemetry["p_bar"])
@@ -470,6 +472,54 @@ def test_live_recording_also_writes_an_rrd(viewer: tuple[int, int], tmp_path: Pa
     _, values = scalars(read_store(path)["/pressure/measured"])
     np.testing.assert_array_equal(values, telemetry["p_bar"])
     assert "pressure [bar]" in blueprint_views(path)
+
+
+def _with_faults(telemetry: Telemetry) -> Telemetry:
+    """``telemetry`` with a pressure fault over ticks 100-179 and a map change from
+    tick 350 to the end (still active then)."""
+    data = telemetry.data.copy()
+    data[100:180, COLUMN_INDEX["fault"]] = FAULT_PRESSURE
+    data[350:, COLUMN_INDEX["fault"]] = FAULT_MAP
+    return Telemetry(data)
+
+
+def _event_log(path: Path) -> list[tuple[float, str, str]]:
+    batches = read_store(path)["/events"]
+    rows = [
+        (t.total_seconds(), text[0], level[0])
+        for b in batches
+        for t, text, level in zip(
+            b.column("sim_time").to_pylist(),
+            b.column("TextLog:text").to_pylist(),
+            b.column("TextLog:level").to_pylist(),
+            strict=True,
+        )
+    ]
+    return sorted(rows)
+
+
+def test_live_recording_logs_the_faults_as_a_whole_run_does(
+    viewer: tuple[int, int], tmp_path: Path
+) -> None:
+    """Live sessions and ``bbw run --connect`` show the supervisor's faults as the
+    ``.rrd`` of a whole run does, even with chunks cutting a fault interval."""
+    grpc_port, _ = viewer
+    telemetry = _with_faults(make_telemetry(400))
+    write_rrd(tmp_path / "whole.rrd", telemetry, EVENTS, session_id="whole",
+              parameter_changes=CHANGES)
+    live = LiveRecording(session_id="live-3", url=grpc_url(grpc_port), rrd_path=tmp_path / "l.rrd")
+    for lo, hi in ((0, 150), (150, 151), (151, 400)):
+        live.send_chunk(Telemetry(telemetry.data[lo:hi]))
+    live.send_events(EVENTS, parameter_changes=CHANGES)
+    live.close()
+
+    whole, streamed = _event_log(tmp_path / "whole.rrd"), _event_log(tmp_path / "l.rrd")
+    assert streamed == whole
+    errors = [text for _, text, level in whole if level == "ERROR"]
+    assert errors == [
+        "fault pressure_sensor reported at 0.500 s, until 0.900 s",
+        "fault map_change reported at 1.750 s, still active at the end",
+    ]
 
 
 @pytest.mark.slow

@@ -29,6 +29,9 @@ from bbw.sessions.errors import TelemetryFileError
 from bbw.sessions.io.mcap_scan import scan_mcap
 from bbw.sessions.io.message_schemas import OPTIONAL_TELEMETRY_FIELDS
 from bbw.sessions.io.telemetry_mcap import (
+    EVENTS_TOPIC,
+    FAULTS_TOPIC,
+    PARAMETER_CHANGES_TOPIC,
     TELEMETRY_FIELDS,
     TELEMETRY_TOPIC,
     encode_json_rows,
@@ -478,3 +481,26 @@ def test_a_damaged_zstd_frame_size_is_an_error_not_an_allocation(tmp_path: Path)
     bad.write_bytes(bytes(raw))
     with pytest.raises(TelemetryFileError, match="corrupt"):
         read_telemetry_mcap(bad)
+
+
+@pytest.mark.parametrize(
+    "topic", [TELEMETRY_TOPIC, EVENTS_TOPIC, FAULTS_TOPIC, PARAMETER_CHANGES_TOPIC]
+)
+def test_every_topic_of_ours_must_be_json(tmp_path: Path, topic: str) -> None:
+    """A channel of one of the session topics with another encoding is named, whichever
+    topic it is (the faults topic was once left unchecked)."""
+    path = tmp_path / "cbor.mcap"
+    with open(path, "wb") as stream:
+        writer = open_mcap_writer(stream)
+        writer.add_metadata("bbw.session", {"scenario": "s", "params": "{}", "version": "0"})
+        schema_id = writer.register_schema(name="x", encoding="jsonschema", data=b"{}")
+        channels = {
+            t: writer.register_channel(
+                topic=t, message_encoding="cbor" if t == topic else "json", schema_id=schema_id
+            )
+            for t in {TELEMETRY_TOPIC, topic}
+        }
+        writer.add_message(channels[topic], log_time=0, publish_time=0, data=b"\xa0", sequence=0)
+        writer.finish()
+    with pytest.raises(TelemetryFileError, match=f"{topic} has message encoding 'cbor'"):
+        read_telemetry_mcap(path)
