@@ -1,9 +1,10 @@
 """Session telemetry to the Rerun viewer: default blueprint, ``.rrd`` files, live streams.
 
 The layout follows docs/design.md §4.8 (entities, styles and the blueprint in
-:mod:`bbw.sessions.io.rerun_layout`, derived from :data:`bbw.core.telemetry.FIELDS`). One :class:`rerun.RecordingStream` per session
-(application id ``"bbw"``, recording id = session id) carries a ``sim_time`` timeline
-(a duration, seconds from session start) and the entities
+:mod:`bbw.sessions.io.rerun_layout`, derived from :data:`bbw.core.telemetry.FIELDS`).
+One :class:`rerun.RecordingStream` per session (application id ``"bbw"``, recording id
+= session id) carries a ``sim_time`` timeline (a duration, seconds from session start)
+and the entities
 
 ============================  =========================================================
 entity                        content
