@@ -175,14 +175,15 @@ def capture_advance_args(params, inputs) -> tuple:
 def steady_state(repeat: int) -> dict:
     import numpy as np
 
-    from bbw.core.kernel import POSITION_SUBSTEPS, advance
+    from bbw.core.kernel import advance
     from bbw.core.params import with_overrides
     from bbw.core.position_loop import design_position_controller
+    from bbw.core.rates import POSITION_SUBSTEPS, PRESSURE_DT_S
     from bbw.core.simulation import Inputs, Simulation, kernel_config, simulate
     from bbw.core.telemetry import COLUMNS, Telemetry
 
     params, inputs, lap_ticks = lap_60s()
-    duration = len(inputs) / 200.0
+    duration = len(inputs) * PRESSURE_DT_S
     simulate(params, inputs)  # warm up (JIT already loaded by now)
 
     total = _best(lambda: simulate(params, inputs), repeat)
@@ -280,7 +281,8 @@ def _time_plant_only(
     the piston stays in the operative zone and every number stays normal."""
     from numba import njit
 
-    from bbw.core.kernel import POSITION_SUBSTEPS, _plant_substeps
+    from bbw.core.kernel import _plant_substeps
+    from bbw.core.rates import POSITION_SUBSTEPS
 
     @njit(cache=False)
     def loop(state, cfg, n, a, b, i_low):
@@ -304,7 +306,7 @@ def subnormal_profile(params, inputs, repeat: int) -> dict:
     1e-200 cannot decay to a subnormal within one chunk, so no subnormal is computed)."""
     import numpy as np
 
-    import bbw.core.kernel as kernel_mod
+    import bbw.core.kernel_state as kernel_mod
     from bbw.core.simulation import Simulation
 
     names = {
@@ -361,9 +363,10 @@ def subnormal_profile(params, inputs, repeat: int) -> dict:
 def peer_constants(params) -> dict:
     """Plant and controller numbers from the parameter tree (SI)."""
     from bbw.core.position_loop import design_position_controller
+    from bbw.core.rates import PLANT_DT_S, PRESSURE_DT_S
 
     plant, ctrl, model = params.plant, params.controller, params.controller.model
-    dt_sub = 1e-4
+    dt_sub = PLANT_DT_S
     pid = design_position_controller(model, crossover_hz=ctrl.position_crossover_hz)
     k_p = 2 * math.pi * ctrl.pressure_bandwidth_hz
     return {
@@ -382,6 +385,7 @@ def peer_constants(params) -> dict:
         "cur_alpha": 1 - math.exp(-dt_sub * 2 * math.pi * plant.current_bandwidth_hz),
         "i_max": plant.current_limit_a,
         "dt_sub": dt_sub,
+        "dt_pressure": PRESSURE_DT_S,
         # controller (model side)
         "pid": pid.coefficients(),
         "m_i_max": model.current_limit_a,
@@ -400,8 +404,10 @@ def make_peer(params):
     import control
     import numpy as np
 
+    from bbw.core.rates import POSITION_DT_S
+
     c = peer_constants(params)
-    dt = 1e-3
+    dt = POSITION_DT_S
 
     def plant_update(t, x, u, prm):
         # eq. (1): M x'' = Q i - c x' - k x - A p(x), with the 100 Hz current loop,
@@ -461,7 +467,7 @@ def make_peer(params):
                 # saturates and until the dead zone is crossed; map inversion eq. (13)
                 error = p_ref - p_meas
                 if sat_prev == 0.0 and x_meas > c["m_x_dz"]:
-                    pi_int += c["pi_ki"] * error * 5e-3
+                    pi_int += c["pi_ki"] * error * c["dt_pressure"]
                 pu = max(c["pi_kp"] * error + pi_int, 0.0)
                 a, b = c["m_a"], c["m_b"]
                 d = 2 * pu / (b + math.sqrt(b * b + 4 * a * pu)) if pu > 0 else 0.0
@@ -556,12 +562,13 @@ def peer_bench(repeat: int, kernel_x_rt: float, peer_cfg_x_rt: float) -> dict:
     import numpy as np
 
     from bbw.core.params import Params, with_overrides
+    from bbw.core.rates import POSITION_SUBSTEPS, PRESSURE_DT_S
     from bbw.core.simulation import Inputs, simulate
 
     params = with_overrides(Params(), {"controller.preset": "paper", "estimator.enabled": False})
     loop, plant, ctrl, controller_step, plant_update = make_peer(params)
     p200 = step_reference_2s()
-    n_pos = 5 * len(p200)
+    n_pos = POSITION_SUBSTEPS * len(p200)
     t = np.arange(n_pos) * 1e-3
     u = np.repeat(p200, 5) * 1e5  # zero-order hold of the 200 Hz reference, Pa
     x0 = np.zeros(loop.nstates)
@@ -596,7 +603,7 @@ def peer_bench(repeat: int, kernel_x_rt: float, peer_cfg_x_rt: float) -> dict:
     ours_cfg_s = _best(lambda: simulate(params, Inputs(p200)), 20)
 
     def at(p, t_s):
-        return float(p[int(round(t_s * 200)) - 1])
+        return float(p[int(round(t_s / PRESSURE_DT_S)) - 1])
 
     checks = []
     for t_s, label in ((1.2, "0->10 bar step, at 1.195 s"), (2.0, "10->5 bar step, at 1.995 s")):

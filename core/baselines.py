@@ -1,7 +1,7 @@
 """Design of the baseline strategies the paper argues against (its Section I).
 
 ``controller.strategy`` selects the architecture the kernel runs (see
-:data:`bbw.core.kernel.STRATEGY_CODES`):
+:data:`bbw.core.strategies.STRATEGIES`):
 
 ``adaptive-cascade``
     the paper's design: pressure loop (200 Hz) -> position target -> position loop
@@ -68,9 +68,9 @@ from functools import lru_cache
 import control
 import numpy as np
 
-from bbw.core.kernel import PRESSURE_DT_S
 from bbw.core.params import PlantParams
 from bbw.core.pressure_map import invert_map_m
+from bbw.core.rates import PRESSURE_DT_S
 
 __all__ = [
     "DirectPid",

@@ -1,32 +1,73 @@
 """The simulation kernel: plant, position loop, pressure loop, supervisor and estimator
 advanced together by a chunk of pressure-loop ticks.
 
-Rates: the plant is integrated at 10 kHz with a fixed step, the position loop runs at
-1 kHz, the pressure loop, the supervisor and the estimator at 200 Hz. The kernel is a
-pure function of the state it is handed: calling it once for N ticks or several times
-for chunks that add up to N gives the same telemetry, which is what live sessions and
-parameter changes mid-run are built on.
+Rates (:mod:`bbw.core.rates`): the plant is integrated at 10 kHz with a fixed step, the
+position loop runs at 1 kHz, the pressure loop, the supervisor and the estimator at
+200 Hz. The kernel is a pure function of the state it is handed: calling it once for N
+ticks or several times for chunks that add up to N gives the same telemetry, which is
+what live sessions and parameter changes mid-run are built on.
 
 Units are SI inside (m, m/s, A, Pa, s); the telemetry rows it writes use the units of
-:data:`bbw.core.telemetry.COLUMNS` (mm, bar, A, s).
+:data:`bbw.core.telemetry.COLUMNS` (mm, bar, A, s). The state vector and the
+configuration are laid out in :mod:`bbw.core.kernel_state`.
 
-``KernelConfig.strategy`` selects the architecture (:data:`STRATEGY_CODES`, designs in
-:mod:`bbw.core.baselines`): the adaptive cascade, or one of the baselines the paper argues
-against, branched inside the 200 Hz and 1 kHz loops. The cascade's path is untouched by
-the branches: the same operations in the same order, bit for bit.
+One tick of :func:`advance` is: the sensors (:func:`read_sensors`), the supervisor
+(:func:`supervisor_step`), the estimator (:func:`estimator_step`), the strategy's
+200 Hz step (:func:`bbw.core.strategy_steps.pressure_step`), then five position-loop
+ticks, each integrating the plant (:func:`_plant_substeps`), and the telemetry row
+(:func:`write_row`). ``KernelConfig.strategy`` selects the architecture
+(:data:`bbw.core.strategies.STRATEGIES`). The cascade's 1 kHz step (planner, play
+inverse, feed-forward, position PID) is written inside the position-tick loop: as a
+function of its own, inlined by numba or called, the kernel runs 10 to 40 % slower
+(the arrays it hands to the planner are reference-counted on every tick).
 """
 
 from __future__ import annotations
-
-from typing import NamedTuple
 
 import numpy as np
 from numba import njit
 
 from bbw.core.estimator import RLS_STATE_SIZE, rls_update
+from bbw.core.kernel_state import (
+    S_CORR,
+    S_CORR_INT,
+    S_DMEAN,
+    S_DPID_SAT,
+    S_DVAR,
+    S_EVENT,
+    S_I,
+    S_P,
+    S_PEXP,
+    S_PHI,
+    S_PID,
+    S_PLAN,
+    S_PLAY,
+    S_RLS,
+    S_SAT,
+    S_SUP,
+    S_TICK,
+    S_V,
+    S_X,
+    S_XH,
+    S_XH_MODEL,
+    S_XREF,
+    S_XTARGET,
+    S_XTARGET_PREV,
+    S_ZONE,
+    STATE_SIZE,
+    KernelConfig,
+)
 from bbw.core.planner import plan_step
 from bbw.core.position_loop import position_step
-from bbw.core.pressure_map import invert_map_m, static_pressure_pa
+from bbw.core.pressure_map import static_pressure_pa
+from bbw.core.rates import (
+    PLANT_DT_S,
+    PLANT_SUBSTEPS,
+    POSITION_DT_S,
+    POSITION_SUBSTEPS,
+    PRESSURE_DT_S,
+)
+from bbw.core.strategy_steps import direct_position_step, pressure_step
 from bbw.core.supervisor import (
     FAULT_MAP,
     FAULT_POSITION,
@@ -55,135 +96,35 @@ from bbw.core.supervisor import (
 from bbw.core.telemetry import COLUMN_INDEX, ZONE_DEAD, ZONE_OPERATIVE
 
 __all__ = [
-    "PLANT_SUBSTEPS",
-    "POSITION_SUBSTEPS",
-    "PRESSURE_DT_S",
     "STATE_SIZE",
-    "STRATEGY_CODES",
     "KernelConfig",
     "advance",
+    "estimator_step",
+    "read_sensors",
+    "supervisor_step",
+    "write_row",
 ]
 
-#: Pressure-loop tick, s (200 Hz).
-PRESSURE_DT_S = 5e-3
-#: Position-loop ticks per pressure-loop tick (1 kHz).
-POSITION_SUBSTEPS = 5
-#: Plant integration steps per position-loop tick (10 kHz).
-PLANT_SUBSTEPS = 10
-_DT_POS = PRESSURE_DT_S / POSITION_SUBSTEPS
 # Forgetting of the estimator's excitation statistics (memory ~ 50 ticks = 0.25 s).
 _EXCITATION_FORGETTING = 0.98
-_DT_PLANT = _DT_POS / PLANT_SUBSTEPS
-
-# Codes of controller.strategy in KernelConfig.strategy.
-STRATEGY_CASCADE = 0.0  # adaptive-cascade: the paper's design
-STRATEGY_DIRECT_PID = 1.0  # direct-pid, ref. [19]: pressure PID straight on the current
-STRATEGY_HYBRID = 2.0  # hybrid, refs. [18], [19]: position on the map, then pressure
-STRATEGY_NO_RETRACT = 3.0  # no-retract, ref. [17]: the cascade resting past the dead zone
-#: ``controller.strategy`` name -> code of :attr:`KernelConfig.strategy`.
-STRATEGY_CODES: dict[str, float] = {
-    "adaptive-cascade": STRATEGY_CASCADE,
-    "direct-pid": STRATEGY_DIRECT_PID,
-    "hybrid": STRATEGY_HYBRID,
-    "no-retract": STRATEGY_NO_RETRACT,
-}
-
-# Layout of the state vector (float64).
-S_X, S_V, S_I, S_P, S_XH = 0, 1, 2, 3, 4  # plant: m, m/s, A, Pa, m (map side of the play)
-S_TICK, S_ZONE, S_EVENT = 5, 6, 7  # pressure ticks done, FSM zone, last event index
-S_PLAN = 8  # 3 slots: planned x (m), v (m/s), a (m/s^2)
-S_PEXP = 11  # model-expected pressure, Pa
-S_CORR_INT, S_CORR = 12, 13  # pressure-loop integrator and output correction, Pa
-S_XTARGET = 14  # position target set by the pressure loop, m
-S_PID = 15  # 6 slots: position controller memory
-S_RLS = 21  # RLS_STATE_SIZE slots: b, a, R00, R01, R11
-S_PHI = S_RLS + RLS_STATE_SIZE  # 2 slots: lagged regressors d (mm), d^2 (mm^2)
-S_SAT = S_PHI + 2  # current saturated during the last pressure tick
-S_XREF = S_SAT + 1  # 2 slots: planned positions of the last two position ticks, m
-S_XTARGET_PREV = S_XREF + 2  # position target of the previous pressure tick, m
-S_LEAD, S_PREF_PREV = S_XTARGET_PREV + 1, S_XTARGET_PREV + 2  # lag-compensating lead, Pa
-S_DMEAN, S_DVAR = S_PREF_PREV + 1, S_PREF_PREV + 2  # running mean/variance of d, mm, mm^2
-S_PLAY = S_DVAR + 1  # play compensation offset of the position reference, m
-S_XH_MODEL = S_PLAY + 1  # map side of the model's play, driven by the measured position, m
-# baselines: direct PID integrator (A), filtered derivative (A), last error (Pa), output
-# (A) and its saturation flag; S_MODE: direct-pid running / hybrid in pressure control
-S_DPID_I = S_XH_MODEL + 1
-S_DPID_D, S_DPID_E = S_DPID_I + 1, S_DPID_I + 2
-S_DPID_U, S_DPID_SAT = S_DPID_I + 3, S_DPID_I + 4
-S_MODE = S_DPID_SAT + 1
-S_SUP = S_MODE + 1  # SUP_STATE_SIZE slots: the fault supervisor (bbw.core.supervisor)
-#: Length of the state vector.
-STATE_SIZE = S_SUP + SUP_STATE_SIZE
-# Telemetry columns written beyond the first fourteen.
+# Telemetry columns (numba reads them as constants).
+_C_T = COLUMN_INDEX["t_s"]
+_C_P_REF = COLUMN_INDEX["p_ref_bar"]
+_C_P = COLUMN_INDEX["p_bar"]
+_C_X_REF = COLUMN_INDEX["x_ref_mm"]
+_C_X = COLUMN_INDEX["x_mm"]
+_C_I_REF = COLUMN_INDEX["i_ref_a"]
+_C_I = COLUMN_INDEX["i_a"]
+_C_ZONE = COLUMN_INDEX["zone"]
+_C_A_HAT = COLUMN_INDEX["a_hat_bar_per_mm2"]
+_C_B_HAT = COLUMN_INDEX["b_hat_bar_per_mm"]
+_C_A_TRUE = COLUMN_INDEX["a_true_bar_per_mm2"]
+_C_B_TRUE = COLUMN_INDEX["b_true_bar_per_mm"]
+_C_EVENT = COLUMN_INDEX["event"]
+_C_SATURATED = COLUMN_INDEX["current_saturated"]
 _C_P_TRUE = COLUMN_INDEX["p_true_bar"]
 _C_RESIDUAL = COLUMN_INDEX["force_residual_bar"]
 _C_FAULT = COLUMN_INDEX["fault"]
-
-
-class KernelConfig(NamedTuple):
-    """Numbers the kernel needs, derived from :class:`bbw.core.params.Params` (SI units).
-
-    Fields prefixed ``m_`` belong to the controller's model of the plant; the others
-    are the plant's truth.
-    """
-
-    mass_kg: float
-    force_per_amp_n_per_a: float
-    damping_n_s_per_m: float
-    spring_n_per_m: float
-    area_m2: float
-    x_dz_m: float
-    stroke_m: float
-    hysteresis_m: float
-    lag_alpha: float  # 1 - exp(-dt_plant / T_i)
-    current_alpha: float  # 1 - exp(-dt_plant * w_i)
-    current_limit_a: float  # the drive's limit (the kernel takes it per tick, for faults)
-    p_quantum_pa: float
-    x_quantum_m: float
-    m_mass_kg: float
-    m_force_per_amp_n_per_a: float
-    m_damping_n_s_per_m: float
-    m_spring_n_per_m: float
-    m_area_m2: float
-    m_x_dz_m: float
-    m_lag_alpha: float  # 1 - exp(-dt_position / T_i*)
-    m_current_limit_a: float
-    m_hysteresis_m: float
-    play_rate: float  # how fast the play compensation follows the plan (1)
-    tuned: float  # 1.0 for the tuned preset, 0.0 for the paper's
-    pi_kp: float  # paper PI: k_p T_i* (1)
-    pi_ki: float  # paper PI: k_p (1/s)
-    corr_kp: float  # tuned correction PI, proportional (1)
-    corr_ki: float  # tuned correction PI, integral (1/s)
-    corr_handover: float  # factor on the correction integrator per estimator update
-    lead_alpha: float  # exp(-dt_pressure / T_f) of the request's lead filter
-    lead_gain: float  # (T_i* / dt_pressure) (1 - lead_alpha)
-    lead_max_pa: float
-    planning_force_n: float
-    approach_time_s: float
-    p_on_pa: float
-    p_off_pa: float
-    est_enabled: float
-    est_information0: float  # information the estimator restarts from on a map change
-    est_mu: float
-    est_floor: float
-    est_deadband_bar: float
-    est_min_p_bar: float
-    est_min_spread_mm2: float  # variance of d below which the estimator holds
-    est_b_min: float
-    est_b_max: float
-    est_a_min: float
-    est_a_max: float
-    open_loop: float  # 1.0: the current reference comes from the input, not the loops
-    strategy: float  # one of STRATEGY_CODES
-    dpid_kp: float  # direct PID: proportional gain, A/Pa
-    dpid_ki_dt: float  # direct PID: integral gain times the tick, A/Pa
-    dpid_kd_gain: float  # direct PID: k_d / (T_F + dt), A/Pa
-    dpid_alpha: float  # direct PID: T_F / (T_F + dt) of the derivative filter
-    hyb_switch_fraction: float  # hybrid: pressure control once p > this fraction of p_ref
-    hyb_switch_min_pa: float  # hybrid: ... and p > this
-    hyb_release_pa: float  # hybrid: position control again once p_ref < this
-    rest_position_m: float  # position target in DEAD ZONE (0: retracted; no-retract: > x_dz)
 
 
 @njit(cache=True)
@@ -226,8 +167,8 @@ def _plant_substeps(
             - cfg.spring_n_per_m * x
             - cfg.area_m2 * p
         )
-        v += force * inv_mass * _DT_PLANT
-        x += v * _DT_PLANT
+        v += force * inv_mass * PLANT_DT_S
+        x += v * PLANT_DT_S
         if x < 0.0:
             x = 0.0
             v = max(v, 0.0)
@@ -241,8 +182,26 @@ def _plant_substeps(
     state[S_XH] = xh
 
 
-@njit(cache=True)
-def _supervise(state: np.ndarray, cfg: KernelConfig, p_ref_pa: float) -> float:
+@njit(cache=True, inline="always")
+def read_sensors(
+    state: np.ndarray,
+    cfg: KernelConfig,
+    sup: np.ndarray,
+    scfg: SupervisorConfig,
+    noise_x_m: float,
+    noise_p_pa: float,
+    p_offset_pa: float,
+    p_stuck: float,
+) -> tuple[float, float]:
+    """The position and pressure readings the controller accepts, ``(x_m, p_pa)``:
+    quantised, with noise and injected errors, checked by the supervisor."""
+    x_m = check_position(sup, scfg, _quantise(state[S_X] + noise_x_m, cfg.x_quantum_m))
+    p_raw = read_pressure(sup, state[S_P], noise_p_pa, p_offset_pa, p_stuck, cfg.p_quantum_pa)
+    return x_m, check_pressure(sup, scfg, p_raw, x_m, cfg.m_x_dz_m)
+
+
+@njit(cache=True, inline="always")
+def _zone_step(state: np.ndarray, cfg: KernelConfig, p_ref_pa: float) -> float:
     """The finite-state machine of Fig. 8; returns the zone after this tick."""
     zone = state[S_ZONE]
     if zone == ZONE_DEAD and p_ref_pa > cfg.p_on_pa:
@@ -257,132 +216,141 @@ def _supervise(state: np.ndarray, cfg: KernelConfig, p_ref_pa: float) -> float:
 
 
 @njit(cache=True)
-def _pressure_loop(
-    state: np.ndarray,
-    cfg: KernelConfig,
-    p_ref_pa: float,
-    p_meas_pa: float,
-    x_meas_m: float,
-    a_si: float,
-    b_si: float,
-) -> float:
-    """Outer loop at 200 Hz: the position target, m. Integrators freeze on saturation."""
-    # integrators hold while the current saturates and until the dead zone is crossed
-    # (Section VI: the pressure loop acts once the piston is past the reservoir holes)
-    frozen = state[S_SAT] > 0.0 or x_meas_m <= cfg.m_x_dz_m
-    if cfg.tuned > 0.0:
-        # Model-following correction: the error is the measured pressure against what
-        # the model expects from the planned trajectory, not against the request.
-        error = state[S_PEXP] - state[S_CORR] - p_meas_pa
-        if not frozen:
-            state[S_CORR_INT] += cfg.corr_ki * error * PRESSURE_DT_S
-        corr = cfg.corr_kp * error + state[S_CORR_INT]
-        corr = max(corr, -p_ref_pa)
-        state[S_CORR] = corr
-        # Lead (1 + T_i* s) / (1 + T_f s) on the request cancels the hydraulic lag for
-        # small signals; bounded so that it cannot push a large step further.
-        lead = cfg.lead_alpha * state[S_LEAD] + cfg.lead_gain * (p_ref_pa - state[S_PREF_PREV])
-        lead = min(max(lead, -cfg.lead_max_pa), cfg.lead_max_pa)
-        state[S_LEAD] = lead
-        u = p_ref_pa + corr + lead
-    else:
-        error = p_ref_pa - p_meas_pa
-        if not frozen:
-            state[S_CORR_INT] += cfg.pi_ki * error * PRESSURE_DT_S
-        u = max(cfg.pi_kp * error + state[S_CORR_INT], 0.0)
-        state[S_CORR] = u - p_ref_pa
-    state[S_PREF_PREV] = p_ref_pa
-    return cfg.m_x_dz_m + invert_map_m(u, a_si, b_si)
-
-
-@njit(cache=True)
-def _direct_pid(
-    state: np.ndarray, cfg: KernelConfig, p_ref_pa: float, p_meas_pa: float, x_meas_m: float
-) -> float:
-    """Direct PID (ref. [19]) at 200 Hz: the current reference, A.
-
-    Parallel form on the pressure error with a filtered derivative; the integrator
-    holds while the piston is in the dead zone and, conditionally, on saturation (the
-    same anti-windup as the cascade's pressure loop). Switched on bumplessly: no
-    derivative kick from the DEAD -> OPERATIVE transition itself.
-    """
-    error = p_ref_pa - p_meas_pa
-    if state[S_MODE] == 0.0:
-        state[S_MODE] = 1.0
-        state[S_DPID_E] = error
-    deriv = cfg.dpid_alpha * state[S_DPID_D] + cfg.dpid_kd_gain * (error - state[S_DPID_E])
-    state[S_DPID_D] = deriv
-    state[S_DPID_E] = error
-    integral = state[S_DPID_I]
-    increment = 0.0 if x_meas_m <= cfg.m_x_dz_m else cfg.dpid_ki_dt * error
-    u = cfg.dpid_kp * error + integral + increment + deriv
-    limit = cfg.m_current_limit_a
-    saturated = 0.0
-    if u > limit:
-        saturated = 1.0
-        if increment > 0.0:
-            increment = 0.0
-        u = limit
-    elif u < -limit:
-        saturated = 1.0
-        if increment < 0.0:
-            increment = 0.0
-        u = -limit
-    state[S_DPID_I] = integral + increment
-    state[S_DPID_SAT] = saturated
-    return u
-
-
-@njit(cache=True)
-def _hybrid(
-    state: np.ndarray,
-    cfg: KernelConfig,
-    p_ref_pa: float,
-    p_meas_pa: float,
-    x_meas_m: float,
-    a_si: float,
-    b_si: float,
-) -> float:
-    """Hybrid position/pressure switching (refs. [18], [19]) at 200 Hz: the position
-    target, m. Position control on the model map until the pressure passes the switch
-    threshold, then the cascade's pressure loop, started bumplessly (up to one
-    integrator increment); position control again once the request falls below the
-    release threshold."""
-    if state[S_MODE] == 0.0:
-        threshold = max(cfg.hyb_switch_fraction * p_ref_pa, cfg.hyb_switch_min_pa)
-        if p_meas_pa > threshold and p_ref_pa >= cfg.hyb_release_pa:
-            state[S_MODE] = 1.0
-            if cfg.tuned > 0.0:
-                state[S_CORR_INT] = -cfg.corr_kp * (state[S_PEXP] - p_meas_pa)
-            else:
-                state[S_CORR_INT] = p_ref_pa - cfg.pi_kp * (p_ref_pa - p_meas_pa)
-    elif p_ref_pa < cfg.hyb_release_pa:
-        state[S_MODE] = 0.0
-    if state[S_MODE] > 0.0:
-        return _pressure_loop(state, cfg, p_ref_pa, p_meas_pa, x_meas_m, a_si, b_si)
-    return _position_on_map(state, cfg, p_ref_pa, a_si, b_si)
-
-
-@njit(cache=True)
-def _position_on_map(
-    state: np.ndarray, cfg: KernelConfig, p_ref_pa: float, a_si: float, b_si: float
-) -> float:
-    """Position control on the map estimate: the target where the map gives ``p_ref``,
-    m; the pressure correction rests (hybrid's first phase, the pressure-fault mode)."""
-    state[S_CORR_INT] = 0.0
-    state[S_CORR] = 0.0
-    state[S_LEAD] = 0.0
-    state[S_PREF_PREV] = p_ref_pa
-    return cfg.m_x_dz_m + invert_map_m(p_ref_pa, a_si, b_si)
-
-
-@njit(cache=True)
 def _forget_information(rls: np.ndarray, information0: float) -> None:
     """Restart the estimator's information matrix at ``information0 * I``: it then
     re-learns the map at the rate of a fresh start."""
     rls[2] = information0
     rls[3] = 0.0
     rls[4] = information0
+
+
+@njit(cache=True, inline="always")
+def supervisor_step(
+    state: np.ndarray,
+    rls: np.ndarray,
+    sup: np.ndarray,
+    cfg: KernelConfig,
+    scfg: SupervisorConfig,
+    p_ref_raw_pa: float,
+    x_meas_m: float,
+    p_meas_pa: float,
+) -> tuple[float, float, int]:
+    """The supervisor at 200 Hz, after the sensor checks: ``(p_ref_pa, zone, faults)``.
+
+    Checks the lever request, advances the FSM (Fig. 8), checks the map against the
+    reading, updates the fault mask and applies the fallbacks on the estimates: those
+    of the last calm window on a new sensor fault, a quick re-learning on a map change
+    (and, at the release after one, the estimates from before it if they fit better).
+    ``rls`` and ``sup`` are the estimator's and the supervisor's slots of ``state``.
+    """
+    p_ref = check_reference(sup, scfg, p_ref_raw_pa)
+    was_operative = state[S_ZONE] == ZONE_OPERATIVE
+    zone = _zone_step(state, cfg, p_ref)
+    operative = zone == ZONE_OPERATIVE
+    if was_operative and not operative and release_map_change(sup, rls):
+        _forget_information(rls, cfg.est_information0)
+    p_map = (rls[0] * state[S_PHI] + rls[1] * state[S_PHI + 1]) * 1e5
+    check_consistency(sup, scfg, p_meas_pa, p_map, operative and x_meas_m > cfg.m_x_dz_m)
+    new_faults = update_faults(sup, scfg)
+    faults = int(sup[SUP_FAULT])
+    if new_faults & (FAULT_PRESSURE | FAULT_POSITION):
+        # fall back on the estimates of the last calm window, before the detection
+        rls[0] = sup[SUP_GOOD]
+        rls[1] = sup[SUP_GOOD + 1]
+    if new_faults & FAULT_MAP:
+        # a map change beyond what the estimator follows: let it re-learn quickly
+        note_map_change(sup)
+        _forget_information(rls, cfg.est_information0)
+    if not operative:
+        sup[SUP_ILIM] = cfg.m_current_limit_a
+    return p_ref, zone, faults
+
+
+@njit(cache=True, inline="always")
+def estimator_step(
+    state: np.ndarray,
+    rls: np.ndarray,
+    cfg: KernelConfig,
+    active: bool,
+    p_meas_pa: float,
+    x_meas_m: float,
+) -> None:
+    """The map estimator at 200 Hz, while ``active`` (operative, sensors plausible).
+
+    Adapts only above ``est_min_p_bar``, past the dead zone and while the travel has
+    recently spread enough to tell a from b (a sweep around one point leaves them
+    collinear); the adapted map then takes over part of the correction integrator.
+    ``rls`` is the estimator's slots of ``state``.
+    """
+    if (
+        active
+        and cfg.est_enabled > 0.0
+        and p_meas_pa * 1e-5 > cfg.est_min_p_bar
+        and x_meas_m > cfg.m_x_dz_m
+    ):
+        # excitation test
+        d_mm = state[S_PHI]
+        dev = d_mm - state[S_DMEAN]
+        state[S_DMEAN] += (1.0 - _EXCITATION_FORGETTING) * dev
+        state[S_DVAR] = _EXCITATION_FORGETTING * (
+            state[S_DVAR] + (1.0 - _EXCITATION_FORGETTING) * dev * dev
+        )
+        if state[S_DVAR] >= cfg.est_min_spread_mm2:
+            rls_update(
+                rls, state[S_PHI], state[S_PHI + 1], p_meas_pa * 1e-5, cfg.est_mu,
+                cfg.est_floor, cfg.est_deadband_bar, cfg.est_b_min, cfg.est_b_max,
+                cfg.est_a_min, cfg.est_a_max,
+            )
+            # the adapted map takes over what the correction integrator had learnt
+            state[S_CORR_INT] *= cfg.corr_handover
+
+
+@njit(cache=True, inline="always")
+def _track_regressors(state: np.ndarray, cfg: KernelConfig, x_meas_m: float) -> None:
+    """The estimator's regressors d, d^2 through the model's play and hydraulic lag."""
+    if x_meas_m > state[S_XH_MODEL] + cfg.m_hysteresis_m:
+        state[S_XH_MODEL] = x_meas_m - cfg.m_hysteresis_m
+    elif x_meas_m < state[S_XH_MODEL] - cfg.m_hysteresis_m:
+        state[S_XH_MODEL] = x_meas_m + cfg.m_hysteresis_m
+    d_mm = max(state[S_XH_MODEL] - cfg.m_x_dz_m, 0.0) * 1e3
+    state[S_PHI] += (d_mm - state[S_PHI]) * cfg.m_lag_alpha
+    state[S_PHI + 1] += (d_mm * d_mm - state[S_PHI + 1]) * cfg.m_lag_alpha
+
+
+@njit(cache=True, inline="always")
+def write_row(
+    row: np.ndarray,
+    state: np.ndarray,
+    p_ref_pa: float,
+    p_meas_pa: float,
+    x_ref_m: float,
+    x_meas_m: float,
+    i_ref_a: float,
+    i_meas_a: float,
+    zone: float,
+    a_true_pa_per_m2: float,
+    b_true_pa_per_m: float,
+    p_true_pa: float,
+    faults: int,
+) -> None:
+    """The telemetry row of a tick, in the units of :data:`bbw.core.telemetry.COLUMNS`."""
+    row[_C_T] = state[S_TICK] * PRESSURE_DT_S
+    row[_C_P_REF] = p_ref_pa * 1e-5
+    row[_C_P] = p_meas_pa * 1e-5
+    row[_C_X_REF] = x_ref_m * 1e3
+    row[_C_X] = x_meas_m * 1e3
+    row[_C_I_REF] = i_ref_a
+    row[_C_I] = i_meas_a
+    row[_C_ZONE] = zone
+    row[_C_A_HAT] = state[S_RLS + 1]
+    row[_C_B_HAT] = state[S_RLS]
+    row[_C_A_TRUE] = a_true_pa_per_m2 * 1e-11
+    row[_C_B_TRUE] = b_true_pa_per_m * 1e-8
+    row[_C_EVENT] = state[S_EVENT] if zone == ZONE_OPERATIVE else -1.0
+    row[_C_SATURATED] = state[S_SAT]
+    row[_C_P_TRUE] = p_true_pa * 1e-5
+    row[_C_RESIDUAL] = (state[S_SUP + SUP_OBS + 4] - state[S_SUP + SUP_PFORCE]) * 1e-5
+    row[_C_FAULT] = faults
 
 
 @njit(cache=True)
@@ -439,97 +407,27 @@ def advance(
     rls = state[S_RLS : S_RLS + RLS_STATE_SIZE]
     sup = state[S_SUP : S_SUP + SUP_STATE_SIZE]
     for k in range(n):
-        p_ref = check_reference(sup, scfg, p_ref_pa[k])
         p_true0 = state[S_P]
         i_meas = state[S_I]
-        x_meas0 = check_position(
-            sup, scfg, _quantise(state[S_X] + noise_x_m[k * POSITION_SUBSTEPS], cfg.x_quantum_m)
+        x_meas0, p_meas = read_sensors(
+            state, cfg, sup, scfg, noise_x_m[k * POSITION_SUBSTEPS], noise_p_pa[k],
+            p_offset_pa[k], p_stuck[k],
         )
-        p_raw = read_pressure(
-            sup, state[S_P], noise_p_pa[k], p_offset_pa[k], p_stuck[k], cfg.p_quantum_pa
+        p_ref, zone, faults = supervisor_step(
+            state, rls, sup, cfg, scfg, p_ref_pa[k], x_meas0, p_meas
         )
-        p_meas = check_pressure(sup, scfg, p_raw, x_meas0, cfg.m_x_dz_m)
-        was_operative = state[S_ZONE] == ZONE_OPERATIVE
-        zone = _supervise(state, cfg, p_ref)
         operative = zone == ZONE_OPERATIVE
-        if was_operative and not operative and release_map_change(sup, rls):
-            _forget_information(rls, cfg.est_information0)
-        p_map = (rls[0] * state[S_PHI] + rls[1] * state[S_PHI + 1]) * 1e5
-        check_consistency(sup, scfg, p_meas, p_map, operative and x_meas0 > cfg.m_x_dz_m)
-        new_faults = update_faults(sup, scfg)
-        faults = int(sup[SUP_FAULT])
-        if new_faults & (FAULT_PRESSURE | FAULT_POSITION):
-            # fall back on the estimates of the last calm window, before the detection
-            rls[0] = sup[SUP_GOOD]
-            rls[1] = sup[SUP_GOOD + 1]
-        if new_faults & FAULT_MAP:
-            # a map change beyond what the estimator follows: let it re-learn quickly
-            note_map_change(sup)
-            _forget_information(rls, cfg.est_information0)
         sensors_ok = (faults & (FAULT_PRESSURE | FAULT_POSITION)) == 0
-        if not operative:
-            sup[SUP_ILIM] = cfg.m_current_limit_a
         limit = min(cfg.m_current_limit_a, sup[SUP_ILIM])
         drive = min(cfg.planning_force_n, 0.9 * limit * cfg.m_force_per_amp_n_per_a)
-        if (
-            operative
-            and sensors_ok
-            and cfg.est_enabled > 0.0
-            and p_meas * 1e-5 > cfg.est_min_p_bar
-            and x_meas0 > cfg.m_x_dz_m
-        ):
-            # excitation test: adapt only while the travel has recently spread enough
-            # to tell a from b (a sweep around one point leaves them collinear)
-            d_mm = state[S_PHI]
-            dev = d_mm - state[S_DMEAN]
-            state[S_DMEAN] += (1.0 - _EXCITATION_FORGETTING) * dev
-            state[S_DVAR] = _EXCITATION_FORGETTING * (
-                state[S_DVAR] + (1.0 - _EXCITATION_FORGETTING) * dev * dev
-            )
-        if (
-            operative
-            and sensors_ok
-            and cfg.est_enabled > 0.0
-            and p_meas * 1e-5 > cfg.est_min_p_bar
-            and x_meas0 > cfg.m_x_dz_m
-            and state[S_DVAR] >= cfg.est_min_spread_mm2
-        ):
-            rls_update(
-                rls, state[S_PHI], state[S_PHI + 1], p_meas * 1e-5, cfg.est_mu, cfg.est_floor,
-                cfg.est_deadband_bar, cfg.est_b_min, cfg.est_b_max, cfg.est_a_min, cfg.est_a_max,
-            )
-            # the adapted map takes over what the correction integrator had learnt
-            state[S_CORR_INT] *= cfg.corr_handover
+        estimator_step(state, rls, cfg, operative and sensors_ok, p_meas, x_meas0)
         track_good_estimates(sup, rls[0], rls[1])
         b_si = rls[0] * 1e8
         a_si = rls[1] * 1e11
-        pressure_fault = (faults & FAULT_PRESSURE) != 0
-        direct = operative and cfg.strategy == STRATEGY_DIRECT_PID and not pressure_fault
-        if direct:
-            # no position loop in the pressure path: the PID drives the current and the
-            # position loop idles on the piston, ready to retract it at release
-            state[S_DPID_U] = _direct_pid(state, cfg, p_ref, p_meas, x_meas0)
-            state[S_XTARGET] = x_meas0
-        elif operative and pressure_fault:
-            # no trusted pressure: position control on the last good map
-            state[S_MODE] = 0.0
-            state[S_XTARGET] = _position_on_map(state, cfg, p_ref, a_si, b_si)
-        elif operative and cfg.strategy == STRATEGY_HYBRID:
-            state[S_XTARGET] = _hybrid(state, cfg, p_ref, p_meas, x_meas0, a_si, b_si)
-        elif operative:
-            state[S_XTARGET] = _pressure_loop(state, cfg, p_ref, p_meas, x_meas0, a_si, b_si)
-        else:
-            state[S_XTARGET] = 0.0
-            state[S_CORR_INT] = 0.0
-            state[S_CORR] = 0.0
-            if cfg.strategy != STRATEGY_CASCADE:
-                # no-retract rests past the reservoir holes; the others at 0 (retracted)
-                state[S_XTARGET] = cfg.rest_position_m
-                state[S_MODE] = 0.0
-                state[S_DPID_I] = 0.0
-                state[S_DPID_D] = 0.0
-                state[S_DPID_U] = 0.0
-                state[S_DPID_SAT] = 0.0
+        direct = pressure_step(
+            state, cfg, operative, (faults & FAULT_PRESSURE) != 0, p_ref, p_meas, x_meas0,
+            a_si, b_si,
+        )
         target_prev = state[S_XTARGET_PREV]
         target_step = state[S_XTARGET] - target_prev
         state[S_XTARGET_PREV] = state[S_XTARGET]
@@ -541,38 +439,18 @@ def advance(
                 x_meas = x_meas0
                 p_sample = p_meas
             else:
-                x_meas = check_position(sup, scfg, _quantise(
-                    state[S_X] + noise_x_m[k * POSITION_SUBSTEPS + j], cfg.x_quantum_m
-                ))
-                p_sample = check_pressure(sup, scfg, read_pressure(
-                    sup, state[S_P], noise_p_pa[k], p_offset_pa[k], p_stuck[k], cfg.p_quantum_pa
-                ), x_meas, cfg.m_x_dz_m)
+                x_meas, p_sample = read_sensors(
+                    state, cfg, sup, scfg, noise_x_m[k * POSITION_SUBSTEPS + j], noise_p_pa[k],
+                    p_offset_pa[k], p_stuck[k],
+                )
             observe_force(
                 sup, scfg, x_meas, cfg.m_force_per_amp_n_per_a * state[S_I], p_sample,
                 cfg.m_mass_kg, cfg.m_damping_n_s_per_m, cfg.m_spring_n_per_m, cfg.m_area_m2,
-                _DT_POS,
+                POSITION_DT_S,
             )
-            # the estimator's regressors use the map side of the model's play
-            if x_meas > state[S_XH_MODEL] + cfg.m_hysteresis_m:
-                state[S_XH_MODEL] = x_meas - cfg.m_hysteresis_m
-            elif x_meas < state[S_XH_MODEL] - cfg.m_hysteresis_m:
-                state[S_XH_MODEL] = x_meas + cfg.m_hysteresis_m
-            d_mm = max(state[S_XH_MODEL] - cfg.m_x_dz_m, 0.0) * 1e3
-            state[S_PHI] += (d_mm - state[S_PHI]) * cfg.m_lag_alpha
-            state[S_PHI + 1] += (d_mm * d_mm - state[S_PHI + 1]) * cfg.m_lag_alpha
+            _track_regressors(state, cfg, x_meas)
             if direct:
-                # the position loop idles: plan and memory follow the piston so that
-                # the retraction at release starts from where the piston is
-                plan[0] = x_meas
-                plan[1] = 0.0
-                plan[2] = 0.0
-                state[S_XREF] = x_meas
-                state[S_XREF + 1] = x_meas
-                state[S_PLAY] = 0.0
-                state[S_PEXP] = p_meas
-                pid_mem[:] = 0.0
-                x_ref = x_meas
-                i_ref = state[S_DPID_U]
+                x_ref, i_ref = direct_position_step(state, plan, pid_mem, x_meas, p_meas)
             else:
                 # first-order hold of the 200 Hz target over the position ticks
                 target = target_prev + target_step * (j + 1) / POSITION_SUBSTEPS
@@ -594,7 +472,7 @@ def advance(
                     load = cfg.m_spring_n_per_m * plan[0] + cfg.m_area_m2 * state[S_PEXP]
                     plan_step(
                         plan, target, drive, cfg.m_mass_kg, cfg.m_damping_n_s_per_m, load,
-                        cfg.approach_time_s, _DT_POS,
+                        cfg.approach_time_s, POSITION_DT_S,
                     )
                     i_ff = (
                         cfg.m_mass_kg * plan[2]
@@ -625,24 +503,10 @@ def advance(
             )
             check_current(sup, scfg, i_ref, state[S_I])
         state[S_SAT] = saturated if cfg.open_loop == 0.0 else 0.0
-        row = out[k]
-        row[0] = state[S_TICK] * PRESSURE_DT_S
-        row[1] = p_ref * 1e-5
-        row[2] = p_meas * 1e-5
-        row[3] = x_ref0 * 1e3
-        row[4] = x_meas0 * 1e3
-        row[5] = i_ref0
-        row[6] = i_meas
-        row[7] = zone
-        row[8] = rls[1]
-        row[9] = rls[0]
-        row[10] = a_true_pa_per_m2[k] * 1e-11
-        row[11] = b_true_pa_per_m[k] * 1e-8
-        row[12] = state[S_EVENT] if operative else -1.0
-        row[13] = state[S_SAT]
-        row[_C_P_TRUE] = p_true0 * 1e-5
-        row[_C_RESIDUAL] = (sup[SUP_OBS + 4] - sup[SUP_PFORCE]) * 1e-5
-        row[_C_FAULT] = faults
+        write_row(
+            out[k], state, p_ref, p_meas, x_ref0, x_meas0, i_ref0, i_meas, zone,
+            a_true_pa_per_m2[k], b_true_pa_per_m[k], p_true0, faults,
+        )
         state[S_TICK] += 1.0
         # flush decaying lags to zero before they turn subnormal (10x slower arithmetic)
         for m in range(state.shape[0]):

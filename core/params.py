@@ -16,6 +16,8 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from bbw.core.errors import ParameterError
+from bbw.core.fault_injection import FAULT_KIND_NAMES
+from bbw.core.strategies import STRATEGY_NAMES
 
 __all__ = [
     "ControllerParams",
@@ -104,7 +106,7 @@ class ControllerParams:
     preset: str = _choice("tuned", ("tuned", "paper"), "controller design")
     strategy: str = _choice(
         "adaptive-cascade",
-        ("adaptive-cascade", "direct-pid", "hybrid", "no-retract"),
+        STRATEGY_NAMES,
         "control architecture (the paper's, or a baseline it argues against)",
     )
     model: PlantParams = field(default_factory=PlantParams)
@@ -234,19 +236,9 @@ class SupervisorParams:
     hold_s: float = _num(0.1, 0.005, 10.0, "s", "a fault stays active this long after its evidence")
 
 
-#: Values of ``fault.kind``: the faults the simulation can inject.
-FAULT_KINDS: tuple[str, ...] = (
-    "none",
-    "pressure-stuck",
-    "pressure-dropout",
-    "pressure-spike",
-    "pressure-drift",
-    "position-noise",
-    "position-offset",
-    "current-limit",
-    "lever-glitch",
-    "map-jump",
-)
+#: Values of ``fault.kind``: the faults the simulation can inject
+#: (:data:`bbw.core.fault_injection.FAULT_KINDS`).
+FAULT_KINDS: tuple[str, ...] = FAULT_KIND_NAMES
 
 
 @dataclass(frozen=True)

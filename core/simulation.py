@@ -17,20 +17,18 @@ from bbw.core.baselines import design_direct_pid, preload_travel_m
 from bbw.core.errors import ParameterError, SimulationError
 from bbw.core.estimator import rls_init
 from bbw.core.fault_injection import inject
-from bbw.core.kernel import (
-    PLANT_SUBSTEPS,
-    POSITION_SUBSTEPS,
-    PRESSURE_DT_S,
-    S_EVENT,
-    S_RLS,
-    S_SUP,
-    STATE_SIZE,
-    STRATEGY_CODES,
-    KernelConfig,
-    advance,
-)
+from bbw.core.kernel import advance
+from bbw.core.kernel_state import S_EVENT, S_RLS, S_SUP, STATE_SIZE, KernelConfig
 from bbw.core.params import Params
 from bbw.core.position_loop import design_position_controller
+from bbw.core.rates import (
+    PLANT_DT_S,
+    POSITION_DT_S,
+    POSITION_SUBSTEPS,
+    PRESSURE_DT_S,
+    PRESSURE_RATE_HZ,
+)
+from bbw.core.strategies import STRATEGY_CODES, strategy_named
 from bbw.core.supervisor import SUP_STATE_SIZE, SupervisorConfig, initial_supervisor_state
 from bbw.core.telemetry import COLUMN_INDEX, COLUMNS, ZONE_DEAD, Telemetry
 
@@ -42,9 +40,6 @@ __all__ = [
     "simulate",
     "supervisor_config",
 ]
-
-#: Rate of the pressure loop and of the telemetry, Hz.
-PRESSURE_RATE_HZ = 1.0 / PRESSURE_DT_S
 
 # Initial information of the estimator (bar, mm units): little trust in the model map.
 _RLS_INFORMATION0 = 0.01
@@ -106,8 +101,9 @@ class Inputs:
 def kernel_config(params: Params) -> tuple[KernelConfig, np.ndarray]:
     """Derive the kernel's configuration and the position controller's coefficients.
 
-    ``direct-pid`` and ``hybrid`` run without the map estimator (the designs of refs.
-    [18], [19] do not adapt); ``no-retract`` is the adaptive cascade with its rest
+    The map estimator runs under the strategies that have it
+    (:attr:`bbw.core.strategies.Strategy.estimator`: ``direct-pid`` and ``hybrid``, the
+    designs of refs. [18], [19], do not adapt); ``no-retract`` is the adaptive cascade with its rest
     position at ``x_dz`` plus the model-map travel of ``no_retract_preload_bar``.
     """
     plant, ctrl, est = params.plant, params.controller, params.estimator
@@ -134,8 +130,8 @@ def kernel_config(params: Params) -> tuple[KernelConfig, np.ndarray]:
         rest_position_m = model.x_dz_mm * 1e-3 + preload_travel_m(
             model, ctrl.no_retract_preload_bar
         )
-    dt_plant = PRESSURE_DT_S / (POSITION_SUBSTEPS * PLANT_SUBSTEPS)
-    dt_pos = PRESSURE_DT_S / POSITION_SUBSTEPS
+    dt_plant = PLANT_DT_S
+    dt_pos = POSITION_DT_S
     pid = design_position_controller(model, crossover_hz=ctrl.position_crossover_hz)
     k_p = 2 * math.pi * ctrl.pressure_bandwidth_hz
     k_c = 2 * math.pi * ctrl.correction_bandwidth_hz
@@ -178,7 +174,7 @@ def kernel_config(params: Params) -> tuple[KernelConfig, np.ndarray]:
         approach_time_s=ctrl.approach_time_s,
         p_on_pa=ctrl.p_on_bar * 1e5,
         p_off_pa=0.5 * ctrl.p_on_bar * 1e5,
-        est_enabled=1.0 if est.enabled and strategy not in ("direct-pid", "hybrid") else 0.0,
+        est_enabled=1.0 if est.enabled and strategy_named(strategy).estimator else 0.0,
         est_information0=_RLS_INFORMATION0,
         est_mu=est.forgetting,
         est_floor=_RLS_INFORMATION_FLOOR,

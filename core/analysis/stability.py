@@ -41,6 +41,8 @@ from scipy import linalg, optimize
 from bbw.core.errors import CoreError
 from bbw.core.params import Params, PlantParams
 from bbw.core.position_loop import PositionController, design_position_controller
+from bbw.core.rates import POSITION_SUBSTEPS as _POSITION_TICKS
+from bbw.core.rates import PRESSURE_DT_S
 
 __all__ = [
     "DEFAULT_SECTOR", "Certificate", "MonteCarloResult", "MonteCarloRun", "StabilityError",
@@ -52,9 +54,6 @@ __all__ = [
 
 #: Proposition 1's range of the mismatch factors.
 DEFAULT_SECTOR = (0.25, 4.0)
-#: Pressure-loop sample time, s (200 Hz).
-PRESSURE_DT_S = 5e-3
-_POSITION_TICKS = 5  # position-loop ticks per pressure-loop tick
 #: Pressures of the working points of the sampled-data check, bar.
 _SAMPLED_PRESSURES_BAR = (0.5, 2.0, 5.0, 10.0, 20.0, 40.0)
 

@@ -36,6 +36,7 @@ import numpy as np
 
 from bbw.core.errors import CoreError, ParameterError
 from bbw.core.params import Params, with_overrides
+from bbw.core.strategies import STRATEGY_NAMES
 from bbw.core.telemetry import Telemetry
 from bbw.sessions.cli import common as bbw_cli
 from bbw.sessions.errors import SessionsError
@@ -45,8 +46,9 @@ from bbw.sessions.scenarios import UnknownScenarioError, get_scenario
 
 __all__ = ["STRATEGIES", "add_parser", "cmd_compare", "compare", "compare_table", "rest_kpis"]
 
-#: The strategies compared, in table order (the paper's first).
-STRATEGIES: tuple[str, ...] = ("adaptive-cascade", "direct-pid", "hybrid", "no-retract")
+#: The strategies compared, in the order of :data:`bbw.core.strategies.STRATEGIES`
+#: (the paper's first).
+STRATEGIES: tuple[str, ...] = STRATEGY_NAMES
 
 # (key, header, unit) of the table columns after the strategy name.
 _COLUMNS: tuple[tuple[str, str, str], ...] = (

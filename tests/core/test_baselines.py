@@ -34,13 +34,15 @@ import pytest
 
 from bbw.core.baselines import design_direct_pid, preload_travel_m, pressure_plant
 from bbw.core.errors import ParameterError
-from bbw.core.kernel import S_DPID_I, S_MODE, STATE_SIZE, _direct_pid
+from bbw.core.kernel_state import S_DPID_I, S_MODE, STATE_SIZE
 from bbw.core.params import Params, with_overrides
 from bbw.core.simulation import Inputs, kernel_config, simulate
+from bbw.core.strategies import STRATEGY_NAMES
+from bbw.core.strategy_steps import direct_pid_step
 from bbw.sessions.runner import run_scenario
 from bbw.sessions.scenarios import scenario_names
 
-STRATEGIES = ("adaptive-cascade", "direct-pid", "hybrid", "no-retract")
+STRATEGIES = STRATEGY_NAMES
 BASELINES = STRATEGIES[1:]
 
 
@@ -140,7 +142,7 @@ def test_compiled_direct_pid_is_its_transfer_function() -> None:
     error_pa = np.concatenate([[0.0], rng.normal(0.0, 0.2e5, 199)])
     state = np.zeros(STATE_SIZE)
     out = np.array([
-        _direct_pid(state, cfg, 6e5 + e, 6e5, cfg.m_x_dz_m + 1e-3) for e in error_pa
+        direct_pid_step(state, cfg, 6e5 + e, 6e5, cfg.m_x_dz_m + 1e-3) for e in error_pa
     ])
     _, expected = control.forced_response(pid.discrete_tf(), U=error_pa)
     np.testing.assert_allclose(out, np.asarray(expected).ravel(), rtol=1e-9, atol=1e-12)
@@ -151,11 +153,11 @@ def test_compiled_direct_pid_holds_its_integrator_in_the_dead_zone_and_at_the_li
     cfg, _ = kernel_config(with_overrides(Params(), {"controller.strategy": "direct-pid"}))
     state = np.zeros(STATE_SIZE)
     for _ in range(20):  # 10 bar of error with the piston before the reservoir holes
-        u = _direct_pid(state, cfg, 10e5, 0.0, 0.5 * cfg.m_x_dz_m)
+        u = direct_pid_step(state, cfg, 10e5, 0.0, 0.5 * cfg.m_x_dz_m)
     assert state[S_DPID_I] == 0.0
     assert u == pytest.approx(cfg.dpid_kp * 10e5)  # P only: no kick at switch-on, no I
     for _ in range(50):  # a huge error past the dead zone: saturated, integrator held
-        u = _direct_pid(state, cfg, 100e5, 0.0, cfg.m_x_dz_m + 1e-3)
+        u = direct_pid_step(state, cfg, 100e5, 0.0, cfg.m_x_dz_m + 1e-3)
     assert u == cfg.m_current_limit_a
     assert state[S_DPID_I] == 0.0
 
