@@ -130,7 +130,7 @@ _C_FAULT = COLUMN_INDEX["fault"]
 @njit(cache=True)
 def _quantise(value: float, quantum: float) -> float:
     if quantum > 0.0:
-        return quantum * np.floor(value / quantum + 0.5)
+        return float(quantum * np.floor(value / quantum + 0.5))
     return value
 
 
@@ -203,7 +203,7 @@ def read_sensors(
 @njit(cache=True, inline="always")
 def _zone_step(state: np.ndarray, cfg: KernelConfig, p_ref_pa: float) -> float:
     """The finite-state machine of Fig. 8; returns the zone after this tick."""
-    zone = state[S_ZONE]
+    zone: float = state[S_ZONE]
     if zone == ZONE_DEAD and p_ref_pa > cfg.p_on_pa:
         zone = ZONE_OPERATIVE
         state[S_EVENT] += 1.0

@@ -104,10 +104,10 @@ def direct_pid_step(
     if state[S_MODE] == 0.0:
         state[S_MODE] = 1.0
         state[S_DPID_E] = error
-    deriv = cfg.dpid_alpha * state[S_DPID_D] + cfg.dpid_kd_gain * (error - state[S_DPID_E])
+    deriv: float = cfg.dpid_alpha * state[S_DPID_D] + cfg.dpid_kd_gain * (error - state[S_DPID_E])
     state[S_DPID_D] = deriv
     state[S_DPID_E] = error
-    integral = state[S_DPID_I]
+    integral: float = state[S_DPID_I]
     increment = 0.0 if x_meas_m <= cfg.m_x_dz_m else cfg.dpid_ki_dt * error
     u = cfg.dpid_kp * error + integral + increment + deriv
     limit = cfg.m_current_limit_a

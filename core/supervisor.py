@@ -46,7 +46,7 @@ State: a float slice of the kernel state, laid out by the ``SUP_*`` indices.
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import NamedTuple, TypedDict
 
 import numpy as np
 from numba import njit
@@ -58,6 +58,7 @@ __all__ = [
     "FAULT_MAP",
     "FAULT_POSITION",
     "FAULT_PRESSURE",
+    "FaultInterval",
     "SUP_STATE_SIZE",
     "SupervisorConfig",
     "fault_intervals",
@@ -103,7 +104,16 @@ def fault_mask(label: str) -> int:
         raise ValueError(f"unknown fault {exc.args[0]!r} in {label!r}") from None
 
 
-def fault_intervals(t_s: np.ndarray, mask: np.ndarray) -> list[dict[str, object]]:
+class FaultInterval(TypedDict):
+    """One interval during which a fault is reported (the ``bbw.FaultEvent`` message)."""
+
+    fault: str
+    t_start_s: float
+    t_end_s: float
+    active_at_end: bool
+
+
+def fault_intervals(t_s: np.ndarray, mask: np.ndarray) -> list[FaultInterval]:
     """The intervals during which each fault is reported, in order of their start.
 
     Parameters
@@ -115,23 +125,23 @@ def fault_intervals(t_s: np.ndarray, mask: np.ndarray) -> list[dict[str, object]
 
     Returns
     -------
-    list of dict
+    list of FaultInterval
         ``{fault, t_start_s, t_end_s, active_at_end}`` (the ``bbw.FaultEvent`` message);
         ``t_end_s`` is the first tick without the fault, or the last tick.
     """
     bits = np.asarray(mask).astype(np.int64)
-    out: list[dict[str, object]] = []
+    out: list[FaultInterval] = []
     for bit, name in FAULT_BITS.items():
         on = np.concatenate([[False], (bits & bit) != 0, [False]])
         edges = np.flatnonzero(np.diff(on.astype(np.int8)))
         for start, stop in zip(edges[::2], edges[1::2], strict=True):
             at_end = stop >= len(bits)
-            out.append({
-                "fault": name,
-                "t_start_s": float(t_s[start]),
-                "t_end_s": float(t_s[min(stop, len(bits) - 1)]),
-                "active_at_end": bool(at_end),
-            })
+            out.append(FaultInterval(
+                fault=name,
+                t_start_s=float(t_s[start]),
+                t_end_s=float(t_s[min(stop, len(bits) - 1)]),
+                active_at_end=bool(at_end),
+            ))
     out.sort(key=lambda e: e["t_start_s"])
     return out
 
@@ -233,7 +243,7 @@ def check_reference(sup: np.ndarray, scfg: SupervisorConfig, p_ref_raw_pa: float
     sup[SUP_REF_BAD] += 1.0
     if sup[SUP_REF_BAD] > scfg.ref_timeout_ticks:
         sup[SUP_PREF_GOOD] = max(sup[SUP_PREF_GOOD] - scfg.ref_release_pa_per_tick, 0.0)
-    return sup[SUP_PREF_GOOD]
+    return float(sup[SUP_PREF_GOOD])
 
 
 @njit(cache=True)
@@ -243,7 +253,7 @@ def read_pressure(
 ) -> float:
     """The raw sensor reading, Pa: noise, injected offset (NaN: dropout), stuck output."""
     if stuck > 0.0:
-        return sup[SUP_PRAW]
+        return float(sup[SUP_PRAW])
     raw = p_true_pa + noise_pa + offset_pa
     if quantum_pa > 0.0 and np.isfinite(raw):
         raw = quantum_pa * np.floor(raw / quantum_pa + 0.5)
@@ -255,7 +265,7 @@ def check_pressure(
     sup: np.ndarray, scfg: SupervisorConfig, raw_pa: float, x_m: float, x_dz_m: float
 ) -> float:
     """Accepted pressure reading, Pa (the last accepted one for a rejected sample)."""
-    accepted = sup[SUP_PACC]
+    accepted: float = sup[SUP_PACC]
     if scfg.enabled == 0.0:
         sup[SUP_PRAW] = raw_pa
         sup[SUP_PACC] = raw_pa
@@ -295,9 +305,9 @@ def check_position(sup: np.ndarray, scfg: SupervisorConfig, raw_m: float) -> flo
     if not (np.isfinite(raw_m) and scfg.x_min_m <= raw_m - sup[SUP_XOFF] <= scfg.x_max_m):
         _evidence(sup, FAULT_POSITION)
         sup[SUP_XBAD] = 1.0
-        return sup[SUP_XACC]
+        return float(sup[SUP_XACC])
     sup[SUP_XBAD] = 0.0
-    x = raw_m - sup[SUP_XOFF]
+    x: float = raw_m - sup[SUP_XOFF]
     if sup[SUP_READY] == 0.0:
         sup[SUP_X1] = sup[SUP_X2] = x
         sup[SUP_READY] = 1.0

@@ -239,7 +239,7 @@ class Telemetry:
             )
 
     def __len__(self) -> int:
-        return self.data.shape[0]
+        return int(self.data.shape[0])
 
     def __getitem__(self, name: str) -> np.ndarray:
         """Column ``name`` as a 1-D view (units as in the name)."""

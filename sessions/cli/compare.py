@@ -71,7 +71,7 @@ _SWEEP_COLUMNS: tuple[tuple[str, str, str], ...] = (
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     """Add the ``compare`` command to ``subparsers`` (from ``add_subparsers``)."""
-    p = subparsers.add_parser(
+    p: argparse.ArgumentParser = subparsers.add_parser(
         "compare",
         help="run every control strategy on a scenario and compare them in one table",
         description="Run the adaptive cascade and the baselines of the paper (direct-pid, "

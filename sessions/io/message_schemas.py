@@ -46,7 +46,7 @@ def _object_schema(
     closed: bool,
     optional: Iterable[str] = (),
 ) -> dict[str, Any]:
-    schema = {
+    schema: dict[str, Any] = {
         "$schema": _JSON_SCHEMA_DIALECT,
         "title": title,
         "description": description,

@@ -256,7 +256,7 @@ def log_run(
     events: list[BrakingEvent],
     *,
     lap: int | None = None,
-    parameter_changes: list[dict] | None = None,
+    parameter_changes: list[dict[str, Any]] | None = None,
 ) -> None:
     """Send a whole run to ``rec`` in columns (one ``send_columns`` call per entity).
 
@@ -298,7 +298,7 @@ def write_rrd(
     *,
     session_id: str,
     lap: int | None = None,
-    parameter_changes: list[dict] | None = None,
+    parameter_changes: list[dict[str, Any]] | None = None,
 ) -> None:
     """Write a whole run to an ``.rrd`` file, with the default blueprint embedded.
 
@@ -369,11 +369,11 @@ def write_laps_rrd(
         raise ValueError("write_laps_rrd needs a path or a url")
     blueprint = build_blueprint(laps=[lap for lap, _, _ in laps])
     rec = rr.RecordingStream(APPLICATION_ID, recording_id=session_id)
-    if url is None:
-        rec.save(path, default_blueprint=blueprint)
-    else:
+    if url is not None:
         sinks = [rr.GrpcSink(url)] + ([] if path is None else [rr.FileSink(str(path))])
         rec.set_sinks(*sinks, default_blueprint=blueprint)
+    elif path is not None:
+        rec.save(path, default_blueprint=blueprint)
     try:
         log_laps(rec, laps)
         rec.flush()
@@ -476,7 +476,7 @@ class LiveRecording:
         self,
         events: list[BrakingEvent],
         *,
-        parameter_changes: list[dict] | None = None,
+        parameter_changes: list[dict[str, Any]] | None = None,
     ) -> None:
         """Send braking events, parameter changes and the faults reported in the chunks
         sent so far, as :func:`log_run` does."""

@@ -26,10 +26,10 @@ import json
 import os
 import struct
 import sys
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, Any
+from typing import IO, Any, cast
 
 import numpy as np
 from mcap.exceptions import EndOfFile, RecordLengthLimitExceeded
@@ -271,7 +271,7 @@ def _encode_events(events: Sequence[BrakingEvent]) -> tuple[list[bytes], np.ndar
 def _encode_parameter_changes(
     changes: Sequence[Mapping[str, Any]],
 ) -> tuple[list[bytes], np.ndarray]:
-    rows = []
+    rows: list[dict[str, Any]] = []
     for k, change in enumerate(changes):
         if set(change) != set(PARAMETER_CHANGE_KEYS):
             raise ValueError(
@@ -354,7 +354,8 @@ def write_telemetry_mcap(
         if changes is not None:
             channel_id = _add_channel(writer, PARAMETER_CHANGES_TOPIC, PARAMETER_CHANGE_SCHEMA)
             _add_messages(writer, channel_id, *changes)
-        writer.finish()
+        _finish = cast("Callable[[], None]", writer.finish)  # mcap's Writer has no annotations
+        _finish()
 
 
 def telemetry_csv(telemetry: Telemetry) -> str:
