@@ -33,6 +33,7 @@ from bbw.sessions.io.telemetry_mcap import (
     FLOAT_FORMAT,
     TELEMETRY_TOPIC,
     encode_json_rows,
+    finish_mcap_writer,
     log_time_ns,
     open_mcap_writer,
     telemetry_schema,
@@ -495,7 +496,7 @@ def write_lever_mcap(
             lap = {str(key): str(value) for key, value in metadata.items()}
             writer.add_metadata(LAP_METADATA_NAME, lap)
         _write_in_time_order(writer, streams)
-        writer.finish()
+        finish_mcap_writer(writer)
 
 
 def write_lever_csv(path: PathLike, t_s: np.ndarray, p_ref_bar: np.ndarray) -> None:

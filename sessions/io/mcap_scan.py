@@ -134,7 +134,8 @@ def _decompressed(compression: str, body: bytes, limit: int) -> bytes:
         return b"".join(parts)
     if compression == "lz4":
         try:
-            return lz4.frame.LZ4FrameDecompressor().decompress(body, max_length=limit)
+            data: bytes = lz4.frame.LZ4FrameDecompressor().decompress(body, max_length=limit)
+            return data
         except RuntimeError as exc:  # all lz4 raises
             raise ChunkError(f"lz4 data cannot be decompressed ({exc})") from exc
     raise ChunkError(f"unknown compression {compression[:40]!r}")

@@ -61,6 +61,7 @@ __all__ = [
     "TELEMETRY_TOPIC",
     "TelemetryFile",
     "encode_json_rows",
+    "finish_mcap_writer",
     "log_time_ns",
     "open_mcap_writer",
     "read_telemetry_mcap",
@@ -195,6 +196,13 @@ def open_mcap_writer(stream: IO[bytes], *, chunk_size_bytes: int = 1024 * 1024) 
     )
     writer.start()
     return writer
+
+
+def finish_mcap_writer(writer: Writer) -> None:
+    """Write the summary and footer of ``writer`` (mcap's ``Writer.finish``, which has no
+    annotations, called through a typed reference)."""
+    finish = cast("Callable[[], None]", writer.finish)
+    finish()
 
 
 def _add_channel(writer: Writer, topic: str, schema: dict[str, Any]) -> int:
@@ -354,8 +362,7 @@ def write_telemetry_mcap(
         if changes is not None:
             channel_id = _add_channel(writer, PARAMETER_CHANGES_TOPIC, PARAMETER_CHANGE_SCHEMA)
             _add_messages(writer, channel_id, *changes)
-        _finish = cast("Callable[[], None]", writer.finish)  # mcap's Writer has no annotations
-        _finish()
+        finish_mcap_writer(writer)
 
 
 def telemetry_csv(telemetry: Telemetry) -> str:
