@@ -28,6 +28,7 @@ from bbw.core.planner import plan_step
 from bbw.core.position_loop import position_step
 from bbw.core.pressure_map import invert_map_m, static_pressure_pa
 from bbw.core.supervisor import (
+    COMPARE_TRAVEL_MM,
     FAULT_MAP,
     FAULT_POSITION,
     FAULT_PRESSURE,
@@ -112,8 +113,14 @@ S_DPID_D, S_DPID_E = S_DPID_I + 1, S_DPID_I + 2
 S_DPID_U, S_DPID_SAT = S_DPID_I + 3, S_DPID_I + 4
 S_MODE = S_DPID_SAT + 1
 S_SUP = S_MODE + 1  # SUP_STATE_SIZE slots: the fault supervisor (bbw.core.supervisor)
+# robust design (tuned preset): fraction of the last pressure tick's position ticks with
+# the current saturated; the estimator's confidence in [0, 1] (0: plan against the
+# cautious map); the estimated pressure at COMPARE_TRAVEL_MM when the event began, bar
+S_SAT_FRAC = S_SUP + SUP_STATE_SIZE
+S_CONFIDENCE = S_SAT_FRAC + 1
+S_P_EVENT_START = S_SAT_FRAC + 2
 #: Length of the state vector.
-STATE_SIZE = S_SUP + SUP_STATE_SIZE
+STATE_SIZE = S_P_EVENT_START + 1
 # Telemetry columns written beyond the first fourteen.
 _C_P_TRUE = COLUMN_INDEX["p_true_bar"]
 _C_RESIDUAL = COLUMN_INDEX["force_residual_bar"]
@@ -151,6 +158,9 @@ class KernelConfig(NamedTuple):
     m_hysteresis_m: float
     play_rate: float  # how fast the play compensation follows the plan (1)
     tuned: float  # 1.0 for the tuned preset, 0.0 for the paper's
+    caution_stiffness: float  # map the controller plans against at zero confidence, x estimate
+    confidence_rate: float  # confidence gained per estimator update (fraction of what is left)
+    caution_softening: float  # estimate softening over an event that restores full caution
     pi_kp: float  # paper PI: k_p T_i* (1)
     pi_ki: float  # paper PI: k_p (1/s)
     corr_kp: float  # tuned correction PI, proportional (1)
@@ -272,10 +282,14 @@ def _pressure_loop(
     frozen = state[S_SAT] > 0.0 or x_meas_m <= cfg.m_x_dz_m
     if cfg.tuned > 0.0:
         # Model-following correction: the error is the measured pressure against what
-        # the model expects from the planned trajectory, not against the request.
+        # the model expects from the planned trajectory, not against the request. The
+        # integrator runs for the part of the tick the current was not saturated, so a
+        # 1 ms saturation (encoder noise) no longer freezes it for the whole 5 ms.
         error = state[S_PEXP] - state[S_CORR] - p_meas_pa
-        if not frozen:
-            state[S_CORR_INT] += cfg.corr_ki * error * PRESSURE_DT_S
+        if x_meas_m > cfg.m_x_dz_m:
+            state[S_CORR_INT] += (
+                cfg.corr_ki * error * PRESSURE_DT_S * (1.0 - state[S_SAT_FRAC])
+            )
         corr = cfg.corr_kp * error + state[S_CORR_INT]
         corr = max(corr, -p_ref_pa)
         state[S_CORR] = corr
@@ -386,6 +400,27 @@ def _forget_information(rls: np.ndarray, information0: float) -> None:
 
 
 @njit(cache=True)
+def _begin_event_caution(state: np.ndarray, cfg: KernelConfig, rls: np.ndarray) -> None:
+    """At the start of a braking event: if the estimate softened during the last one
+    (a knock-off the estimator followed, which the next application undoes), lose
+    confidence in proportion, so that this event is planned against a stiffer map."""
+    d = COMPARE_TRAVEL_MM
+    p_now = rls[0] * d + rls[1] * d * d
+    p_start = state[S_P_EVENT_START]
+    if p_start > p_now > 0.0:
+        drop = 1.0 - p_now / p_start
+        state[S_CONFIDENCE] *= 1.0 - min(drop / cfg.caution_softening, 1.0)
+    state[S_P_EVENT_START] = p_now
+
+
+@njit(cache=True)
+def _caution_factor(state: np.ndarray, cfg: KernelConfig) -> float:
+    """Factor on the estimated map the controller plans, inverts and feeds forward with:
+    ``caution_stiffness`` at zero confidence, relaxing to 1 as the estimator gains it."""
+    return 1.0 + (cfg.caution_stiffness - 1.0) * (1.0 - state[S_CONFIDENCE])
+
+
+@njit(cache=True)
 def advance(
     state: np.ndarray,
     cfg: KernelConfig,
@@ -454,6 +489,9 @@ def advance(
         operative = zone == ZONE_OPERATIVE
         if was_operative and not operative and release_map_change(sup, rls):
             _forget_information(rls, cfg.est_information0)
+            state[S_CONFIDENCE] = 0.0
+        if operative and not was_operative:
+            _begin_event_caution(state, cfg, rls)
         p_map = (rls[0] * state[S_PHI] + rls[1] * state[S_PHI + 1]) * 1e5
         check_consistency(sup, scfg, p_meas, p_map, operative and x_meas0 > cfg.m_x_dz_m)
         new_faults = update_faults(sup, scfg)
@@ -466,6 +504,7 @@ def advance(
             # a map change beyond what the estimator follows: let it re-learn quickly
             note_map_change(sup)
             _forget_information(rls, cfg.est_information0)
+            state[S_CONFIDENCE] = 0.0
         sensors_ok = (faults & (FAULT_PRESSURE | FAULT_POSITION)) == 0
         if not operative:
             sup[SUP_ILIM] = cfg.m_current_limit_a
@@ -500,9 +539,11 @@ def advance(
             )
             # the adapted map takes over what the correction integrator had learnt
             state[S_CORR_INT] *= cfg.corr_handover
+            state[S_CONFIDENCE] += (1.0 - state[S_CONFIDENCE]) * cfg.confidence_rate
         track_good_estimates(sup, rls[0], rls[1])
-        b_si = rls[0] * 1e8
-        a_si = rls[1] * 1e11
+        caution = _caution_factor(state, cfg)
+        b_si = rls[0] * 1e8 * caution
+        a_si = rls[1] * 1e11 * caution
         pressure_fault = (faults & FAULT_PRESSURE) != 0
         direct = operative and cfg.strategy == STRATEGY_DIRECT_PID and not pressure_fault
         if direct:
@@ -534,6 +575,7 @@ def advance(
         target_step = state[S_XTARGET] - target_prev
         state[S_XTARGET_PREV] = state[S_XTARGET]
         saturated = 0.0
+        saturated_ticks = 0.0
         x_ref0 = 0.0
         i_ref0 = 0.0
         for j in range(POSITION_SUBSTEPS):
@@ -617,6 +659,7 @@ def advance(
                 i_ref = i_open_loop_a[k]
                 x_ref = x_meas
             saturated = max(saturated, state[S_DPID_SAT] if direct else pid_mem[4])
+            saturated_ticks += pid_mem[4]
             if j == 0:
                 x_ref0 = x_ref
                 i_ref0 = i_ref
@@ -625,6 +668,7 @@ def advance(
             )
             check_current(sup, scfg, i_ref, state[S_I])
         state[S_SAT] = saturated if cfg.open_loop == 0.0 else 0.0
+        state[S_SAT_FRAC] = saturated_ticks / POSITION_SUBSTEPS if cfg.open_loop == 0.0 else 0.0
         row = out[k]
         row[0] = state[S_TICK] * PRESSURE_DT_S
         row[1] = p_ref * 1e-5

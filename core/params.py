@@ -108,7 +108,7 @@ class ControllerParams:
         "control architecture (the paper's, or a baseline it argues against)",
     )
     model: PlantParams = field(default_factory=PlantParams)
-    position_crossover_hz: float = _num(40.0, 5.0, 100.0, "Hz", "position-loop crossover")
+    position_crossover_hz: float = _num(30.0, 5.0, 100.0, "Hz", "position-loop crossover")
     pressure_bandwidth_hz: float = _num(15.0, 1.0, 60.0, "Hz", "pressure-loop bandwidth")
     correction_bandwidth_hz: float = _num(
         8.0, 0.5, 40.0, "Hz", "tuned: bandwidth of the model-error correction"
@@ -126,6 +126,16 @@ class ControllerParams:
     lead_max_bar: float = _num(1.0, 0.0, 10.0, "bar", "tuned: bound of that lead")
     play_compensation_rate: float = _num(
         1.5, 0.0, 20.0, "1", "tuned: play inverse speed, times the plan's (0 = off)"
+    )
+    caution_stiffness: float = _num(
+        2.0, 1.0, 8.0, "1",
+        "tuned: map the first contact is planned against, times the estimate (1 = off)",
+    )
+    confidence_rate: float = _num(
+        0.1, 0.001, 1.0, "1", "tuned: that caution relaxes by this fraction per estimator update"
+    )
+    caution_softening: float = _num(
+        0.2, 0.01, 1.0, "1", "tuned: an estimate this much softer after an event restores it"
     )
     p_on_bar: float = _num(0.05, 0.0, 5.0, "bar", "lever request that enters OPERATIVE ZONE")
     direct_pid_bandwidth_hz: float = _num(

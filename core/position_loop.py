@@ -10,10 +10,11 @@ and has the series form
 
     C(s) = k_p (1 + 1/(T_I s)) (1 + T_D s)/(1 + T_F s) (1 + s/w_i)/(1 + s/(N_i w_i))
 
-discretised with Tustin's rule. The last factor cancels the current-loop pole up to
-``N_i`` times its frequency: without it the 100 Hz current loop and the 1 kHz hold cost
-about 29 degrees at a 40 Hz crossover and no PID reaches 70 degrees of phase margin
-(the paper's 85 degrees is a continuous-time figure that ignores both).
+discretised with Tustin's rule. The last factor moves the current-loop pole up to ``N_i``
+times its frequency: the 100 Hz current loop and the 1 kHz hold cost about 23 degrees at
+a 30 Hz crossover (the paper's 85 degrees is a continuous-time figure that ignores both).
+Every lead factor multiplies the encoder's noise at high frequency, so ``N_i`` and the
+derivative filter are kept low (see :meth:`PositionController.nyquist_gain_a_per_m`).
 """
 
 from __future__ import annotations
@@ -39,14 +40,17 @@ __all__ = [
 #: Sample time of the position loop, s (1 kHz).
 POSITION_DT_S = 1e-3
 
-# Placement of the controller's corners relative to the crossover, chosen by a search
-# over the discretised loop at a 40 Hz crossover: lower corners give more phase margin
-# (73.8 deg at 0.03/0.02) but a softer loop below 5 Hz, which lets model mismatch slow
-# the steps; these keep >= 70 deg at every slope of the map with twice the stiffness.
+# Placement of the controller's corners relative to the crossover, designed for a noise
+# budget: the encoder (2 um RMS, 1 um quantisation in the uncertainty set) must not drive
+# the current into its limit. The gain at Nyquist is k_p T_D/T_F N_i; the earlier design
+# (40 Hz crossover, derivative filter at 450 Hz, N_i = 4) had 7.7 A/um there and sat at
+# +-10 A a quarter of the time under 2 um of noise. These corners give 0.74 A/um at
+# Nyquist (0.58 A/um RMS over the band) and 58 deg of phase margin at a 30 Hz crossover at
+# every slope of the map up to four times the model's.
 _INTEGRAL_CORNER = 0.03  # 1/T_I = 0.03 w_c
-_DERIVATIVE_CORNER = 0.07  # 1/T_D = 0.07 w_c
-_DERIVATIVE_FILTER_HZ = 450.0  # 1/T_F
-_CURRENT_COMPENSATION_RATIO = 4.0  # N_i
+_DERIVATIVE_CORNER = 0.15  # 1/T_D = 0.15 w_c
+_DERIVATIVE_FILTER_HZ = 150.0  # 1/T_F
+_CURRENT_COMPENSATION_RATIO = 1.5  # N_i
 
 
 @dataclass(frozen=True)
@@ -84,6 +88,11 @@ class PositionController:
             w = 2 * math.pi * self.current_comp_hz
             c = c * control.tf([1 / w, 1.0], [1 / (self.current_comp_ratio * w), 1.0])
         return self.kp_a_per_m * c
+
+    def nyquist_gain_a_per_m(self) -> float:
+        """``|C(z = -1)|``, A/m: how much of the encoder's noise at half the sample rate
+        reaches the current reference (the noise budget of the design)."""
+        return float(abs(self.discrete_tf()(-1.0)))
 
     def discrete_tf(self) -> control.TransferFunction:
         """``C(z)``: Tustin discretisation of :meth:`continuous_tf`."""

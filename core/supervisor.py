@@ -52,6 +52,7 @@ import numpy as np
 from numba import njit
 
 __all__ = [
+    "COMPARE_TRAVEL_MM",
     "FAULT_BITS",
     "FAULT_CURRENT",
     "FAULT_LEVER",
@@ -196,8 +197,8 @@ SUP_PRE_MAP = SUP_MAPSEEN + 1  # 2 slots: estimates b, a from before that change
 SUP_XFILT = SUP_PRE_MAP + 2  # low-passed position, what the position loop uses on noise, m
 #: Length of the supervisor state.
 SUP_STATE_SIZE = SUP_XFILT + 1
-# Travel at which two maps are compared (which one is softer), mm.
-_COMPARE_TRAVEL_MM = 2.0
+#: Travel at which two maps are compared (which one is softer), mm.
+COMPARE_TRAVEL_MM = 2.0
 # Ticks of the last-good-estimates pipeline (a candidate is promoted after a calm window).
 _GOOD_WINDOW_TICKS = 10.0
 
@@ -443,7 +444,7 @@ def release_map_change(sup: np.ndarray, rls: np.ndarray) -> bool:
     if sup[SUP_MAPSEEN] == 0.0:
         return False
     sup[SUP_MAPSEEN] = 0.0
-    d = _COMPARE_TRAVEL_MM
+    d = COMPARE_TRAVEL_MM
     p_now = rls[0] * d + rls[1] * d * d
     p_before = sup[SUP_PRE_MAP] * d + sup[SUP_PRE_MAP + 1] * d * d
     if p_now >= p_before:
