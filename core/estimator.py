@@ -13,6 +13,10 @@ forgetting factor shows under poor excitation:
   stays below ``R_floor^-1`` in every direction however long the excitation stays in
   one direction; with ``R_floor = 0`` this is exactly eq. (17);
 * a dead band: no update while the prediction error is below ``deadband_bar``;
+* error-driven forgetting: a prediction error ``e`` well beyond what the map explains
+  forgets faster, ``1 - mu_e = (1 - mu) (1 + (e / e_0)**2)`` (at most ``1 - MU_MIN``),
+  so that a map that changed back between two events (the pads knocked off, then
+  pushed back) is re-learnt within the rise, not over a second of holding;
 * projection of the estimate onto the physical ranges of a and b, in the metric of
   the information matrix.
 """
@@ -22,10 +26,12 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-__all__ = ["RLS_STATE_SIZE", "rls_init", "rls_update"]
+__all__ = ["MU_MIN", "RLS_STATE_SIZE", "rls_init", "rls_update"]
 
 #: Layout of the estimator state: ``[b, a, R00, R01, R11]``.
 RLS_STATE_SIZE = 5
+#: Lowest forgetting factor the error-driven forgetting reaches (memory ~ 5 updates).
+MU_MIN = 0.8
 
 
 def rls_init(b0_bar_per_mm: float, a0_bar_per_mm2: float, information0: float) -> np.ndarray:
@@ -57,6 +63,7 @@ def rls_update(
     b_max: float,
     a_min: float,
     a_max: float,
+    error_scale: float = 0.0,
 ) -> float:
     """One estimator update with regressor ``[phi1, phi2]`` and measurement ``y``.
 
@@ -76,6 +83,8 @@ def rls_update(
         No update while ``|y - phi^T theta| < deadband`` (bar).
     b_min, b_max, a_min, a_max : float
         Admissible ranges of the estimates.
+    error_scale : float
+        ``e_0`` of the error-driven forgetting, bar (0: constant ``mu``).
 
     Returns
     -------
@@ -85,6 +94,9 @@ def rls_update(
     err = y - (phi1 * state[0] + phi2 * state[1])
     if abs(err) < deadband:
         return err
+    if error_scale > 0.0:
+        ratio = err / error_scale
+        mu = max(1.0 - (1.0 - mu) * (1.0 + ratio * ratio), MU_MIN)
     r00 = mu * state[2] + (1.0 - mu) * floor + phi1 * phi1
     r01 = mu * state[3] + phi1 * phi2
     r11 = mu * state[4] + (1.0 - mu) * floor + phi2 * phi2

@@ -75,6 +75,20 @@ _DT_POS = PRESSURE_DT_S / POSITION_SUBSTEPS
 # Forgetting of the estimator's excitation statistics (memory ~ 50 ticks = 0.25 s).
 _EXCITATION_FORGETTING = 0.98
 _DT_PLANT = _DT_POS / PLANT_SUBSTEPS
+#: Hydraulic lags the on-line lag estimate compares (geometric, the range of the
+#: uncertainty set with margin), s.
+LAG_CANDIDATES_S = (0.003, 0.00424, 0.006, 0.00849, 0.012)
+_LAG_ALPHAS = tuple(1.0 - np.exp(-_DT_POS / t) for t in LAG_CANDIDATES_S)
+# A position tick counts for the lag estimate while the fastest and slowest candidates
+# disagree by more than this (a transient), bar; its statistics forget per counted tick.
+_LAG_TRANSIENT_BAR = 0.3
+_LAG_FORGETTING = 0.998
+# Counted ticks before the estimate moves, and the fraction it moves per pressure tick.
+_LAG_MIN_WEIGHT = 20.0
+# The fit compares with the estimated map: it counts only once the estimator is confident
+# (on the first contact the map's shape is still wrong and would bias the lag).
+_LAG_MIN_CONFIDENCE = 0.8
+_LAG_RATE = 0.1
 
 # Codes of controller.strategy in KernelConfig.strategy.
 STRATEGY_CASCADE = 0.0  # adaptive-cascade: the paper's design
@@ -119,8 +133,16 @@ S_SUP = S_MODE + 1  # SUP_STATE_SIZE slots: the fault supervisor (bbw.core.super
 S_SAT_FRAC = S_SUP + SUP_STATE_SIZE
 S_CONFIDENCE = S_SAT_FRAC + 1
 S_P_EVENT_START = S_SAT_FRAC + 2
+# on-line lag estimate: the estimated map's pressure through each candidate lag (bar),
+# the weighted correlations of each with the measurement and its own energy (bar^2),
+# the weight seen, and the estimate T_i (s) the controller uses in place of the model's
+S_LAG_F = S_P_EVENT_START + 1
+S_LAG_PF = S_LAG_F + len(LAG_CANDIDATES_S)
+S_LAG_FF = S_LAG_PF + len(LAG_CANDIDATES_S)
+S_LAG_W = S_LAG_FF + len(LAG_CANDIDATES_S)
+S_LAG_S = S_LAG_W + 1
 #: Length of the state vector.
-STATE_SIZE = S_P_EVENT_START + 1
+STATE_SIZE = S_LAG_S + 1
 # Telemetry columns written beyond the first fourteen.
 _C_P_TRUE = COLUMN_INDEX["p_true_bar"]
 _C_RESIDUAL = COLUMN_INDEX["force_residual_bar"]
@@ -153,7 +175,8 @@ class KernelConfig(NamedTuple):
     m_spring_n_per_m: float
     m_area_m2: float
     m_x_dz_m: float
-    m_lag_alpha: float  # 1 - exp(-dt_position / T_i*)
+    m_lag_s: float  # T_i*, the model's hydraulic lag (the lag estimate starts from it)
+    lag_estimation: float  # 1.0: estimate T_i on line (tuned preset)
     m_current_limit_a: float
     m_hysteresis_m: float
     play_rate: float  # how fast the play compensation follows the plan (1)
@@ -178,6 +201,7 @@ class KernelConfig(NamedTuple):
     est_mu: float
     est_floor: float
     est_deadband_bar: float
+    est_error_scale_bar: float  # e_0 of the error-driven forgetting (0: off)
     est_min_p_bar: float
     est_min_spread_mm2: float  # variance of d below which the estimator holds
     est_b_min: float
@@ -295,7 +319,8 @@ def _pressure_loop(
         state[S_CORR] = corr
         # Lead (1 + T_i* s) / (1 + T_f s) on the request cancels the hydraulic lag for
         # small signals; bounded so that it cannot push a large step further.
-        lead = cfg.lead_alpha * state[S_LEAD] + cfg.lead_gain * (p_ref_pa - state[S_PREF_PREV])
+        lead_gain = cfg.lead_gain * state[S_LAG_S] / cfg.m_lag_s
+        lead = cfg.lead_alpha * state[S_LEAD] + lead_gain * (p_ref_pa - state[S_PREF_PREV])
         lead = min(max(lead, -cfg.lead_max_pa), cfg.lead_max_pa)
         state[S_LEAD] = lead
         u = p_ref_pa + corr + lead
@@ -421,6 +446,47 @@ def _caution_factor(state: np.ndarray, cfg: KernelConfig) -> float:
 
 
 @njit(cache=True)
+def _lag_bank_step(state: np.ndarray, p_static_bar: float, p_meas_bar: float, use: bool) -> None:
+    """One 1 kHz step of the lag estimate: the estimated map's static pressure through
+    each candidate lag, and (in a transient, when ``use``) the statistics of a
+    scale-free least-squares fit of the measurement on each."""
+    n = len(LAG_CANDIDATES_S)
+    for k in range(n):
+        state[S_LAG_F + k] += (p_static_bar - state[S_LAG_F + k]) * _LAG_ALPHAS[k]
+    if not use or abs(state[S_LAG_F] - state[S_LAG_F + n - 1]) < _LAG_TRANSIENT_BAR:
+        return
+    for k in range(n):
+        f = state[S_LAG_F + k]
+        state[S_LAG_PF + k] = _LAG_FORGETTING * state[S_LAG_PF + k] + f * p_meas_bar
+        state[S_LAG_FF + k] = _LAG_FORGETTING * state[S_LAG_FF + k] + f * f
+    state[S_LAG_W] = _LAG_FORGETTING * state[S_LAG_W] + 1.0
+
+
+@njit(cache=True)
+def _lag_estimate(state: np.ndarray) -> None:
+    """Move the lag estimate towards the candidate that fits best (parabolic
+    interpolation of the residuals on the geometric grid)."""
+    if state[S_LAG_W] < _LAG_MIN_WEIGHT:
+        return
+    n = len(LAG_CANDIDATES_S)
+    # residual up to the common sum of p^2: -(p.f)^2 / (f.f)
+    best = 0
+    r = np.empty(n)
+    for k in range(n):
+        r[k] = -state[S_LAG_PF + k] ** 2 / max(state[S_LAG_FF + k], 1e-12)
+        if r[k] < r[best]:
+            best = k
+    shift = 0.0
+    if 0 < best < n - 1:
+        curv = r[best - 1] - 2.0 * r[best] + r[best + 1]
+        if curv > 0.0:
+            shift = 0.5 * (r[best - 1] - r[best + 1]) / curv
+    ratio = LAG_CANDIDATES_S[1] / LAG_CANDIDATES_S[0]
+    lag = LAG_CANDIDATES_S[best] * ratio**shift
+    state[S_LAG_S] += (lag - state[S_LAG_S]) * _LAG_RATE
+
+
+@njit(cache=True)
 def advance(
     state: np.ndarray,
     cfg: KernelConfig,
@@ -536,11 +602,15 @@ def advance(
             rls_update(
                 rls, state[S_PHI], state[S_PHI + 1], p_meas * 1e-5, cfg.est_mu, cfg.est_floor,
                 cfg.est_deadband_bar, cfg.est_b_min, cfg.est_b_max, cfg.est_a_min, cfg.est_a_max,
+                cfg.est_error_scale_bar,
             )
             # the adapted map takes over what the correction integrator had learnt
             state[S_CORR_INT] *= cfg.corr_handover
             state[S_CONFIDENCE] += (1.0 - state[S_CONFIDENCE]) * cfg.confidence_rate
         track_good_estimates(sup, rls[0], rls[1])
+        if cfg.lag_estimation > 0.0:
+            _lag_estimate(state)
+        lag_alpha = 1.0 - np.exp(-_DT_POS / state[S_LAG_S])
         caution = _caution_factor(state, cfg)
         b_si = rls[0] * 1e8 * caution
         a_si = rls[1] * 1e11 * caution
@@ -600,8 +670,14 @@ def advance(
             elif x_meas < state[S_XH_MODEL] - cfg.m_hysteresis_m:
                 state[S_XH_MODEL] = x_meas + cfg.m_hysteresis_m
             d_mm = max(state[S_XH_MODEL] - cfg.m_x_dz_m, 0.0) * 1e3
-            state[S_PHI] += (d_mm - state[S_PHI]) * cfg.m_lag_alpha
-            state[S_PHI + 1] += (d_mm * d_mm - state[S_PHI + 1]) * cfg.m_lag_alpha
+            state[S_PHI] += (d_mm - state[S_PHI]) * lag_alpha
+            state[S_PHI + 1] += (d_mm * d_mm - state[S_PHI + 1]) * lag_alpha
+            if cfg.lag_estimation > 0.0:
+                _lag_bank_step(
+                    state, rls[0] * d_mm + rls[1] * d_mm * d_mm, p_sample * 1e-5,
+                    operative and sensors_ok and x_meas > cfg.m_x_dz_m
+                    and state[S_CONFIDENCE] > _LAG_MIN_CONFIDENCE,
+                )
             if direct:
                 # the position loop idles: plan and memory follow the piston so that
                 # the retraction at release starts from where the piston is
@@ -632,7 +708,7 @@ def advance(
                     play = state[S_PLAY] + cfg.play_rate * step_m
                     play = min(max(play, -cfg.m_hysteresis_m), cfg.m_hysteresis_m)
                     state[S_PLAY] = play
-                    state[S_PEXP] += (p_model - state[S_PEXP]) * cfg.m_lag_alpha
+                    state[S_PEXP] += (p_model - state[S_PEXP]) * lag_alpha
                     load = cfg.m_spring_n_per_m * plan[0] + cfg.m_area_m2 * state[S_PEXP]
                     plan_step(
                         plan, target, drive, cfg.m_mass_kg, cfg.m_damping_n_s_per_m, load,

@@ -127,6 +127,7 @@ class ControllerParams:
     play_compensation_rate: float = _num(
         1.5, 0.0, 20.0, "1", "tuned: play inverse speed, times the plan's (0 = off)"
     )
+    lag_estimation: bool = _flag(True, "tuned: estimate the hydraulic lag T_i on line")
     caution_stiffness: float = _num(
         2.0, 1.0, 8.0, "1",
         "tuned: map the first contact is planned against, times the estimate (1 = off)",
@@ -165,6 +166,9 @@ class EstimatorParams:
     enabled: bool = _flag(True, "adapt the map estimates a, b")
     forgetting: float = _num(0.995, 0.9, 1.0, "1", "forgetting factor mu")
     deadband_bar: float = _num(0.02, 0.0, 5.0, "bar", "no update below this prediction error")
+    error_forgetting_bar: float = _num(
+        0.3, 0.0, 50.0, "bar", "tuned: errors beyond this forget faster (0 = constant mu)"
+    )
     min_pressure_bar: float = _num(0.5, 0.0, 50.0, "bar", "no update below this pressure")
     min_excitation_mm: float = _num(
         0.1, 0.0, 5.0, "mm", "no update while the recent spread (std) of x - x_dz is below"
@@ -219,7 +223,10 @@ class SupervisorParams:
         1.0, 0.0, 10.0, "1", "... plus this fraction of the model's damping force ..."
     )
     mass_tolerance: float = _num(
-        0.15, 0.0, 10.0, "1", "... plus this fraction of its inertial force"
+        0.15, 0.0, 10.0, "1", "... plus this fraction of its inertial force ..."
+    )
+    force_constant_tolerance: float = _num(
+        0.12, 0.0, 10.0, "1", "... plus this fraction of the motor force (K_T +-10 %)"
     )
     position_jump_mm: float = _num(
         0.1, 0.005, 10.0, "mm", "a position innovation above this is an offset step"
@@ -234,6 +241,10 @@ class SupervisorParams:
         1.5, 0.1, 50.0, "A", "current short of its command by more than this ..."
     )
     current_samples: int = _num(6, 1, 1000, "samples", "... and flat for this many (1 kHz)")
+    current_fault_fraction: float = _num(
+        0.75, 0.0, 1.0, "1",
+        "a limit reached above this fraction of the model's is adopted, not reported",
+    )
     map_residual_bar: float = _num(
         2.0, 0.1, 100.0, "bar", "map prediction error: map change above this ..."
     )

@@ -22,6 +22,7 @@ from bbw.core.kernel import (
     POSITION_SUBSTEPS,
     PRESSURE_DT_S,
     S_EVENT,
+    S_LAG_S,
     S_RLS,
     S_SUP,
     STATE_SIZE,
@@ -135,7 +136,6 @@ def kernel_config(params: Params) -> tuple[KernelConfig, np.ndarray]:
             model, ctrl.no_retract_preload_bar
         )
     dt_plant = PRESSURE_DT_S / (POSITION_SUBSTEPS * PLANT_SUBSTEPS)
-    dt_pos = PRESSURE_DT_S / POSITION_SUBSTEPS
     pid = design_position_controller(model, crossover_hz=ctrl.position_crossover_hz)
     k_p = 2 * math.pi * ctrl.pressure_bandwidth_hz
     k_c = 2 * math.pi * ctrl.correction_bandwidth_hz
@@ -160,7 +160,8 @@ def kernel_config(params: Params) -> tuple[KernelConfig, np.ndarray]:
         m_spring_n_per_m=model.spring_n_per_m,
         m_area_m2=model.master_cylinder_area_m2,
         m_x_dz_m=model.x_dz_mm * 1e-3,
-        m_lag_alpha=1.0 - math.exp(-dt_pos / model.pressure_lag_s),
+        m_lag_s=model.pressure_lag_s,
+        lag_estimation=1.0 if ctrl.preset == "tuned" and ctrl.lag_estimation else 0.0,
         m_current_limit_a=model.current_limit_a,
         m_hysteresis_m=model.hysteresis_mm * 1e-3,
         play_rate=ctrl.play_compensation_rate if ctrl.preset == "tuned" else 0.0,
@@ -186,6 +187,7 @@ def kernel_config(params: Params) -> tuple[KernelConfig, np.ndarray]:
         est_mu=est.forgetting,
         est_floor=_RLS_INFORMATION_FLOOR,
         est_deadband_bar=est.deadband_bar,
+        est_error_scale_bar=est.error_forgetting_bar if ctrl.preset == "tuned" else 0.0,
         est_min_p_bar=est.min_pressure_bar,
         est_min_spread_mm2=est.min_excitation_mm**2,
         est_b_min=est.b_min_bar_per_mm,
@@ -226,6 +228,7 @@ def supervisor_config(params: Params) -> SupervisorConfig:
         force_rel=sup.force_residual_fraction,
         force_damping_tol=sup.damping_tolerance,
         force_mass_tol=sup.mass_tolerance,
+        force_gain_tol=sup.force_constant_tolerance,
         x_min_m=-0.5e-3,
         x_max_m=(model.stroke_mm + 0.5) * 1e-3,
         x_jump_m=sup.position_jump_mm * 1e-3,
@@ -236,6 +239,7 @@ def supervisor_config(params: Params) -> SupervisorConfig:
         i_err_a=sup.current_error_a,
         i_flat_a=0.1,
         i_samples=float(sup.current_samples),
+        i_fault_a=sup.current_fault_fraction * model.current_limit_a,
         map_thr_pa=sup.map_residual_bar * 1e5,
         map_rel=sup.map_residual_fraction,
         map_ticks=float(sup.map_ticks),
@@ -247,6 +251,7 @@ def initial_state(params: Params) -> np.ndarray:
     """State at rest: piston retracted, no pressure, estimates = the controller's model."""
     state = np.zeros(STATE_SIZE)
     state[S_EVENT] = -1.0
+    state[S_LAG_S] = params.controller.model.pressure_lag_s
     model = params.controller.model
     state[S_RLS : S_RLS + 5] = rls_init(model.b_bar_per_mm, model.a_bar_per_mm2, _RLS_INFORMATION0)
     state[S_SUP : S_SUP + SUP_STATE_SIZE] = initial_supervisor_state(

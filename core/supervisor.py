@@ -17,8 +17,9 @@ independent view of the same quantity:
   and the piston motion, ``A p = Q i - M a - c v - K x`` (the controller's model, all
   four signals through one low-pass filter so that the derivatives are clean), whose
   disagreement with the filtered reading beyond ``force_thr_pa + force_rel * p`` plus
-  the model's uncertainty (``force_damping_tol`` of the damping force and
-  ``force_mass_tol`` of the inertial force) flags an offset or drift that no single
+  the model's uncertainty (``force_damping_tol`` of the damping force,
+  ``force_mass_tol`` of the inertial force and ``force_gain_tol`` of the motor force)
+  flags an offset or drift that no single
   reading shows;
 * **position sensor** (1 kHz): a reading outside the stroke or not finite is rejected;
   the second difference of the readings is the piston's acceleration times dt^2,
@@ -28,7 +29,8 @@ independent view of the same quantity:
 * **current** (1 kHz): the measured current flat for ``i_samples`` while the command is
   ``i_err_a`` beyond it means the drive delivers less than the controller's limit; the
   limit actually reached is adopted (anti-windup and planning then use it) until the
-  next release;
+  next release, and reported as a fault only below ``i_fault_fraction`` of the model's
+  limit (a drive within its tolerance is not a fault);
 * **map** (200 Hz): with both sensors plausible, a prediction error of the estimated
   map beyond ``map_thr_pa + map_rel * p`` for ``map_ticks`` is a map change larger than
   the estimator follows; its information is reset so that it re-learns quickly, and at
@@ -156,6 +158,7 @@ class SupervisorConfig(NamedTuple):
     force_rel: float
     force_damping_tol: float
     force_mass_tol: float
+    force_gain_tol: float
     x_min_m: float
     x_max_m: float
     x_jump_m: float
@@ -165,6 +168,7 @@ class SupervisorConfig(NamedTuple):
     i_err_a: float
     i_flat_a: float
     i_samples: float
+    i_fault_a: float
     map_thr_pa: float
     map_rel: float
     map_ticks: float
@@ -350,6 +354,7 @@ def observe_force(
     sup[SUP_FTOL] = (
         scfg.force_damping_tol * damping_n_s_per_m * abs(sup[SUP_OBS + 1])
         + scfg.force_mass_tol * mass_kg * abs(acc_x)
+        + scfg.force_gain_tol * abs(sup[SUP_OBS + 2])
     ) / area_m2
     sup[SUP_PFORCE] = (
         sup[SUP_OBS + 2]
@@ -371,7 +376,8 @@ def check_current(sup: np.ndarray, scfg: SupervisorConfig, i_ref_a: float, i_mea
         sup[SUP_ICOUNT] += 1.0
         if sup[SUP_ICOUNT] >= scfg.i_samples:
             sup[SUP_ILIM] = abs(i_meas_a)
-            _evidence(sup, FAULT_CURRENT)
+            if abs(i_meas_a) < scfg.i_fault_a:
+                _evidence(sup, FAULT_CURRENT)
     else:
         sup[SUP_ICOUNT] = 0.0
 
