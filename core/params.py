@@ -136,7 +136,7 @@ class ControllerParams:
         0.1, 0.001, 1.0, "1", "tuned: that caution relaxes by this fraction per estimator update"
     )
     caution_softening: float = _num(
-        0.2, 0.01, 1.0, "1", "tuned: an estimate this much softer after an event restores it"
+        1.0, 0.01, 1.0, "1", "tuned: an estimate this much softer after an event restores it"
     )
     p_on_bar: float = _num(0.05, 0.0, 5.0, "bar", "lever request that enters OPERATIVE ZONE")
     direct_pid_bandwidth_hz: float = _num(

@@ -135,6 +135,7 @@ def kernel_config(params: Params) -> tuple[KernelConfig, np.ndarray]:
         rest_position_m = model.x_dz_mm * 1e-3 + preload_travel_m(
             model, ctrl.no_retract_preload_bar
         )
+    adapts = est.enabled and strategy not in ("direct-pid", "hybrid")
     dt_plant = PRESSURE_DT_S / (POSITION_SUBSTEPS * PLANT_SUBSTEPS)
     pid = design_position_controller(model, crossover_hz=ctrl.position_crossover_hz)
     k_p = 2 * math.pi * ctrl.pressure_bandwidth_hz
@@ -166,7 +167,8 @@ def kernel_config(params: Params) -> tuple[KernelConfig, np.ndarray]:
         m_hysteresis_m=model.hysteresis_mm * 1e-3,
         play_rate=ctrl.play_compensation_rate if ctrl.preset == "tuned" else 0.0,
         tuned=1.0 if ctrl.preset == "tuned" else 0.0,
-        caution_stiffness=ctrl.caution_stiffness if ctrl.preset == "tuned" else 1.0,
+        # the caution relaxes with the estimator's updates: without an estimator, none
+        caution_stiffness=ctrl.caution_stiffness if ctrl.preset == "tuned" and adapts else 1.0,
         confidence_rate=ctrl.confidence_rate,
         caution_softening=ctrl.caution_softening,
         pi_kp=k_p * model.pressure_lag_s,
@@ -182,7 +184,7 @@ def kernel_config(params: Params) -> tuple[KernelConfig, np.ndarray]:
         approach_time_s=ctrl.approach_time_s,
         p_on_pa=ctrl.p_on_bar * 1e5,
         p_off_pa=0.5 * ctrl.p_on_bar * 1e5,
-        est_enabled=1.0 if est.enabled and strategy not in ("direct-pid", "hybrid") else 0.0,
+        est_enabled=1.0 if adapts else 0.0,
         est_information0=_RLS_INFORMATION0,
         est_mu=est.forgetting,
         est_floor=_RLS_INFORMATION_FLOOR,

@@ -212,9 +212,11 @@ def test_direct_pid_small_signal_bandwidth() -> None:
 
 def test_sharp_braking_mse_ranking(sharp: dict) -> None:
     mse = {s: r.kpis["mse_bar2"] for s, r in sharp.items()}
-    assert mse["adaptive-cascade"] < mse["direct-pid"] / 5  # 0.78 against 4.83
-    # with the right map the hybrid is the cascade without adaptation: a tie (0.78/0.78)
-    assert mse["adaptive-cascade"] < mse["hybrid"] < 1.02 * mse["adaptive-cascade"]
+    assert mse["adaptive-cascade"] < mse["direct-pid"] / 4  # 1.03 against 4.83
+    # with the right map the hybrid is the cascade without adaptation (0.78); the cascade
+    # pays for planning its first contact against a map twice as stiff as its estimate
+    # (it cannot exclude one: the uncertainty set spans a, b x0.5-2), at most 40 %
+    assert mse["hybrid"] < mse["adaptive-cascade"] < 1.4 * mse["hybrid"]
     # no-retract never crosses the dead zone and tracks better (0.37): its costs are
     # the residual pressure and the fluid compensation, not the MSE
     assert mse["no-retract"] < 0.6 * mse["adaptive-cascade"]
@@ -222,9 +224,11 @@ def test_sharp_braking_mse_ranking(sharp: dict) -> None:
 
 def test_hybrid_suffers_from_a_wrong_map_the_cascade_adapts_to() -> None:
     wrong = {"controller.model.a_bar_per_mm2": 2.6}  # 30 % too stiff
-    cascade = _run("sharp-braking", "adaptive-cascade", **wrong).kpis["mse_bar2"]
-    hybrid = _run("sharp-braking", "hybrid", **wrong).kpis["mse_bar2"]
-    assert hybrid > 1.15 * cascade  # 1.02 against 0.80
+    # after the first event (which the cascade plans against a map twice its estimate,
+    # the caution of the first contact) the cascade has adapted and the hybrid has not
+    cascade = _run("sharp-braking", "adaptive-cascade", **wrong).events[1:]
+    hybrid = _run("sharp-braking", "hybrid", **wrong).events[1:]
+    assert np.mean([e.mse_bar2 for e in hybrid]) > 1.15 * np.mean([e.mse_bar2 for e in cascade])
 
 
 def test_hybrid_switches_to_pressure_control() -> None:

@@ -2,14 +2,17 @@
 margins of the sampled loop at three working points of the map, anti-windup.
 
 Margins are measured on the discretised loop ``C(z) * G_zoh(z)`` (1 kHz), which is what
-runs; docs/design.md §3 says a PID at 1 kHz reaches ~40 Hz crossover with ~73 deg of phase
-margin, so the spec here is crossover 35-45 Hz, PM >= 70 deg, GM >= 10 dB.
-Measured at the defaults (this file's numbers, for the report):
+runs. The design is for a noise budget (issue 11): a 40 Hz, 71 deg design needed 7.7 A/um
+of gain at Nyquist, which 2 um of encoder noise turns into a saturated current; at 30 Hz
+the spec here is crossover 27-33 Hz, PM >= 55 deg, GM >= 10 dB and at most 1 A/um at
+Nyquist. Measured at the defaults (this file's numbers, for the report):
 
     working point        slope (bar/mm)   crossover (Hz)   PM (deg)   GM (dB) @ f (Hz)
-    dead zone            0                40.00            70.96      14.41 @ 199.4
-    5 bar (d=1.158 mm)   6.633            40.31            70.86      14.41 @ 199.4
-    12 bar (d=2 mm)      10.0             40.47            70.82      14.41 @ 199.4
+    dead zone            0                30.00            57.86      13.77 @ 103.7
+    5 bar (d=1.158 mm)   6.633            30.38            57.64      13.76 @ 103.7
+    12 bar (d=2 mm)      10.0             30.57            57.53      13.75 @ 103.7
+
+and 0.74 A/um at Nyquist.
 """
 
 from __future__ import annotations
@@ -130,8 +133,8 @@ def test_position_loop_margins(model, ctrl, p_bar: float, expected_slope: float)
     gm_db = 20 * math.log10(gm)
     print(f"p={p_bar:g} bar slope={slope:.3f} bar/mm: crossover {f_c:.2f} Hz, "
           f"PM {pm:.2f} deg, GM {gm_db:.2f} dB @ {wcg / (2 * math.pi):.1f} Hz")
-    assert 35.0 <= f_c <= 45.0, f"crossover {f_c:.2f} Hz outside 35-45 Hz"
-    assert pm >= 70.0, f"phase margin {pm:.2f} deg < 70 deg"
+    assert 27.0 <= f_c <= 33.0, f"crossover {f_c:.2f} Hz outside 27-33 Hz"
+    assert pm >= 55.0, f"phase margin {pm:.2f} deg < 55 deg"
     assert gm_db >= 10.0, f"gain margin {gm_db:.2f} dB < 10 dB"
 
     # independent check on a dense grid: one gain crossover, and |L| = 1 there
@@ -186,10 +189,21 @@ def test_margins_hold_for_a_heavier_model() -> None:
     # the design is relative to the model: double the rotor inertia, redesign, same margins
     p = with_overrides(Params(), {"controller.model.motor_inertia_kg_m2": 2.74e-5})
     m = p.controller.model
-    c = design_position_controller(m, crossover_hz=40.0)
+    c = design_position_controller(m, crossover_hz=30.0)
     gm, pm, _, wcp = control.margin(c.discrete_tf() * position_plant(m, 10.0))
-    assert 35.0 <= wcp / (2 * math.pi) <= 45.0
-    assert pm >= 65.0 and 20 * math.log10(gm) >= 10.0
+    assert 27.0 <= wcp / (2 * math.pi) <= 33.0
+    assert pm >= 54.0 and 20 * math.log10(gm) >= 10.0
+
+
+def test_noise_budget_at_nyquist(ctrl) -> None:
+    # 2 um RMS of encoder noise (the uncertainty set's worst sensor) must leave the current
+    # far from its 10 A limit: at most 1 A/um at Nyquist (the 40 Hz design had 7.7 A/um)
+    assert ctrl.nyquist_gain_a_per_m() <= 1e6
+    # and it is what the coefficients the kernel runs give: |C(-1)| from the sections
+    coef = ctrl.coefficients()
+    f1 = (coef[2] - coef[3]) / (1 - coef[4])
+    f2 = (coef[5] - coef[6]) / (1 - coef[7])
+    assert abs(coef[0] * f1 * f2) == pytest.approx(ctrl.nyquist_gain_a_per_m(), rel=1e-6)
 
 
 # ---------------------------------------------------------------------------------------

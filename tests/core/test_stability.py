@@ -164,7 +164,8 @@ def test_sampled_loop_model_matches_the_kernel_small_signal(k3):
     sim = sim[k0:k0 + 11] / 0.001
     a, b = 2.0, 2.0
     d = 2 * 8.0 / (b + math.sqrt(b * b + 4 * a * 8.0))
-    ctrl = design_position_controller(params.controller.model, crossover_hz=40.0)
+    ctrl = design_position_controller(
+        params.controller.model, crossover_hz=params.controller.position_crossover_hz)
     loop = sampled_loop(params.plant, ctrl, slope_bar_per_mm=2 * a * d + b,
                         kp_rad_per_s=2 * math.pi * 15, ti_star_s=0.005 * k3)
     _, model = control.step_response(control.feedback(loop, 1), T=np.arange(11) * 0.005)
