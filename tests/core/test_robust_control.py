@@ -1,0 +1,67 @@
+"""The tuned preset at corners of the uncertainty set U (docs/design.md §3.1) that the
+earlier design failed: each case names the figure it had then.
+
+The controller keeps its nominal model; only the plant (and its sensors) move. Each run
+is a short scenario (step 3.2 s, sweep 31.5 s, knock-off 6.2 s of simulated time).
+"""
+
+from __future__ import annotations
+
+import pytest
+
+from bbw.sessions.runner import run_scenario
+
+_ENCODER_2UM = {"plant.position_noise_mm": 0.002, "plant.position_quantum_mm": 0.001}
+
+
+def test_encoder_noise_does_not_saturate_the_current() -> None:
+    # 2 um RMS with 1 um quantisation: the earlier loop (7.7 A/um at Nyquist) saturated
+    # 72 % of the step run and never settled the 5 -> 10 bar step
+    step = run_scenario("step", _ENCODER_2UM).kpis
+    # the noise budget (0.74 A/um at Nyquist): ~1.5 A RMS of current noise, so saturation
+    # stays where the planner asks for current near the limit (nominal: 0.5 %)
+    assert step["current_saturated_pct"] < 5.0
+    s = step["step_5_to_10_bar"]
+    assert s["rise_ms"] <= 22.0  # the racing figure holds (earlier: 29.4 ms)
+    assert s["settling_ms"] <= 60.0
+    sweep = run_scenario("sweep", _ENCODER_2UM).kpis
+    assert sweep["bandwidth_hz"] >= 20.0 and sweep["peak_db"] <= 1.0  # earlier 3.3 Hz
+
+
+@pytest.mark.parametrize(
+    ("a_factor", "b_factor"), [(2.0, 1.0), (2.0, 2.0), (2.0, 0.5)]
+)
+def test_first_contact_on_a_stiffer_map(a_factor: float, b_factor: float) -> None:
+    # from rest against a map stiffer than the model: planned against twice the estimate,
+    # the first contact stays within the 10 % of U's target (earlier 38.6 / 62 / 26 %)
+    kpis = run_scenario("step", {
+        "plant.a_bar_per_mm2": 2.0 * a_factor, "plant.b_bar_per_mm": 2.0 * b_factor,
+    }).kpis["step_0_to_10_bar"]
+    assert kpis["overshoot_pct"] <= 10.0
+    # the caution costs no dead-zone time: the crossing is planned at near-full current
+    assert kpis["reach_0_5_bar_ms"] <= 50.0
+
+
+@pytest.mark.parametrize("lag_s", [0.008, 0.010])
+def test_a_slower_hydraulic_lag_is_estimated(lag_s: float) -> None:
+    # T_i 8-10 ms against the model's 5 ms: the on-line lag estimate keeps the 5 -> 10
+    # bar step within U's 3 % (earlier 4.1 % and 6.8 %) and the first contact within 10 %
+    kpis = run_scenario("step", {"plant.pressure_lag_s": lag_s}).kpis
+    assert kpis["step_5_to_10_bar"]["overshoot_pct"] <= 3.0
+    assert kpis["step_5_to_10_bar"]["rise_ms"] <= 40.0
+    assert kpis["step_0_to_10_bar"]["overshoot_pct"] <= 10.0
+
+
+def test_the_event_after_a_knock_off_does_not_overshoot() -> None:
+    # the estimator learnt the dilated map in the knock-off event; the next (nominal)
+    # event overshot 10.9 %. Error-driven forgetting re-learns within its rise.
+    result = run_scenario("knock-off")
+    assert [e.overshoot_pct <= 5.0 for e in result.events] == [True, True, True]
+    assert result.kpis["faults"] == "none"
+
+
+def test_a_healthy_drive_at_8_a_is_not_a_fault() -> None:
+    # a current limit of 8 A is inside U: adopted by the supervisor, not reported
+    result = run_scenario("step", {"plant.current_limit_a": 8.0})
+    assert result.kpis["faults"] == "none"
+    assert result.kpis["step_5_to_10_bar"]["overshoot_pct"] <= 3.0
