@@ -33,7 +33,7 @@ from scipy import optimize
 
 from bbw.core.errors import CoreError
 from bbw.core.metrics import FrequencyResponse, frequency_response
-from bbw.core.params import PlantParams
+from bbw.core.params import ControllerParams, PlantParams
 from bbw.core.position_loop import design_position_controller, position_plant
 
 __all__ = [
@@ -549,14 +549,15 @@ def design_from_identification(
     *,
     working_points_mm: Sequence[float],
     ti_star_s: float | None = None,
-    position_crossover_hz: float = 40.0,
+    position_crossover_hz: float | None = None,
     pressure_bandwidth_hz: float = 15.0,
 ) -> DesignReport:
     """Design the cascade on an identified model and report its figures.
 
     ``model`` (see :func:`identified_plant`) gives the damping, map and hydraulic lag;
     the position controller is :func:`bbw.core.position_loop.design_position_controller` at
-    ``position_crossover_hz``, evaluated at ``working_points_mm``. The pressure PI is the
+    ``position_crossover_hz`` (default: the controller's, ``ControllerParams``),
+    evaluated at ``working_points_mm``. The pressure PI is the
     paper's: ``k_p = 2 pi pressure_bandwidth_hz`` and its zero on the identified
     Hammerstein lag ``ti_star_s`` (default ``model.pressure_lag_s``), so that the
     continuous loop is ``k_p / s``; the sampled figures run it at 200 Hz against the
@@ -570,6 +571,8 @@ def design_from_identification(
     if not (pressure_bandwidth_hz > 0 and t_star > 0):
         raise IdentificationError(f"pressure_bandwidth_hz={pressure_bandwidth_hz} and "
                                   f"ti_star_s={t_star} must be positive")
+    if position_crossover_hz is None:
+        position_crossover_hz = ControllerParams().position_crossover_hz
     ctrl = design_position_controller(model, crossover_hz=position_crossover_hz)
     c_z = ctrl.discrete_tf()
     k_p = 2 * math.pi * pressure_bandwidth_hz

@@ -46,7 +46,9 @@ from bbw.core.analysis.identification import (
     frf_spread_db,
     identified_plant,
 )
+from bbw.core.metrics import FrequencyResponse
 from bbw.core.params import Params, with_overrides
+from bbw.core.position_loop import POSITION_DT_S, design_position_controller, position_plant
 from bbw.core.simulation import simulate
 from bbw.sessions.scenarios import get_scenario
 
@@ -210,13 +212,27 @@ def test_hammerstein_fit_recovers_the_hydraulic_lag_and_the_map_slopes():
     for x, slope in zip(hydraulic.working_points_mm, hydraulic.slope_bar_per_mm, strict=True):
         true = 2 * plant.a_bar_per_mm2 * (x - plant.x_dz_mm) + plant.b_bar_per_mm
         assert _rel(slope, true) < 0.03
-    # from the reference, the position loop adds its own lag (Fig. 6); the static gain
-    # is the map's slope give or take the loop's softness below 5 Hz (10 %)
-    reference = fit_hammerstein(_frfs(records, "x_ref_mm", "p_bar", "bar/mm", 100.0))
+    # from the reference, the position loop adds its own lag and its peaking (Fig. 6): a
+    # first-order fit then trades lag for static gain. The same fit of the linear model
+    # of that path, slope * T_pos(z) / (T_i s + 1), is what the measured fit must match.
+    frfs = _frfs(records, "x_ref_mm", "p_bar", "bar/mm", 100.0)
+    reference = fit_hammerstein(frfs)
     assert plant.pressure_lag_s < reference.lag_s < 3 * plant.pressure_lag_s
-    for x, slope in zip(reference.working_points_mm, reference.slope_bar_per_mm, strict=True):
-        true = 2 * plant.a_bar_per_mm2 * (x - plant.x_dz_mm) + plant.b_bar_per_mm
-        assert _rel(slope, true) < 0.15
+    pid = design_position_controller(plant, crossover_hz=params.controller.position_crossover_hz)
+    predicted = []
+    for r in frfs:
+        slope = 2 * plant.a_bar_per_mm2 * (r.working_point_mm - plant.x_dz_mm) \
+            + plant.b_bar_per_mm
+        t_pos = control.feedback(pid.discrete_tf() * position_plant(plant, slope), 1)
+        f = r.response.f_hz
+        gain = slope * np.squeeze(t_pos(np.exp(2j * np.pi * f * POSITION_DT_S))) \
+            / (1 + 2j * np.pi * f * plant.pressure_lag_s)
+        predicted.append(WorkingPointFrf(r.working_point_mm,
+                                         FrequencyResponse(f, gain, np.ones_like(f)), r.gain_unit))
+    expected = fit_hammerstein(predicted)
+    for slope, model_slope in zip(reference.slope_bar_per_mm, expected.slope_bar_per_mm,
+                                  strict=True):
+        assert _rel(slope, model_slope) < 0.05  # the 3 % of the direct fit, plus noise
     assert reference.rms_error_db < 1.5  # a first-order model is a fair summary to 20 Hz
 
 
@@ -229,9 +245,12 @@ def test_design_from_identified_models():
     report = design_from_identification(model, working_points_mm=DEFAULT_WORKING_POINTS_MM,
                                         ti_star_s=0.0103)
     assert len(report.position) == 3
+    target_hz = params.controller.position_crossover_hz  # the design the kernel runs
     for m in report.position:
-        assert 35 < m.crossover_hz < 45
-        assert m.phase_margin_deg > 65  # docs/design.md §3: ~73 deg at 1 kHz is the ceiling
+        # the identified damping and lag (not the model's) move the crossover a little
+        assert 0.9 * target_hz < m.crossover_hz < 1.1 * target_hz
+        # the noise-budget design's spec (tests/core/test_position_loop.py): PM >= 55 deg
+        assert m.phase_margin_deg > 55
         assert m.gain_margin_db > 10
     # the paper's PI on the Hammerstein model: L = k_p / s, 15 Hz, 90 deg, GM inf
     assert report.pressure_bandwidth_hz == pytest.approx(15.0, rel=0.01)

@@ -144,18 +144,22 @@ def test_bad_sectors_are_rejected():
 # --- the sampled-data loop --------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("k3", [0.25, 1.0, 4.0])
+def _paper_loop_at(k3: float) -> Params:
+    return with_overrides(Params(), {
+        "controller.preset": "paper", "estimator.enabled": False, "plant.hysteresis_mm": 0.0,
+        "controller.model.pressure_lag_s": 0.005 * k3,
+    })
+
+
+@pytest.mark.parametrize("k3", [0.25, 1.0, 2.5])
 def test_sampled_loop_model_matches_the_kernel_small_signal(k3):
     """The 200 Hz model (PI, the kernel's interpolating hold, 1 kHz PID, current loop,
     mechanics with the pressure force, hydraulic lag) against the compiled kernel: the
     response to a 1 mbar step at 8 bar (small enough that nothing saturates), play off.
-    Agreement to 5 % of the step, sample by sample, over the first 55 ms (at k3 = 4 the
-    loop rings, and the slightly smaller damping of the kernel's 10 kHz Euler steps
-    accumulates to 9 % by 100 ms)."""
-    params = with_overrides(Params(), {
-        "controller.preset": "paper", "estimator.enabled": False, "plant.hysteresis_mm": 0.0,
-        "controller.model.pressure_lag_s": 0.005 * k3,
-    })
+    Agreement to 5 % of the step, sample by sample, over the first 55 ms. At k3 = 2.5 the
+    loop rings (closed-loop spectral radius 0.98 with the 30 Hz position loop), the
+    hardest test of the model that a stable loop gives."""
+    params = _paper_loop_at(k3)
     n, k0 = 1000, 800
     ref0 = np.full(n, 8.0)
     ref = ref0.copy()
@@ -170,6 +174,24 @@ def test_sampled_loop_model_matches_the_kernel_small_signal(k3):
                         kp_rad_per_s=2 * math.pi * 15, ti_star_s=0.005 * k3)
     _, model = control.step_response(control.feedback(loop, 1), T=np.arange(11) * 0.005)
     np.testing.assert_allclose(sim, np.squeeze(model), atol=0.05)
+
+
+def test_sampled_loop_model_and_kernel_agree_where_the_loop_is_unstable():
+    """At k3 = 3 (the PI's zero on a 15 ms lag, the plant's is 5 ms) the model's closed
+    loop has a pole outside the unit circle (radius 1.03 with the 30 Hz position loop),
+    and the kernel, asked to hold 8 bar, settles into a limit cycle instead of on 8 bar."""
+    k3 = 3.0
+    params = _paper_loop_at(k3)
+    a, b = 2.0, 2.0
+    d = 2 * 8.0 / (b + math.sqrt(b * b + 4 * a * 8.0))
+    ctrl = design_position_controller(
+        params.controller.model, crossover_hz=params.controller.position_crossover_hz)
+    loop = sampled_loop(params.plant, ctrl, slope_bar_per_mm=2 * a * d + b,
+                        kp_rad_per_s=2 * math.pi * 15, ti_star_s=0.005 * k3)
+    assert np.abs(np.linalg.eigvals(control.feedback(loop, 1).A)).max() > 1.0
+    p_bar = simulate(params, Inputs(np.full(1000, 8.0)))["p_bar"]
+    # a stable loop holds 8 bar to well under a millibar after 4.5 s (k3 = 2.5: 1e-7 bar)
+    assert np.abs(p_bar[900:] - 8.0).max() > 0.1
 
 
 def test_sampled_certificate_is_narrower_than_the_papers_claim(sampled_largest):
