@@ -77,7 +77,7 @@ _EXCITATION_FORGETTING = 0.98
 _DT_PLANT = _DT_POS / PLANT_SUBSTEPS
 #: Hydraulic lags the on-line lag estimate compares (geometric, the range of the
 #: uncertainty set with margin), s.
-LAG_CANDIDATES_S = (0.003, 0.00424, 0.006, 0.00849, 0.012)
+LAG_CANDIDATES_S = tuple(0.0025 * 6.0 ** (k / 5) for k in range(6))  # 2.5 ... 15 ms
 _LAG_ALPHAS = tuple(1.0 - np.exp(-_DT_POS / t) for t in LAG_CANDIDATES_S)
 # A position tick counts for the lag estimate while the fastest and slowest candidates
 # disagree by more than this (a transient), bar; its statistics forget per counted tick.
@@ -85,10 +85,9 @@ _LAG_TRANSIENT_BAR = 0.3
 _LAG_FORGETTING = 0.998
 # Counted ticks before the estimate moves, and the fraction it moves per pressure tick.
 _LAG_MIN_WEIGHT = 20.0
-# The fit compares with the estimated map: it counts only once the estimator is confident
-# (on the first contact the map's shape is still wrong and would bias the lag).
-_LAG_MIN_CONFIDENCE = 0.8
 _LAG_RATE = 0.1
+# Statistics of each candidate's fit: [phi1^2, phi1 phi2, phi2^2, phi1 p, phi2 p].
+_LAG_SUMS = 5
 
 # Codes of controller.strategy in KernelConfig.strategy.
 STRATEGY_CASCADE = 0.0  # adaptive-cascade: the paper's design
@@ -133,13 +132,12 @@ S_SUP = S_MODE + 1  # SUP_STATE_SIZE slots: the fault supervisor (bbw.core.super
 S_SAT_FRAC = S_SUP + SUP_STATE_SIZE
 S_CONFIDENCE = S_SAT_FRAC + 1
 S_P_EVENT_START = S_SAT_FRAC + 2
-# on-line lag estimate: the estimated map's pressure through each candidate lag (bar),
-# the weighted correlations of each with the measurement and its own energy (bar^2),
-# the weight seen, and the estimate T_i (s) the controller uses in place of the model's
+# on-line lag estimate: the regressors d, d^2 through each candidate lag (2 slots each),
+# the statistics of each candidate's least-squares map fit (_LAG_SUMS slots each), the
+# weight seen, and the estimate T_i (s) the controller uses in place of the model's
 S_LAG_F = S_P_EVENT_START + 1
-S_LAG_PF = S_LAG_F + len(LAG_CANDIDATES_S)
-S_LAG_FF = S_LAG_PF + len(LAG_CANDIDATES_S)
-S_LAG_W = S_LAG_FF + len(LAG_CANDIDATES_S)
+S_LAG_M = S_LAG_F + 2 * len(LAG_CANDIDATES_S)
+S_LAG_W = S_LAG_M + _LAG_SUMS * len(LAG_CANDIDATES_S)
 S_LAG_S = S_LAG_W + 1
 #: Length of the state vector.
 STATE_SIZE = S_LAG_S + 1
@@ -439,6 +437,18 @@ def _begin_event_caution(state: np.ndarray, cfg: KernelConfig, rls: np.ndarray) 
 
 
 @njit(cache=True)
+def _hand_over_map_change(state: np.ndarray, softening_pa: float) -> None:
+    """An estimator update that makes the map at the current travel ``softening_pa``
+    softer already asks for that much more pressure through the inversion: take it out
+    of a positive correction integrator (down to zero, never past it), so that a softer
+    map learnt within a rise is not counted twice (the over-braking side; a stiffer map
+    leaves the integrator's negative correction to the usual handover)."""
+    c = state[S_CORR_INT]
+    if c > 0.0 and softening_pa > 0.0:
+        state[S_CORR_INT] = max(c - softening_pa, 0.0)
+
+
+@njit(cache=True)
 def _caution_factor(state: np.ndarray, cfg: KernelConfig) -> float:
     """Factor on the estimated map the controller plans, inverts and feeds forward with:
     ``caution_stiffness`` at zero confidence, relaxing to 1 as the estimator gains it."""
@@ -446,19 +456,31 @@ def _caution_factor(state: np.ndarray, cfg: KernelConfig) -> float:
 
 
 @njit(cache=True)
-def _lag_bank_step(state: np.ndarray, p_static_bar: float, p_meas_bar: float, use: bool) -> None:
-    """One 1 kHz step of the lag estimate: the estimated map's static pressure through
-    each candidate lag, and (in a transient, when ``use``) the statistics of a
-    scale-free least-squares fit of the measurement on each."""
+def _lag_bank_step(
+    state: np.ndarray, d_mm: float, b: float, a: float, p_meas_bar: float, use: bool
+) -> None:
+    """One 1 kHz step of the lag estimate: the regressors ``d, d^2`` through each
+    candidate lag and, in a transient (the estimated map through the fastest and the
+    slowest candidate disagree) when ``use``, the statistics of a least-squares fit of
+    the measurement on each candidate's pair. Each candidate fits its own map, so a map
+    the estimator has not learnt yet (first contact, knock-off) does not read as lag."""
     n = len(LAG_CANDIDATES_S)
     for k in range(n):
-        state[S_LAG_F + k] += (p_static_bar - state[S_LAG_F + k]) * _LAG_ALPHAS[k]
-    if not use or abs(state[S_LAG_F] - state[S_LAG_F + n - 1]) < _LAG_TRANSIENT_BAR:
+        f = S_LAG_F + 2 * k
+        state[f] += (d_mm - state[f]) * _LAG_ALPHAS[k]
+        state[f + 1] += (d_mm * d_mm - state[f + 1]) * _LAG_ALPHAS[k]
+    last = S_LAG_F + 2 * (n - 1)
+    spread = b * (state[S_LAG_F] - state[last]) + a * (state[S_LAG_F + 1] - state[last + 1])
+    if not use or abs(spread) < _LAG_TRANSIENT_BAR:
         return
     for k in range(n):
-        f = state[S_LAG_F + k]
-        state[S_LAG_PF + k] = _LAG_FORGETTING * state[S_LAG_PF + k] + f * p_meas_bar
-        state[S_LAG_FF + k] = _LAG_FORGETTING * state[S_LAG_FF + k] + f * f
+        f1, f2 = state[S_LAG_F + 2 * k], state[S_LAG_F + 2 * k + 1]
+        m = S_LAG_M + _LAG_SUMS * k
+        state[m] = _LAG_FORGETTING * state[m] + f1 * f1
+        state[m + 1] = _LAG_FORGETTING * state[m + 1] + f1 * f2
+        state[m + 2] = _LAG_FORGETTING * state[m + 2] + f2 * f2
+        state[m + 3] = _LAG_FORGETTING * state[m + 3] + f1 * p_meas_bar
+        state[m + 4] = _LAG_FORGETTING * state[m + 4] + f2 * p_meas_bar
     state[S_LAG_W] = _LAG_FORGETTING * state[S_LAG_W] + 1.0
 
 
@@ -469,11 +491,17 @@ def _lag_estimate(state: np.ndarray) -> None:
     if state[S_LAG_W] < _LAG_MIN_WEIGHT:
         return
     n = len(LAG_CANDIDATES_S)
-    # residual up to the common sum of p^2: -(p.f)^2 / (f.f)
+    # residual up to the common sum of p^2: -c^T M^-1 c, M = Phi^T Phi, c = Phi^T p
     best = 0
     r = np.empty(n)
     for k in range(n):
-        r[k] = -state[S_LAG_PF + k] ** 2 / max(state[S_LAG_FF + k], 1e-12)
+        m = S_LAG_M + _LAG_SUMS * k
+        m00, m01, m11, c0, c1 = state[m], state[m + 1], state[m + 2], state[m + 3], state[m + 4]
+        det = m00 * m11 - m01 * m01
+        if det > 1e-9 * max(m00 * m11, 1e-300):
+            r[k] = -(m11 * c0 * c0 - 2.0 * m01 * c0 * c1 + m00 * c1 * c1) / det
+        else:  # d and d^2 not told apart yet: the slope alone
+            r[k] = -c0 * c0 / max(m00, 1e-12)
         if r[k] < r[best]:
             best = k
     shift = 0.0
@@ -558,6 +586,8 @@ def advance(
             state[S_CONFIDENCE] = 0.0
         if operative and not was_operative:
             _begin_event_caution(state, cfg, rls)
+            # each event's lag fit is its own: one map per fit (a knock-off changes it)
+            state[S_LAG_M : S_LAG_W + 1] = 0.0
         p_map = (rls[0] * state[S_PHI] + rls[1] * state[S_PHI + 1]) * 1e5
         check_consistency(sup, scfg, p_meas, p_map, operative and x_meas0 > cfg.m_x_dz_m)
         new_faults = update_faults(sup, scfg)
@@ -599,6 +629,7 @@ def advance(
             and x_meas0 > cfg.m_x_dz_m
             and state[S_DVAR] >= cfg.est_min_spread_mm2
         ):
+            p_map_before = rls[0] * state[S_PHI] + rls[1] * state[S_PHI + 1]
             rls_update(
                 rls, state[S_PHI], state[S_PHI + 1], p_meas * 1e-5, cfg.est_mu, cfg.est_floor,
                 cfg.est_deadband_bar, cfg.est_b_min, cfg.est_b_max, cfg.est_a_min, cfg.est_a_max,
@@ -606,6 +637,10 @@ def advance(
             )
             # the adapted map takes over what the correction integrator had learnt
             state[S_CORR_INT] *= cfg.corr_handover
+            if cfg.tuned > 0.0:
+                _hand_over_map_change(
+                    state, (p_map_before - rls[0] * state[S_PHI] - rls[1] * state[S_PHI + 1]) * 1e5
+                )
             state[S_CONFIDENCE] += (1.0 - state[S_CONFIDENCE]) * cfg.confidence_rate
         track_good_estimates(sup, rls[0], rls[1])
         if cfg.lag_estimation > 0.0:
@@ -674,9 +709,8 @@ def advance(
             state[S_PHI + 1] += (d_mm * d_mm - state[S_PHI + 1]) * lag_alpha
             if cfg.lag_estimation > 0.0:
                 _lag_bank_step(
-                    state, rls[0] * d_mm + rls[1] * d_mm * d_mm, p_sample * 1e-5,
-                    operative and sensors_ok and x_meas > cfg.m_x_dz_m
-                    and state[S_CONFIDENCE] > _LAG_MIN_CONFIDENCE,
+                    state, d_mm, rls[0], rls[1], p_sample * 1e-5,
+                    operative and sensors_ok and x_meas > cfg.m_x_dz_m,
                 )
             if direct:
                 # the position loop idles: plan and memory follow the piston so that

@@ -9,7 +9,11 @@ from __future__ import annotations
 
 import pytest
 
+from bbw.core.kernel import S_LAG_S
+from bbw.core.params import Params, with_overrides
+from bbw.core.simulation import Simulation
 from bbw.sessions.runner import run_scenario
+from bbw.sessions.scenarios import get_scenario
 
 _ENCODER_2UM = {"plant.position_noise_mm": 0.002, "plant.position_quantum_mm": 0.001}
 
@@ -65,3 +69,44 @@ def test_a_healthy_drive_at_8_a_is_not_a_fault() -> None:
     result = run_scenario("step", {"plant.current_limit_a": 8.0})
     assert result.kpis["faults"] == "none"
     assert result.kpis["step_5_to_10_bar"]["overshoot_pct"] <= 3.0
+
+
+@pytest.mark.parametrize("lag_s", [0.003, 0.005, 0.010])
+def test_the_lag_estimate_is_unbiased_over_u(lag_s: float) -> None:
+    # the earlier fit compared the measurement with the estimated map through each lag,
+    # so a map not learnt yet read as lag: 12 ms for a 10 ms plant, and 12 ms for every
+    # plant after a knock-off. Each candidate now fits its own map (d, d^2).
+    params, inputs = get_scenario("step").build(
+        with_overrides(Params(), {"plant.pressure_lag_s": lag_s}))
+    sim = Simulation(params, inputs)
+    sim.run()
+    # 15 %: a tenth of an octave; T_i 15 % off moves the lead's zero by as much, which
+    # costs less than 1 dB of the pressure loop's response up to its 30 Hz band
+    assert abs(sim.state[S_LAG_S] / lag_s - 1.0) <= 0.15
+
+
+@pytest.mark.parametrize("plant", [
+    {"plant.pressure_lag_s": 0.010},  # earlier: the knock-off event 5.5 %
+    {"plant.a_bar_per_mm2": 1.0, "plant.b_bar_per_mm": 1.0,  # the soft, damped 8 A drive
+     "plant.damping_n_s_per_m": 2.0 * Params().plant.damping_n_s_per_m,
+     "plant.current_limit_a": 8.0},  # earlier: 9.5 %
+])
+def test_no_knock_off_event_exceeds_its_reference_at_corners(plant: dict[str, float]) -> None:
+    # the correction integrator and the estimator both answered the softer knocked-off
+    # map within the rise and the pressure overshot; a softer map learnt now takes its
+    # share out of the integrator, so that it is not counted twice
+    result = run_scenario("knock-off", plant)
+    assert [round(e.overshoot_pct, 2) <= 5.0 for e in result.events] == [True, True, True]
+
+
+def test_an_encoder_too_noisy_for_the_spec_is_reported() -> None:
+    # 4 um RMS: the 5 -> 10 bar step overshoots 11 % (U's spec: 3 %), so the supervisor
+    # must say so; 2 um with 1 um quantisation (the top of U) keeps the spec, reported
+    # nowhere, here at U's corner of the slowest lag, widest play and stiffest map
+    noisy = run_scenario("step", {**_ENCODER_2UM, "plant.position_noise_mm": 0.004}).kpis
+    assert noisy["step_5_to_10_bar"]["overshoot_pct"] > 3.0
+    assert "position_sensor" in noisy["faults"]
+    corner = {**_ENCODER_2UM, "plant.pressure_lag_s": 0.010, "plant.hysteresis_mm": 0.05,
+              "plant.a_bar_per_mm2": 4.0, "plant.b_bar_per_mm": 4.0}
+    for scenario in ("step", "sweep"):
+        assert run_scenario(scenario, corner).kpis["faults"] == "none"
