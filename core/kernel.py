@@ -582,8 +582,8 @@ def advance(
         zone = _supervise(state, cfg, p_ref)
         operative = zone == ZONE_OPERATIVE
         if was_operative and not operative and release_map_change(sup, rls):
+            # the estimates from before the change are back: no caution on top of them
             _forget_information(rls, cfg.est_information0)
-            state[S_CONFIDENCE] = 0.0
         if operative and not was_operative:
             _begin_event_caution(state, cfg, rls)
             # each event's lag fit is its own: one map per fit (a knock-off changes it)
