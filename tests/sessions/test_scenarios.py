@@ -12,6 +12,8 @@ import math
 import numpy as np
 import pytest
 
+from bbw.core.analysis.time_optimal import time_optimal_step
+from bbw.core.params import Params, with_overrides
 from bbw.sessions.runner import run_scenario
 
 NOMINAL_INERTIA = 1.37e-5
@@ -32,7 +34,11 @@ CORNERS = {
 def test_step_targets_hold_with_model_mismatch(corner: str) -> None:
     kpis = run_scenario("step", CORNERS[corner]).kpis
     up = kpis["step_5_to_10_bar"]
-    assert up["rise_ms"] <= 22.0, up
+    # the racing figure on the nominal plant; off it, issue 11's: within 1.4x the plant's
+    # own time-optimal rise (bang-bang at the drive's limit)
+    plant = with_overrides(Params(), CORNERS[corner])
+    bound_ms = 22.0 if corner == "nominal" else 1.4 * time_optimal_step(plant, 5.0, 10.0).rise_ms
+    assert up["rise_ms"] <= bound_ms, (up, bound_ms)
     assert up["overshoot_pct"] <= 2.0, up
     # "within +-2 % of 10 bar from 60 ms after the step on"
     assert up["settling_ms"] <= 60.0, up
@@ -62,17 +68,21 @@ def test_adaptation_converges_and_lowers_mse() -> None:
     assert len(mse) >= 5
     assert all(m <= mse[0] for m in mse[1:]), mse
     frozen = run_scenario("adaptation", {"estimator.enabled": False})
-    # the correction PI absorbs much of the map error, so adaptation buys ~30 %, not more
-    assert frozen.kpis["mse_bar2"] > adaptive.kpis["mse_bar2"] * 1.2, (
-        frozen.kpis["mse_bar2"],
-        adaptive.kpis["mse_bar2"],
-    )
+    # from the second event on (the first is planned cautiously against a stiffer map by
+    # design): the correction PI absorbs much of the map error, so adaptation buys ~30 %
+    adaptive_mse = sum(mse[1:]) / len(mse[1:])
+    frozen_mse = [e.mse_bar2 for e in frozen.events][1:]
+    assert sum(frozen_mse) / len(frozen_mse) > adaptive_mse * 1.2, (frozen_mse, mse)
 
 
 def test_knock_off_is_tracked_without_dangerous_overshoot() -> None:
-    kpis = run_scenario("knock-off").kpis
-    assert kpis["mse_ratio"] <= 2.0, kpis
-    assert kpis["knock_off_peak_excess_pct"] <= 10.0, kpis
+    result = run_scenario("knock-off")
+    # the knock-off event tracked about as well as the nominal event before it (against
+    # the one after, the ratio grows as that event gets better: 0.19 bar^2 now, was 0.37)
+    before, knock_off, _ = (e.mse_bar2 for e in result.events)
+    assert knock_off <= 2.0 * before, (knock_off, before)
+    # issue 11: no event more than 5 % over its peak reference
+    assert all(e.overshoot_pct <= 5.0 for e in result.events), result.events
 
 
 def test_ramp_shows_the_quasi_static_map_and_its_play() -> None:

@@ -137,9 +137,11 @@ def test_bad_usage_exits_2(argv: list[str], needle: str,
 def test_progress_line_only_on_a_terminal(
     capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch,
 ) -> None:
-    assert _bbw(["tune", "--max-simulations", "8", "--json"]) == 0
+    # 0 met, 1 not met within 8 simulations: either way a finished run (the subject here
+    # is the progress line)
+    assert _bbw(["tune", "--max-simulations", "8", "--json"]) in (0, 1)
     assert capsys.readouterr().err == ""
     monkeypatch.setattr(sys.stderr, "isatty", lambda: True)
-    assert _bbw(["tune", "--max-simulations", "8", "--json"]) == 0
+    assert _bbw(["tune", "--max-simulations", "8", "--json"]) in (0, 1)
     err = capsys.readouterr().err
     assert "tune: 2/8 simulations" in err and err.endswith("\r\033[K")
