@@ -12,6 +12,7 @@ from __future__ import annotations
 from typing import NamedTuple
 
 from bbw.core.estimator import RLS_STATE_SIZE
+from bbw.core.lag_estimate import LAG_S, LAG_STATE_SIZE
 from bbw.core.supervisor import SUP_STATE_SIZE
 
 __all__ = ["STATE_SIZE", "KernelConfig"]
@@ -68,6 +69,12 @@ S_DPID_SAT = _state.slot()  # direct PID: output saturated
 S_MODE = _state.slot()  # direct-pid running / hybrid in pressure control
 # fault supervisor
 S_SUP = _state.slot(SUP_STATE_SIZE)  # bbw.core.supervisor's state
+# robust design (tuned preset)
+S_SAT_FRAC = _state.slot()  # fraction of the last pressure tick's position ticks saturated
+S_CONFIDENCE = _state.slot()  # estimator's confidence in [0, 1] (0: plan on the cautious map)
+S_P_EVENT_START = _state.slot()  # estimated pressure at COMPARE_TRAVEL_MM as the event began, bar
+S_LAG = _state.slot(LAG_STATE_SIZE)  # on-line lag estimate (bbw.core.lag_estimate)
+S_LAG_S = S_LAG + LAG_S  # the lag estimate T_i the controller uses in place of T_i*, s
 #: Length of the state vector.
 STATE_SIZE = _state.size
 
@@ -98,11 +105,15 @@ class KernelConfig(NamedTuple):
     m_spring_n_per_m: float
     m_area_m2: float
     m_x_dz_m: float
-    m_lag_alpha: float  # 1 - exp(-dt_position / T_i*)
+    m_lag_s: float  # T_i*, the model's hydraulic lag (the lag estimate starts from it)
+    lag_estimation: float  # 1.0: estimate T_i on line (tuned preset)
     m_current_limit_a: float
     m_hysteresis_m: float
     play_rate: float  # how fast the play compensation follows the plan (1)
     tuned: float  # 1.0 for the tuned preset, 0.0 for the paper's
+    caution_stiffness: float  # map the controller plans against at zero confidence, x estimate
+    confidence_rate: float  # confidence gained per estimator update (fraction of what is left)
+    caution_softening: float  # estimate softening over an event that restores full caution
     pi_kp: float  # paper PI: k_p T_i* (1)
     pi_ki: float  # paper PI: k_p (1/s)
     corr_kp: float  # tuned correction PI, proportional (1)
@@ -120,6 +131,7 @@ class KernelConfig(NamedTuple):
     est_mu: float
     est_floor: float
     est_deadband_bar: float
+    est_error_scale_bar: float  # e_0 of the error-driven forgetting (0: off)
     est_min_p_bar: float
     est_min_spread_mm2: float  # variance of d below which the estimator holds
     est_b_min: float

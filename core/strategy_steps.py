@@ -24,12 +24,14 @@ from bbw.core.kernel_state import (
     S_DPID_I,
     S_DPID_SAT,
     S_DPID_U,
+    S_LAG_S,
     S_LEAD,
     S_MODE,
     S_PEXP,
     S_PLAY,
     S_PREF_PREV,
     S_SAT,
+    S_SAT_FRAC,
     S_XREF,
     S_XTARGET,
     KernelConfig,
@@ -60,27 +62,34 @@ def cascade_pressure_step(
     b_si: float,
 ) -> float:
     """The cascade's pressure loop at 200 Hz (adaptive-cascade, no-retract, and hybrid
-    in pressure control): the position target, m. Integrators freeze on saturation."""
-    # integrators hold while the current saturates and until the dead zone is crossed
-    # (Section VI: the pressure loop acts once the piston is past the reservoir holes)
-    frozen = state[S_SAT] > 0.0 or x_meas_m <= cfg.m_x_dz_m
+    in pressure control): the position target, m. The integrator holds until the dead
+    zone is crossed (Section VI: the pressure loop acts once the piston is past the
+    reservoir holes) and, on saturation, for the paper's PI the whole tick, for the
+    tuned correction the saturated part of it."""
     if cfg.tuned > 0.0:
         # Model-following correction: the error is the measured pressure against what
-        # the model expects from the planned trajectory, not against the request.
+        # the model expects from the planned trajectory, not against the request. The
+        # integrator runs for the part of the tick the current was not saturated, so a
+        # 1 ms saturation (encoder noise) no longer freezes it for the whole 5 ms.
         error = state[S_PEXP] - state[S_CORR] - p_meas_pa
-        if not frozen:
-            state[S_CORR_INT] += cfg.corr_ki * error * PRESSURE_DT_S
+        if x_meas_m > cfg.m_x_dz_m:
+            state[S_CORR_INT] += (
+                cfg.corr_ki * error * PRESSURE_DT_S * (1.0 - state[S_SAT_FRAC])
+            )
         corr = cfg.corr_kp * error + state[S_CORR_INT]
         corr = max(corr, -p_ref_pa)
         state[S_CORR] = corr
-        # Lead (1 + T_i* s) / (1 + T_f s) on the request cancels the hydraulic lag for
-        # small signals; bounded so that it cannot push a large step further.
-        lead = cfg.lead_alpha * state[S_LEAD] + cfg.lead_gain * (p_ref_pa - state[S_PREF_PREV])
+        # Lead (1 + T_i s) / (1 + T_f s) on the request cancels the hydraulic lag (its
+        # on-line estimate) for small signals; bounded so that it cannot push a large
+        # step further.
+        lead_gain = cfg.lead_gain * state[S_LAG_S] / cfg.m_lag_s
+        lead = cfg.lead_alpha * state[S_LEAD] + lead_gain * (p_ref_pa - state[S_PREF_PREV])
         lead = min(max(lead, -cfg.lead_max_pa), cfg.lead_max_pa)
         state[S_LEAD] = lead
         u = p_ref_pa + corr + lead
     else:
         error = p_ref_pa - p_meas_pa
+        frozen = state[S_SAT] > 0.0 or x_meas_m <= cfg.m_x_dz_m
         if not frozen:
             state[S_CORR_INT] += cfg.pi_ki * error * PRESSURE_DT_S
         u = max(cfg.pi_kp * error + state[S_CORR_INT], 0.0)
