@@ -76,7 +76,8 @@ STRATEGIES: tuple[Strategy, ...] = (
 )
 #: The values of ``controller.strategy``, in table order.
 STRATEGY_NAMES: tuple[str, ...] = tuple(s.name for s in STRATEGIES)
-#: ``controller.strategy`` name -> code of :attr:`KernelConfig.strategy`.
+#: ``controller.strategy`` name -> code of
+#: :attr:`bbw.core.kernel_state.KernelConfig.strategy`.
 STRATEGY_CODES: dict[str, float] = {s.name: s.code for s in STRATEGIES}
 
 

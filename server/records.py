@@ -131,7 +131,8 @@ class _Row:
 class SessionRow(_Row):
     """A row of ``sessions``: the request, the status and what the run produced.
 
-    ``events`` and ``parameter_changes`` are None in lists (:meth:`Store.list_sessions`).
+    ``events`` and ``parameter_changes`` are None in lists
+    (:meth:`bbw.server.store.Store.list_sessions`).
     Times are UNIX seconds.
     """
 

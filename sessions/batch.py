@@ -79,12 +79,14 @@ class LapDocument(RunDocument):
     """:class:`~bbw.sessions.runner.RunDocument` of a job, with its ``source``
     (:attr:`LapJob.source`); for a lever file ``salvaged`` and, if the file carried
     measured telemetry, ``measured``; ``robustness`` when the task of
-    :mod:`bbw.sessions.robustness` ran it."""
+    :mod:`bbw.sessions.robustness` ran it, ``worst_case`` when that of
+    :mod:`bbw.sessions.worst_case` did."""
 
     source: str
     salvaged: NotRequired[bool]
     measured: NotRequired[MeasuredComparison]
     robustness: NotRequired[dict[str, Any]]
+    worst_case: NotRequired[dict[str, Any]]
 
 
 @dataclass

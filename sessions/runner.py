@@ -15,7 +15,7 @@ import numpy as np
 from bbw.core.metrics import braking_events
 from bbw.core.params import Params, flatten, with_overrides
 from bbw.core.simulation import PRESSURE_RATE_HZ, Inputs, Simulation
-from bbw.core.supervisor import fault_intervals, fault_label
+from bbw.core.supervisor import FaultInterval, fault_intervals, fault_label
 from bbw.core.telemetry import BrakingEvent, Telemetry
 from bbw.sessions.scenarios import get_scenario
 
@@ -47,7 +47,7 @@ class RunDocument(TypedDict):
     scenario: str
     kpis: dict[str, Any]
     events: list[dict[str, Any]]
-    faults: list[dict[str, object]]
+    faults: list[FaultInterval]
     parameter_changes: list[ParameterChange]
 
 

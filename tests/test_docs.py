@@ -24,7 +24,7 @@ from bbw.server.app import create_app
 from bbw.server.serve_cli import add_parser as add_serve_parser
 from bbw.server.settings import Settings
 from bbw.sessions.cli.main import build_parser
-from bbw.sessions.io import lever, message_schemas, rerun_output, telemetry_mcap
+from bbw.sessions.io import lever, message_schemas, rerun_layout, telemetry_mcap
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCS = ROOT / "docs"
@@ -120,9 +120,8 @@ def test_files_md_documents_every_field_topic_and_schema() -> None:
 
 def test_rerun_md_documents_the_ids_timelines_and_entities() -> None:
     page = _page("rerun.md")
-    entities = [*rerun_output._SERIES, rerun_output._ZONE_ENTITY,
-                rerun_output._EVENTS_ENTITY, rerun_output._KPI_ENTITY]
-    names = [rerun_output.APPLICATION_ID, rerun_output.TIMELINE, rerun_output.LAP_TIMELINE,
+    entities = [*rerun_layout.SERIES, rerun_layout.EVENTS_ENTITY, rerun_layout.KPI_ENTITY]
+    names = [rerun_layout.APPLICATION_ID, rerun_layout.TIMELINE, rerun_layout.LAP_TIMELINE,
              *entities]
     assert not [n for n in names if f"`{n}`" not in page]
 

@@ -236,7 +236,7 @@ def cmd_worst_case(args: argparse.Namespace) -> int:
     elapsed_s = time.perf_counter() - start_s
     records, failures = [], []
     for (plant, name), o in zip(pairs, outcomes, strict=True):
-        doc = (o.result_json or {}).get("worst_case")
+        doc = None if o.result_json is None else o.result_json.get("worst_case")
         if o.ok and doc is not None:
             records.append((plant.index, doc))
         else:
