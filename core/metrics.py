@@ -1,5 +1,6 @@
-"""Performance figures of a run: step metrics, frequency response and bandwidth,
-per-braking-event KPIs and estimation error.
+"""Performance figures of a run: step metrics, frequency response and bandwidth (also
+gated by the coherence, :meth:`FrequencyResponse.coherent`), per-braking-event KPIs and
+estimation error.
 
 Crossing times are linearly interpolated between telemetry samples (5 ms apart), so
 they resolve well below the sample period.
@@ -259,7 +260,7 @@ def frequency_response(
         raise ValueError(f"records of {len(u)} samples are shorter than a {nperseg}-sample segment")
     u = u - np.mean(u)
     y = y - np.mean(y)
-    opts = {"fs": fs_hz, "nperseg": nperseg}
+    opts: dict[str, float | int | str] = {"fs": fs_hz, "nperseg": nperseg}
     if periodic:
         opts.update(window="boxcar", noverlap=0)
     f, t_xx = signal.welch(u, **opts)

@@ -32,12 +32,14 @@ import numpy as np
 
 from bbw.core.analysis.time_optimal import time_optimal_step
 from bbw.core.metrics import ABOVE_BAND, NO_COHERENT_BANDWIDTH, step_metrics
-from bbw.core.params import Params, with_overrides
+from bbw.core.params import Params
 from bbw.core.supervisor import fault_names
 from bbw.core.telemetry import Telemetry
 from bbw.sessions.batch import LapJob, LapOutcome, run_job
 from bbw.sessions.boundedness import detected_faults
-from bbw.sessions.scenarios import get_scenario, sweep_response
+from bbw.sessions.robustness import run_params
+from bbw.sessions.runner import run_scenario
+from bbw.sessions.scenarios import sweep_response
 
 __all__ = [
     "FIGURES",
@@ -45,11 +47,13 @@ __all__ = [
     "Figure",
     "WorstRow",
     "extract_figures",
-    "fault_counts",
+    "fault_plants",
     "knock_off_figures",
     "markdown_table",
     "merge_runs",
+    "no_coherent_counts",
     "reference_steps",
+    "run_figures",
     "step_figures",
     "sweep_figures",
     "worst_case_task",
@@ -128,6 +132,14 @@ def extract_figures(scenario: str, tel: Telemetry, params: Params) -> dict[str, 
     return _EXTRACTORS[scenario](tel, params)
 
 
+def run_figures(scenario: str, overrides: Mapping[str, Any] | None = None) -> dict[str, float]:
+    """Run ``scenario`` (one of :data:`SCENARIOS`) in this process on the tree with
+    ``overrides`` and return its figures, as the campaign measures them (for tests at
+    one plant of the set)."""
+    result = run_scenario(scenario, dict(overrides or {}))
+    return extract_figures(scenario, result.telemetry, result.params)
+
+
 def worst_case_task(job: LapJob) -> LapOutcome:
     """:func:`bbw.sessions.batch.run_job` condensed in the worker: adds
     ``result_json["worst_case"] = {"figures": ..., "faults_detected": mask,
@@ -135,11 +147,10 @@ def worst_case_task(job: LapJob) -> LapOutcome:
     outcome = run_job(dataclasses.replace(job, keep_telemetry=True))
     if not outcome.ok or outcome.result_json is None or outcome.telemetry is None:
         return outcome
-    assert job.scenario is not None
-    params, _ = get_scenario(job.scenario).build(with_overrides(Params(), job.effective_overrides))
+    params = run_params(job)
     tel = Telemetry(outcome.telemetry)
     outcome.result_json["worst_case"] = {
-        "figures": extract_figures(job.scenario, tel, params),
+        "figures": extract_figures(str(job.scenario), tel, params),
         "faults_detected": detected_faults(tel),
         "play_mm": params.plant.hysteresis_mm,
     }
@@ -158,6 +169,8 @@ class Figure:
     ----------
     key : str
         The figure's name in the runs' figures.
+    scenario : str
+        The scenario whose run measures it.
     label : str
     unit : str
     worst : str
@@ -170,6 +183,7 @@ class Figure:
     """
 
     key: str
+    scenario: str
     label: str
     unit: str
     worst: str
@@ -197,27 +211,31 @@ class Figure:
 
 #: What the table reports, in order (issue 11, docs/design.md §3.1).
 FIGURES: tuple[Figure, ...] = (
-    Figure("rise_5_10_ms", "5→10 bar rise, 10–90 %", "ms", "max", 40.0),
-    Figure("rise_ratio", "5→10 bar rise / the plant's time-optimal rise", "", "max", 1.4),
-    Figure("overshoot_5_10_pct", "5→10 bar overshoot", "%", "max", 3.0),
-    Figure("reach_0_5_bar_ms", "from rest: 0.5 bar reached", "ms", "max", 75.0),
-    Figure("first_contact_overshoot_pct", "from rest: first-contact overshoot (step)", "%",
-           "max", 10.0),
-    Figure("knock_off_first_overshoot_pct", "first event of knock-off: overshoot", "%",
-           "max", 10.0),
-    Figure("later_overshoot_pct", "later events (knock-off and the one after): overshoot",
+    Figure("rise_5_10_ms", "step", "5→10 bar rise, 10–90 %", "ms", "max", 40.0),
+    Figure("rise_ratio", "step", "5→10 bar rise / the plant's time-optimal rise", "", "max",
+           1.4),
+    Figure("overshoot_5_10_pct", "step", "5→10 bar overshoot", "%", "max", 3.0),
+    Figure("reach_0_5_bar_ms", "step", "from rest: 0.5 bar reached", "ms", "max", 75.0),
+    Figure("first_contact_overshoot_pct", "step", "from rest: first-contact overshoot (step)",
+           "%", "max", 10.0),
+    Figure("knock_off_first_overshoot_pct", "knock-off", "first event of knock-off: overshoot",
+           "%", "max", 10.0),
+    Figure("later_overshoot_pct", "knock-off",
+           "later events (knock-off and the one after): overshoot", "%", "max", 5.0),
+    Figure("knock_off_excess_pct", "knock-off", "knock-off: any event over its peak reference",
            "%", "max", 5.0),
-    Figure("knock_off_excess_pct", "knock-off: any event over its peak reference", "%",
-           "max", 5.0),
-    Figure("bandwidth_hz", "sweep bandwidth, play ≤ 0.02 mm (coherence ≥ 0.8)", "Hz", "min",
-           15.0, "tight"),
-    Figure("peak_db", "sweep resonant peak, play ≤ 0.02 mm", "dB", "max", 2.0, "tight"),
-    Figure("bandwidth_hz", "sweep bandwidth, play 0.02–0.05 mm (coherence ≥ 0.8)", "Hz",
-           "min", 10.0, "wide"),
-    Figure("peak_db", "sweep resonant peak, play 0.02–0.05 mm", "dB", "max", 6.0, "wide"),
-    Figure("optimal_rise_ms", "time-optimal 5→10 bar rise (bang-bang)", "ms", "max", None),
-    Figure("optimal_reach_ms", "time-optimal 0.5 bar from rest (bang-bang)", "ms", "max",
+    Figure("bandwidth_hz", "sweep", "sweep bandwidth, play ≤ 0.02 mm (coherence ≥ 0.8)", "Hz",
+           "min", 15.0, "tight"),
+    Figure("peak_db", "sweep", "sweep resonant peak, play ≤ 0.02 mm", "dB", "max", 2.0,
+           "tight"),
+    Figure("bandwidth_hz", "sweep", "sweep bandwidth, play 0.02–0.05 mm (coherence ≥ 0.8)",
+           "Hz", "min", 10.0, "wide"),
+    Figure("peak_db", "sweep", "sweep resonant peak, play 0.02–0.05 mm", "dB", "max", 6.0,
+           "wide"),
+    Figure("optimal_rise_ms", "step", "time-optimal 5→10 bar rise (bang-bang)", "ms", "max",
            None),
+    Figure("optimal_reach_ms", "step", "time-optimal 0.5 bar from rest (bang-bang)", "ms",
+           "max", None),
 )
 
 
@@ -315,13 +333,24 @@ def markdown_table(rows: Sequence[WorstRow], describe: Callable[[int], str]) -> 
     return "\n".join(lines)
 
 
-def fault_counts(masks: Mapping[int, int]) -> dict[str, int]:
-    """Per fault name, the plants on which the supervisor reported it."""
-    counts: dict[str, int] = {}
-    for mask in masks.values():
-        for name in fault_names(mask):
-            counts[name] = counts.get(name, 0) + 1
-    return counts
+def fault_plants(masks: Mapping[int, int]) -> dict[str, list[int]]:
+    """Per fault name, the plants on which the supervisor reported it (in order)."""
+    out: dict[str, list[int]] = {}
+    for index in sorted(masks):
+        for name in fault_names(masks[index]):
+            out.setdefault(name, []).append(index)
+    return out
+
+
+def no_coherent_counts(figures: Mapping[int, Mapping[str, float]],
+                       play_mm: Mapping[int, float]) -> dict[str, int]:
+    """Plants whose sweep had no coherent bandwidth, by play (up to and above
+    :data:`TIGHT_PLAY_MM`)."""
+    out = {f"<= {TIGHT_PLAY_MM:g} mm": 0, f"> {TIGHT_PLAY_MM:g} mm": 0}
+    for k, f in figures.items():
+        if f.get("no_coherent_bandwidth", 0.0) == 1.0:
+            out[f"{'<=' if play_mm[k] <= TIGHT_PLAY_MM + 1e-12 else '>'} {TIGHT_PLAY_MM:g} mm"] += 1
+    return out
 
 
 def merge_runs(records: Sequence[tuple[int, dict[str, Any]]]

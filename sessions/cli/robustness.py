@@ -3,18 +3,23 @@
 
 ``bbw analyze robustness [--plants N] [--seed N] [--scenario NAME]... [--workers N]
 [--scheduler tcp://HOST:PORT] [--dask] [--out DIR] [--worst K] [--set NAME=VALUE]...
-[--json]``
+[--set-range NAME=LO:HI]... [--json]``
+
+(With ``--uncertainty U`` the command is the worst-case campaign over a named set,
+:mod:`bbw.sessions.cli.worst_case`.)
 
 Draws ``N`` plants (default 1000) and runs every ``--scenario`` (default
 ``sharp-braking`` and ``adaptation``) on each, one job per run through
-:func:`bbw.sessions.batch.run_batch` (a local pool, a Dask ``LocalCluster`` with ``--dask``
-or a running scheduler). ``--set`` changes the base tree the spreads start from (the
-map and ``K_damp`` are scaled from it; the lag, play and current limit are drawn and
-cannot be set). Per scenario it reports the runs inside and outside the sector the
-sampled-data certificate covers, the runs the continuous certificate covers, and the
-``K`` worst runs (``--worst``, default 5); with ``--out DIR`` those are run again and
-saved as session telemetry (``DIR/<scenario>__plant<NNNN>.mcap``, the parameter tree
-in the ``bbw.session`` metadata). A progress bar shows on a terminal.
+:func:`bbw.sessions.batch.run_batch` (a local pool, a Dask ``LocalCluster`` with
+``--dask`` or a running scheduler). ``--set`` changes the base tree the spreads start
+from (the map and ``K_damp`` are scaled from it; the lag, play and current limit are
+drawn and cannot be set); ``--set-range NAME=LO:HI`` changes a spread of
+:data:`bbw.sessions.robustness.SPREADS` (in its unit). Per scenario it reports the runs
+inside and outside the sector the sampled-data certificate covers, the runs the
+continuous certificate covers, and the ``K`` worst runs (``--worst``, default 5); with
+``--out DIR`` those are run again and saved as session telemetry
+(``DIR/<scenario>__plant<NNNN>.mcap``, the parameter tree in the ``bbw.session``
+metadata). A progress bar shows on a terminal.
 
 Exit status 0 when every job ran and every run inside the sampled certificate is
 bounded, 1 otherwise, 2 on bad usage (one line on stderr naming the option).
@@ -40,10 +45,10 @@ from bbw.core.params import Params, PlantParams, with_overrides
 from bbw.sessions.batch import LapJob, run_batch
 from bbw.sessions.cli import common as bbw_cli
 from bbw.sessions.cli import worst_case as wcli
-from bbw.sessions.cli.replay import ProgressBar, batch_mode, check_mode
+from bbw.sessions.cli.replay import ProgressBar
 from bbw.sessions.io.json_safe import dumps
 from bbw.sessions.scenarios import SCENARIOS, scenario_names
-from bbw.sessions.uncertainty import UNCERTAINTY_SETS, parse_range
+from bbw.sessions.uncertainty import UNCERTAINTY_SETS
 
 __all__ = ["Plan", "add_parser", "campaign_document", "campaign_text", "cmd_robustness",
            "plan_campaign", "session_name"]
@@ -112,8 +117,10 @@ class Plan:
 
     def job(self, plant: rob.PlantDraw, scenario: str, out_path: str | None = None) -> LapJob:
         """The job of ``plant`` in ``scenario``: the draw is its grid point."""
-        return LapJob(scenario=scenario, overrides=self.overrides,
-                      grid_point=plant.overrides(self.base), out_path=out_path)
+        overrides: dict[str, str | float | bool] = dict(self.overrides)
+        grid_point: dict[str, str | float | bool] = dict(plant.overrides(self.base))
+        return LapJob(scenario=scenario, overrides=overrides, grid_point=grid_point,
+                      out_path=out_path)
 
 
 def _base(overrides: dict[str, str]) -> Params:
@@ -134,11 +141,7 @@ def _base(overrides: dict[str, str]) -> Params:
 
 def plan_campaign(args: argparse.Namespace) -> Plan:
     """The checked plan of the command; :class:`bbw.sessions.cli.main.UsageError` on bad usage."""
-    check_mode(args)
-    workers = (
-        None if args.workers is None else bbw_cli.parse_int("--workers", args.workers, minimum=1)
-    )
-    mode = batch_mode(workers=workers, scheduler=args.scheduler, dask=args.dask)
+    mode = wcli.campaign_mode(args)
     n = bbw_cli.parse_int("--plants", args.plants or str(DEFAULT_PLANTS), minimum=1)
     seed = bbw_cli.parse_int("--seed", args.seed, minimum=0)
     worst = bbw_cli.parse_int("--worst", args.worst, minimum=0)
@@ -172,16 +175,13 @@ def plan_campaign(args: argparse.Namespace) -> Plan:
 def _spreads(items: list[str]) -> tuple[rob.Spread, ...]:
     """:data:`bbw.sessions.robustness.SPREADS` with the ``--set-range`` changes."""
     spreads = {s.field: s for s in rob.SPREADS}
-    for item in items:
-        try:
-            name, lo, hi = parse_range(item)
-        except ValueError as exc:
-            raise bbw_cli.UsageError(f"--set-range {exc}") from None
+    for name, (lo, hi) in wcli.range_changes(items).items():
         if name not in spreads:
             raise bbw_cli.UsageError(f"--set-range {name!r}: not a spread of the campaign; "
                                      f"its spreads: {', '.join(spreads)}")
         if spreads[name].log and lo <= 0:
-            raise bbw_cli.UsageError(f"--set-range {item}: a log-uniform range must be positive")
+            raise bbw_cli.UsageError(
+                f"--set-range {name}={lo:g}:{hi:g}: a log-uniform range must be positive")
         spreads[name] = dataclasses.replace(spreads[name], lo=lo, hi=hi)
     return tuple(spreads.values())
 

@@ -3,13 +3,15 @@ an uncertainty set (:mod:`bbw.sessions.worst_case`, :mod:`bbw.sessions.uncertain
 
 ``bbw analyze robustness --uncertainty U [--plants N] [--seed N] [--set-range
 NAME=LO:HI]... [--set NAME=VALUE]... [--workers N] [--scheduler tcp://HOST:PORT]
-[--dask] [--markdown | --json]``
+[--dask] [--out DIR] [--markdown | --json]``
 
 Runs the nominal plant, the corners of the set and ``N`` random plants (default 300)
 through ``step``, ``sweep`` and ``knock-off`` on the batch engine and prints the worst
 plant of every figure beside its target (``--markdown``: the README table). ``--set``
 changes the base tree (the controller, or plant values the set does not draw);
-``--set-range`` changes a range of the set. Exit 0 when every target is met, 1
+``--set-range`` changes a range of the set. ``--out DIR`` runs the worst plant of every
+figure again and saves its telemetry (``DIR/<scenario>__plant<NNNN>.mcap``; the
+``--json`` figures name it as ``session``). Exit 0 when every target is met, 1
 otherwise (or when a run failed), 2 on bad usage.
 """
 
@@ -20,6 +22,7 @@ import math
 import sys
 import time
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import bbw.sessions.uncertainty as unc
@@ -31,8 +34,8 @@ from bbw.sessions.cli import common as bbw_cli
 from bbw.sessions.cli.replay import ProgressBar, batch_mode, check_mode
 from bbw.sessions.io.json_safe import dumps
 
-__all__ = ["DEFAULT_PLANTS", "WorstCasePlan", "cmd_worst_case", "plan_worst_case",
-           "range_changes"]
+__all__ = ["DEFAULT_PLANTS", "WorstCasePlan", "campaign_mode", "cmd_worst_case",
+           "plan_worst_case", "range_changes"]
 
 #: Default ``--plants`` of a campaign over a set.
 DEFAULT_PLANTS = 300
@@ -48,10 +51,14 @@ class WorstCasePlan:
     base: PlantParams
     seed: int
     mode: dict[str, Any]
+    out_dir: Path | None
 
-    def job(self, plant: unc.CampaignPlant, scenario: str) -> LapJob:
-        return LapJob(scenario=scenario, overrides=self.overrides,
-                      grid_point=plant.overrides(self.uset, self.base))
+    def job(self, plant: unc.CampaignPlant, scenario: str, out_path: str | None = None
+            ) -> LapJob:
+        overrides: dict[str, str | float | bool] = dict(self.overrides)
+        grid_point: dict[str, str | float | bool] = dict(plant.overrides(self.uset, self.base))
+        return LapJob(scenario=scenario, overrides=overrides, grid_point=grid_point,
+                      out_path=out_path)
 
     def describe(self, index: int) -> str:
         """``#3 corner: T_i 10 ms, play 0.05 mm, ...`` (the values off the model's)."""
@@ -66,15 +73,13 @@ class WorstCasePlan:
 
 
 def _range_text(r: unc.UncertainRange, value: float) -> str:
-    name = r.name.removesuffix("_factor").removesuffix("_s").removesuffix("_mm") \
-        .removesuffix("_bar").removesuffix("_a")
     if r.factor:
-        return f"{name} ×{value:.2f}"
+        return f"{r.symbol} ×{value:.2f}"
     if r.spread.unit == "s":
-        return f"{name} {1e3 * value:.3g} ms"
-    if r.name == "position_noise_mm":
-        return f"{name} {1e3 * value:.2g} µm"
-    return f"{name} {value:.3g} {r.spread.unit}"
+        return f"{r.symbol} {1e3 * value:.3g} ms"
+    if r.spread.unit == "mm" and r.spread.hi <= 0.01:  # a sensor's noise: micrometres
+        return f"{r.symbol} {1e3 * value:.2g} µm"
+    return f"{r.symbol} {value:.2g} {r.spread.unit}"
 
 
 def range_changes(items: list[str]) -> dict[str, tuple[float, float]]:
@@ -89,13 +94,19 @@ def range_changes(items: list[str]) -> dict[str, tuple[float, float]]:
     return out
 
 
-def plan_worst_case(args: argparse.Namespace) -> WorstCasePlan:
-    """The checked plan; :class:`bbw.sessions.cli.common.UsageError` on bad usage."""
+def campaign_mode(args: argparse.Namespace) -> dict[str, Any]:
+    """The :func:`bbw.sessions.batch.run_batch` keywords of ``--workers``, ``--scheduler``
+    and ``--dask`` (checked; UsageError otherwise)."""
     check_mode(args)
     workers = (
         None if args.workers is None else bbw_cli.parse_int("--workers", args.workers, minimum=1)
     )
-    mode = batch_mode(workers=workers, scheduler=args.scheduler, dask=args.dask)
+    return batch_mode(workers=workers, scheduler=args.scheduler, dask=args.dask)
+
+
+def plan_worst_case(args: argparse.Namespace) -> WorstCasePlan:
+    """The checked plan; :class:`bbw.sessions.cli.common.UsageError` on bad usage."""
+    mode = campaign_mode(args)
     n = bbw_cli.parse_int("--plants", args.plants or str(DEFAULT_PLANTS), minimum=0)
     seed = bbw_cli.parse_int("--seed", args.seed, minimum=0)
     if args.scenario:
@@ -123,11 +134,42 @@ def plan_worst_case(args: argparse.Namespace) -> WorstCasePlan:
             with_overrides(base, plant.overrides(uset, base.plant))
         except ParameterError as exc:
             raise bbw_cli.UsageError(f"plant {plant.index} of the set has {exc}") from None
-    return WorstCasePlan(uset, plants, overrides, base.plant, seed, mode)
+    out_dir = None
+    if args.out is not None:
+        out_dir = args.out.expanduser().absolute()
+        try:
+            out_dir.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise bbw_cli.UsageError(f"--out {args.out}: cannot be created ({exc})") from None
+    return WorstCasePlan(uset, plants, overrides, base.plant, seed, mode, out_dir)
 
 
-def _document(plan: WorstCasePlan, rows: list[wc.WorstRow], faults: dict[str, int],
-              failures: list[dict[str, Any]], elapsed_s: float) -> dict[str, Any]:
+Saved = dict[tuple[int, str], str]
+
+
+def _save_worst(plan: WorstCasePlan, rows: list[wc.WorstRow]
+                ) -> tuple[Saved, list[dict[str, Any]]]:
+    """Run the worst plant of every figure again (one batch, each (plant, scenario) once)
+    with its telemetry written to ``--out``: the files by (plant, scenario), and the
+    failures."""
+    assert plan.out_dir is not None
+    pairs = sorted({(r.plant, r.figure.scenario) for r in rows if r.plant is not None})
+    jobs = [plan.job(plan.plants[k], s, str(plan.out_dir / f"{s}__plant{k:04d}.mcap"))
+            for k, s in pairs]
+    files: Saved = {}
+    failures = []
+    for (k, s), outcome in zip(pairs, run_batch(jobs, **plan.mode), strict=True):
+        if outcome.ok and outcome.out_path is not None:
+            files[(k, s)] = outcome.out_path
+        else:
+            failures.append({"plant": k, "scenario": s,
+                             "error": f"saving the session: {outcome.error}"})
+    return files, failures
+
+
+def _document(plan: WorstCasePlan, rows: list[wc.WorstRow], faults: dict[str, list[int]],
+              no_coherent: dict[str, int], failures: list[dict[str, Any]],
+              elapsed_s: float) -> dict[str, Any]:
     return {
         "set": plan.uset.name, "plants": len(plan.plants), "seed": plan.seed,
         "corners": sum(p.kind == "corner" for p in plan.plants),
@@ -143,9 +185,14 @@ def _document(plan: WorstCasePlan, rows: list[wc.WorstRow], faults: dict[str, in
                      "nominal": r.nominal, "best": r.best, "plants": r.plants,
                      "missed": r.missed, "met": r.met} for r in rows],
         "faults_reported_on_plants": faults,
+        "no_coherent_bandwidth_plants": no_coherent,
         "targets_met": all(r.met for r in rows) and not failures,
         "failures": failures,
     }
+
+
+def _first(plants: list[int], n: int = 5) -> str:
+    return ", ".join(f"#{k}" for k in plants[:n]) + (", ..." if len(plants) > n else "")
 
 
 def _text(doc: dict[str, Any], table: str) -> str:
@@ -156,8 +203,11 @@ def _text(doc: dict[str, Any], table: str) -> str:
         f"corners, {doc['plants'] - 1 - doc['corners']} drawn, seed {doc['seed']}) x "
         f"{len(doc['scenarios_run'])} scenarios in {doc['elapsed_s']:.1f} s",
         f"ranges: {ranges}", "", table, "",
-        "faults the supervisor reported (plants): "
-        + (", ".join(f"{k} {v}" for k, v in doc["faults_reported_on_plants"].items()) or "none"),
+        "sweeps without a coherent bandwidth: " + ", ".join(
+            f"{n} plants (play {k})" for k, n in doc["no_coherent_bandwidth_plants"].items()),
+        "faults the supervisor reported: " + (", ".join(
+            f"{k} on {len(v)} plants ({_first(v)})"
+            for k, v in doc["faults_reported_on_plants"].items()) or "none"),
     ]
     lines += [f"failed: plant #{f['plant']} {f['scenario']}: {f['error']}"
               for f in doc["failures"]]
@@ -194,7 +244,19 @@ def cmd_worst_case(args: argparse.Namespace) -> int:
                              "error": o.error or "no figures"})
     figures, play, masks = wc.merge_runs(records)
     rows = wc.worst_rows(figures, play)
-    doc = _document(plan, rows, wc.fault_counts(masks), failures, elapsed_s)
+    sessions: Saved = {}
+    if plan.out_dir is not None:
+        try:
+            sessions, saving = _save_worst(plan, rows)
+        except (OSError, TimeoutError) as exc:
+            print(f"bbw: error: cannot run the campaign: {exc}", file=sys.stderr)
+            return bbw_cli.EXIT_FAILED
+        failures += saving
+    doc = _document(plan, rows, wc.fault_plants(masks), wc.no_coherent_counts(figures, play),
+                    failures, elapsed_s)
+    for row, fig in zip(rows, doc["figures"], strict=True):
+        fig["session"] = sessions.get((row.plant, row.figure.scenario)) \
+            if row.plant is not None else None
     table = wc.markdown_table(rows, plan.describe)
     if args.json:
         print(dumps(doc))
