@@ -186,6 +186,7 @@ class KernelConfig(NamedTuple):
     pi_ki: float  # paper PI: k_p (1/s)
     corr_kp: float  # tuned correction PI, proportional (1)
     corr_ki: float  # tuned correction PI, integral (1/s)
+    corr_caution_ratio: float  # its bandwidth at zero confidence, x the confident one
     corr_handover: float  # factor on the correction integrator per estimator update
     lead_alpha: float  # exp(-dt_pressure / T_f) of the request's lead filter
     lead_gain: float  # (T_i* / dt_pressure) (1 - lead_alpha)
@@ -308,11 +309,12 @@ def _pressure_loop(
         # integrator runs for the part of the tick the current was not saturated, so a
         # 1 ms saturation (encoder noise) no longer freezes it for the whole 5 ms.
         error = state[S_PEXP] - state[S_CORR] - p_meas_pa
+        scale = _correction_scale(state, cfg)
         if x_meas_m > cfg.m_x_dz_m:
             state[S_CORR_INT] += (
-                cfg.corr_ki * error * PRESSURE_DT_S * (1.0 - state[S_SAT_FRAC])
+                scale * cfg.corr_ki * error * PRESSURE_DT_S * (1.0 - state[S_SAT_FRAC])
             )
-        corr = cfg.corr_kp * error + state[S_CORR_INT]
+        corr = scale * cfg.corr_kp * error + state[S_CORR_INT]
         corr = max(corr, -p_ref_pa)
         state[S_CORR] = corr
         # Lead (1 + T_i* s) / (1 + T_f s) on the request cancels the hydraulic lag for
@@ -446,6 +448,14 @@ def _hand_over_map_change(state: np.ndarray, softening_pa: float) -> None:
     c = state[S_CORR_INT]
     if c > 0.0 and softening_pa > 0.0:
         state[S_CORR_INT] = max(c - softening_pa, 0.0)
+
+
+@njit(cache=True)
+def _correction_scale(state: np.ndarray, cfg: KernelConfig) -> float:
+    """Factor on the correction PI's gains (its bandwidth): ``corr_caution_ratio`` at
+    zero confidence, where the mismatch the estimator cannot exclude is widest and the
+    sampled-data certificate needs the lower bandwidth, rising to 1 with the confidence."""
+    return cfg.corr_caution_ratio + (1.0 - cfg.corr_caution_ratio) * state[S_CONFIDENCE]
 
 
 @njit(cache=True)

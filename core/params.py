@@ -113,6 +113,10 @@ class ControllerParams:
     correction_bandwidth_hz: float = _num(
         8.0, 0.5, 40.0, "Hz", "tuned: bandwidth of the model-error correction"
     )
+    cautious_correction_bandwidth_hz: float = _num(
+        5.0, 0.5, 40.0, "Hz",
+        "tuned: that bandwidth at zero confidence, rising to the above as the estimator gains it",
+    )
     planning_current_a: float = _num(
         9.0, 0.5, 50.0, "A", "tuned: current the trajectory planner may use"
     )

@@ -175,6 +175,11 @@ def kernel_config(params: Params) -> tuple[KernelConfig, np.ndarray]:
         pi_ki=k_p,
         corr_kp=k_c * model.pressure_lag_s,
         corr_ki=k_c,
+        # scheduled on the estimator's confidence, like the caution: without one, none
+        corr_caution_ratio=(
+            ctrl.cautious_correction_bandwidth_hz / ctrl.correction_bandwidth_hz
+            if ctrl.preset == "tuned" and adapts else 1.0
+        ),
         corr_handover=_CORRECTION_HANDOVER if ctrl.preset == "tuned" else 1.0,
         lead_alpha=lead_alpha,
         lead_gain=ctrl.lead_time_factor * model.pressure_lag_s / PRESSURE_DT_S * (1 - lead_alpha),
