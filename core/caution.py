@@ -6,7 +6,8 @@ The estimator's confidence (``S_CONFIDENCE`` in :mod:`bbw.core.kernel_state`, in
 falls to 0 on a map change the supervisor reports. At zero confidence the controller
 plans, inverts and feeds forward with a map ``caution_stiffness`` times the estimate
 (a first contact against a stiffer map than expected does not over-brake), relaxing
-to the estimate itself as the confidence grows. At the start of a braking event the
+to the estimate itself as the confidence grows; the correction PI's bandwidth rises
+with it from ``corr_caution_ratio`` of its own. At the start of a braking event the
 confidence is cut in proportion to how much the estimate softened during the last one
 (a knock-off the estimator followed, which the next application undoes).
 """
@@ -19,7 +20,7 @@ from numba import njit
 from bbw.core.kernel_state import S_CONFIDENCE, S_P_EVENT_START, KernelConfig
 from bbw.core.supervisor import COMPARE_TRAVEL_MM
 
-__all__ = ["begin_event_caution", "caution_factor", "gain_confidence"]
+__all__ = ["begin_event_caution", "caution_factor", "correction_scale", "gain_confidence"]
 
 
 @njit(cache=True)
@@ -41,6 +42,14 @@ def begin_event_caution(state: np.ndarray, cfg: KernelConfig, rls: np.ndarray) -
 def gain_confidence(state: np.ndarray, cfg: KernelConfig) -> None:
     """After an estimator update: ``confidence_rate`` of the confidence still missing."""
     state[S_CONFIDENCE] += (1.0 - state[S_CONFIDENCE]) * cfg.confidence_rate
+
+
+@njit(cache=True)
+def correction_scale(state: np.ndarray, cfg: KernelConfig) -> float:
+    """Factor on the correction PI's gains (its bandwidth): ``corr_caution_ratio`` at
+    zero confidence, where the mismatch the estimator cannot exclude is widest and the
+    sampled-data certificate needs the lower bandwidth, rising to 1 with the confidence."""
+    return float(cfg.corr_caution_ratio + (1.0 - cfg.corr_caution_ratio) * state[S_CONFIDENCE])
 
 
 @njit(cache=True)

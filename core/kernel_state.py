@@ -118,6 +118,7 @@ class KernelConfig(NamedTuple):
     pi_ki: float  # paper PI: k_p (1/s)
     corr_kp: float  # tuned correction PI, proportional (1)
     corr_ki: float  # tuned correction PI, integral (1/s)
+    corr_caution_ratio: float  # its bandwidth at zero confidence, x the confident one
     corr_handover: float  # factor on the correction integrator per estimator update
     lead_alpha: float  # exp(-dt_pressure / T_f) of the request's lead filter
     lead_gain: float  # (T_i* / dt_pressure) (1 - lead_alpha)

@@ -16,6 +16,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from bbw.core.caution import correction_scale
 from bbw.core.kernel_state import (
     S_CORR,
     S_CORR_INT,
@@ -71,12 +72,14 @@ def cascade_pressure_step(
         # the model expects from the planned trajectory, not against the request. The
         # integrator runs for the part of the tick the current was not saturated, so a
         # 1 ms saturation (encoder noise) no longer freezes it for the whole 5 ms.
+        # Its bandwidth is scheduled on the estimator's confidence (bbw.core.caution).
         error = state[S_PEXP] - state[S_CORR] - p_meas_pa
+        scale = correction_scale(state, cfg)
         if x_meas_m > cfg.m_x_dz_m:
             state[S_CORR_INT] += (
-                cfg.corr_ki * error * PRESSURE_DT_S * (1.0 - state[S_SAT_FRAC])
+                scale * cfg.corr_ki * error * PRESSURE_DT_S * (1.0 - state[S_SAT_FRAC])
             )
-        corr = cfg.corr_kp * error + state[S_CORR_INT]
+        corr = scale * cfg.corr_kp * error + state[S_CORR_INT]
         corr = max(corr, -p_ref_pa)
         state[S_CORR] = corr
         # Lead (1 + T_i s) / (1 + T_f s) on the request cancels the hydraulic lag (its
