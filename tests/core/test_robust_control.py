@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import pytest
 
-from bbw.core.kernel import S_LAG_S
+from bbw.core.kernel_state import S_LAG_S
 from bbw.core.params import Params, with_overrides
 from bbw.core.simulation import Simulation
 from bbw.sessions.runner import run_scenario
