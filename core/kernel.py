@@ -27,8 +27,10 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from bbw.core.caution import begin_event_caution, caution_factor, gain_confidence
 from bbw.core.estimator import RLS_STATE_SIZE, rls_update
 from bbw.core.kernel_state import (
+    S_CONFIDENCE,
     S_CORR,
     S_CORR_INT,
     S_DMEAN,
@@ -36,6 +38,8 @@ from bbw.core.kernel_state import (
     S_DVAR,
     S_EVENT,
     S_I,
+    S_LAG,
+    S_LAG_S,
     S_P,
     S_PEXP,
     S_PHI,
@@ -44,6 +48,7 @@ from bbw.core.kernel_state import (
     S_PLAY,
     S_RLS,
     S_SAT,
+    S_SAT_FRAC,
     S_SUP,
     S_TICK,
     S_V,
@@ -57,6 +62,7 @@ from bbw.core.kernel_state import (
     STATE_SIZE,
     KernelConfig,
 )
+from bbw.core.lag_estimate import LAG_STATE_SIZE, lag_bank_step, lag_estimate_step, lag_new_event
 from bbw.core.planner import plan_step
 from bbw.core.position_loop import position_step
 from bbw.core.pressure_map import static_pressure_pa
@@ -240,7 +246,9 @@ def supervisor_step(
     Checks the lever request, advances the FSM (Fig. 8), checks the map against the
     reading, updates the fault mask and applies the fallbacks on the estimates: those
     of the last calm window on a new sensor fault, a quick re-learning on a map change
-    (and, at the release after one, the estimates from before it if they fit better).
+    (and, at the release after one, the estimates from before it if they fit better);
+    at the start of an event, the tuned preset's caution (:mod:`bbw.core.caution`) and
+    a fresh fit of the lag estimate (:mod:`bbw.core.lag_estimate`).
     ``rls`` and ``sup`` are the estimator's and the supervisor's slots of ``state``.
     """
     p_ref = check_reference(sup, scfg, p_ref_raw_pa)
@@ -248,7 +256,11 @@ def supervisor_step(
     zone = _zone_step(state, cfg, p_ref)
     operative = zone == ZONE_OPERATIVE
     if was_operative and not operative and release_map_change(sup, rls):
+        # the estimates from before the change are back: no caution on top of them
         _forget_information(rls, cfg.est_information0)
+    if operative and not was_operative:
+        begin_event_caution(state, cfg, rls)
+        lag_new_event(state[S_LAG : S_LAG + LAG_STATE_SIZE])
     p_map = (rls[0] * state[S_PHI] + rls[1] * state[S_PHI + 1]) * 1e5
     check_consistency(sup, scfg, p_meas_pa, p_map, operative and x_meas_m > cfg.m_x_dz_m)
     new_faults = update_faults(sup, scfg)
@@ -261,9 +273,22 @@ def supervisor_step(
         # a map change beyond what the estimator follows: let it re-learn quickly
         note_map_change(sup)
         _forget_information(rls, cfg.est_information0)
+        state[S_CONFIDENCE] = 0.0
     if not operative:
         sup[SUP_ILIM] = cfg.m_current_limit_a
     return p_ref, zone, faults
+
+
+@njit(cache=True)
+def _hand_over_map_change(state: np.ndarray, softening_pa: float) -> None:
+    """An estimator update that makes the map at the current travel ``softening_pa``
+    softer already asks for that much more pressure through the inversion: take it out
+    of a positive correction integrator (down to zero, never past it), so that a softer
+    map learnt within a rise is not counted twice (the over-braking side; a stiffer map
+    leaves the integrator's negative correction to the usual handover)."""
+    c = state[S_CORR_INT]
+    if c > 0.0 and softening_pa > 0.0:
+        state[S_CORR_INT] = max(c - softening_pa, 0.0)
 
 
 @njit(cache=True, inline="always")
@@ -279,7 +304,9 @@ def estimator_step(
 
     Adapts only above ``est_min_p_bar``, past the dead zone and while the travel has
     recently spread enough to tell a from b (a sweep around one point leaves them
-    collinear); the adapted map then takes over part of the correction integrator.
+    collinear); the adapted map then takes over part of the correction integrator (for
+    the tuned preset, all of a softening: :func:`_hand_over_map_change`) and the
+    estimator gains confidence (:func:`bbw.core.caution.gain_confidence`).
     ``rls`` is the estimator's slots of ``state``.
     """
     if (
@@ -296,25 +323,35 @@ def estimator_step(
             state[S_DVAR] + (1.0 - _EXCITATION_FORGETTING) * dev * dev
         )
         if state[S_DVAR] >= cfg.est_min_spread_mm2:
+            p_map_before = rls[0] * state[S_PHI] + rls[1] * state[S_PHI + 1]
             rls_update(
                 rls, state[S_PHI], state[S_PHI + 1], p_meas_pa * 1e-5, cfg.est_mu,
                 cfg.est_floor, cfg.est_deadband_bar, cfg.est_b_min, cfg.est_b_max,
-                cfg.est_a_min, cfg.est_a_max,
+                cfg.est_a_min, cfg.est_a_max, cfg.est_error_scale_bar,
             )
             # the adapted map takes over what the correction integrator had learnt
             state[S_CORR_INT] *= cfg.corr_handover
+            if cfg.tuned > 0.0:
+                _hand_over_map_change(
+                    state, (p_map_before - rls[0] * state[S_PHI] - rls[1] * state[S_PHI + 1]) * 1e5
+                )
+            gain_confidence(state, cfg)
 
 
 @njit(cache=True, inline="always")
-def _track_regressors(state: np.ndarray, cfg: KernelConfig, x_meas_m: float) -> None:
-    """The estimator's regressors d, d^2 through the model's play and hydraulic lag."""
+def _track_regressors(
+    state: np.ndarray, cfg: KernelConfig, x_meas_m: float, lag_alpha: float
+) -> float:
+    """The estimator's regressors d, d^2 through the model's play and the hydraulic lag
+    (``lag_alpha = 1 - exp(-dt_position / T_i)``); returns d, mm."""
     if x_meas_m > state[S_XH_MODEL] + cfg.m_hysteresis_m:
         state[S_XH_MODEL] = x_meas_m - cfg.m_hysteresis_m
     elif x_meas_m < state[S_XH_MODEL] - cfg.m_hysteresis_m:
         state[S_XH_MODEL] = x_meas_m + cfg.m_hysteresis_m
     d_mm = max(state[S_XH_MODEL] - cfg.m_x_dz_m, 0.0) * 1e3
-    state[S_PHI] += (d_mm - state[S_PHI]) * cfg.m_lag_alpha
-    state[S_PHI + 1] += (d_mm * d_mm - state[S_PHI + 1]) * cfg.m_lag_alpha
+    state[S_PHI] += (d_mm - state[S_PHI]) * lag_alpha
+    state[S_PHI + 1] += (d_mm * d_mm - state[S_PHI + 1]) * lag_alpha
+    return d_mm
 
 
 @njit(cache=True, inline="always")
@@ -406,6 +443,7 @@ def advance(
     pid_mem = state[S_PID : S_PID + 6]
     rls = state[S_RLS : S_RLS + RLS_STATE_SIZE]
     sup = state[S_SUP : S_SUP + SUP_STATE_SIZE]
+    lag = state[S_LAG : S_LAG + LAG_STATE_SIZE]
     for k in range(n):
         p_true0 = state[S_P]
         i_meas = state[S_I]
@@ -422,8 +460,12 @@ def advance(
         drive = min(cfg.planning_force_n, 0.9 * limit * cfg.m_force_per_amp_n_per_a)
         estimator_step(state, rls, cfg, operative and sensors_ok, p_meas, x_meas0)
         track_good_estimates(sup, rls[0], rls[1])
-        b_si = rls[0] * 1e8
-        a_si = rls[1] * 1e11
+        if cfg.lag_estimation > 0.0:
+            lag_estimate_step(lag)
+        lag_alpha = 1.0 - np.exp(-POSITION_DT_S / state[S_LAG_S])
+        caution = caution_factor(state, cfg)
+        b_si = rls[0] * 1e8 * caution
+        a_si = rls[1] * 1e11 * caution
         direct = pressure_step(
             state, cfg, operative, (faults & FAULT_PRESSURE) != 0, p_ref, p_meas, x_meas0,
             a_si, b_si,
@@ -432,6 +474,7 @@ def advance(
         target_step = state[S_XTARGET] - target_prev
         state[S_XTARGET_PREV] = state[S_XTARGET]
         saturated = 0.0
+        saturated_ticks = 0.0
         x_ref0 = 0.0
         i_ref0 = 0.0
         for j in range(POSITION_SUBSTEPS):
@@ -448,7 +491,12 @@ def advance(
                 cfg.m_mass_kg, cfg.m_damping_n_s_per_m, cfg.m_spring_n_per_m, cfg.m_area_m2,
                 POSITION_DT_S,
             )
-            _track_regressors(state, cfg, x_meas)
+            d_mm = _track_regressors(state, cfg, x_meas, lag_alpha)
+            if cfg.lag_estimation > 0.0:
+                lag_bank_step(
+                    lag, d_mm, rls[0], rls[1], p_sample * 1e-5,
+                    operative and sensors_ok and x_meas > cfg.m_x_dz_m,
+                )
             if direct:
                 x_ref, i_ref = direct_position_step(state, plan, pid_mem, x_meas, p_meas)
             else:
@@ -468,7 +516,7 @@ def advance(
                     play = state[S_PLAY] + cfg.play_rate * step_m
                     play = min(max(play, -cfg.m_hysteresis_m), cfg.m_hysteresis_m)
                     state[S_PLAY] = play
-                    state[S_PEXP] += (p_model - state[S_PEXP]) * cfg.m_lag_alpha
+                    state[S_PEXP] += (p_model - state[S_PEXP]) * lag_alpha
                     load = cfg.m_spring_n_per_m * plan[0] + cfg.m_area_m2 * state[S_PEXP]
                     plan_step(
                         plan, target, drive, cfg.m_mass_kg, cfg.m_damping_n_s_per_m, load,
@@ -495,6 +543,7 @@ def advance(
                 i_ref = i_open_loop_a[k]
                 x_ref = x_meas
             saturated = max(saturated, state[S_DPID_SAT] if direct else pid_mem[4])
+            saturated_ticks += pid_mem[4]
             if j == 0:
                 x_ref0 = x_ref
                 i_ref0 = i_ref
@@ -503,6 +552,7 @@ def advance(
             )
             check_current(sup, scfg, i_ref, state[S_I])
         state[S_SAT] = saturated if cfg.open_loop == 0.0 else 0.0
+        state[S_SAT_FRAC] = saturated_ticks / POSITION_SUBSTEPS if cfg.open_loop == 0.0 else 0.0
         write_row(
             out[k], state, p_ref, p_meas, x_ref0, x_meas0, i_ref0, i_meas, zone,
             a_true_pa_per_m2[k], b_true_pa_per_m[k], p_true0, faults,

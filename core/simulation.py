@@ -18,12 +18,11 @@ from bbw.core.errors import ParameterError, SimulationError
 from bbw.core.estimator import rls_init
 from bbw.core.fault_injection import inject
 from bbw.core.kernel import advance
-from bbw.core.kernel_state import S_EVENT, S_RLS, S_SUP, STATE_SIZE, KernelConfig
+from bbw.core.kernel_state import S_EVENT, S_LAG_S, S_RLS, S_SUP, STATE_SIZE, KernelConfig
 from bbw.core.params import Params
 from bbw.core.position_loop import design_position_controller
 from bbw.core.rates import (
     PLANT_DT_S,
-    POSITION_DT_S,
     POSITION_SUBSTEPS,
     PRESSURE_DT_S,
     PRESSURE_RATE_HZ,
@@ -130,8 +129,8 @@ def kernel_config(params: Params) -> tuple[KernelConfig, np.ndarray]:
         rest_position_m = model.x_dz_mm * 1e-3 + preload_travel_m(
             model, ctrl.no_retract_preload_bar
         )
+    adapts = est.enabled and strategy_named(strategy).estimator
     dt_plant = PLANT_DT_S
-    dt_pos = POSITION_DT_S
     pid = design_position_controller(model, crossover_hz=ctrl.position_crossover_hz)
     k_p = 2 * math.pi * ctrl.pressure_bandwidth_hz
     k_c = 2 * math.pi * ctrl.correction_bandwidth_hz
@@ -156,15 +155,25 @@ def kernel_config(params: Params) -> tuple[KernelConfig, np.ndarray]:
         m_spring_n_per_m=model.spring_n_per_m,
         m_area_m2=model.master_cylinder_area_m2,
         m_x_dz_m=model.x_dz_mm * 1e-3,
-        m_lag_alpha=1.0 - math.exp(-dt_pos / model.pressure_lag_s),
+        m_lag_s=model.pressure_lag_s,
+        lag_estimation=1.0 if ctrl.preset == "tuned" and ctrl.lag_estimation else 0.0,
         m_current_limit_a=model.current_limit_a,
         m_hysteresis_m=model.hysteresis_mm * 1e-3,
         play_rate=ctrl.play_compensation_rate if ctrl.preset == "tuned" else 0.0,
         tuned=1.0 if ctrl.preset == "tuned" else 0.0,
+        # the caution relaxes with the estimator's updates: without an estimator, none
+        caution_stiffness=ctrl.caution_stiffness if ctrl.preset == "tuned" and adapts else 1.0,
+        confidence_rate=ctrl.confidence_rate,
+        caution_softening=ctrl.caution_softening,
         pi_kp=k_p * model.pressure_lag_s,
         pi_ki=k_p,
         corr_kp=k_c * model.pressure_lag_s,
         corr_ki=k_c,
+        # scheduled on the estimator's confidence, like the caution: without one, none
+        corr_caution_ratio=(
+            ctrl.cautious_correction_bandwidth_hz / ctrl.correction_bandwidth_hz
+            if ctrl.preset == "tuned" and adapts else 1.0
+        ),
         corr_handover=_CORRECTION_HANDOVER if ctrl.preset == "tuned" else 1.0,
         lead_alpha=lead_alpha,
         lead_gain=ctrl.lead_time_factor * model.pressure_lag_s / PRESSURE_DT_S * (1 - lead_alpha),
@@ -174,11 +183,12 @@ def kernel_config(params: Params) -> tuple[KernelConfig, np.ndarray]:
         approach_time_s=ctrl.approach_time_s,
         p_on_pa=ctrl.p_on_bar * 1e5,
         p_off_pa=0.5 * ctrl.p_on_bar * 1e5,
-        est_enabled=1.0 if est.enabled and strategy_named(strategy).estimator else 0.0,
+        est_enabled=1.0 if adapts else 0.0,
         est_information0=_RLS_INFORMATION0,
         est_mu=est.forgetting,
         est_floor=_RLS_INFORMATION_FLOOR,
         est_deadband_bar=est.deadband_bar,
+        est_error_scale_bar=est.error_forgetting_bar if ctrl.preset == "tuned" else 0.0,
         est_min_p_bar=est.min_pressure_bar,
         est_min_spread_mm2=est.min_excitation_mm**2,
         est_b_min=est.b_min_bar_per_mm,
@@ -219,6 +229,7 @@ def supervisor_config(params: Params) -> SupervisorConfig:
         force_rel=sup.force_residual_fraction,
         force_damping_tol=sup.damping_tolerance,
         force_mass_tol=sup.mass_tolerance,
+        force_gain_tol=sup.force_constant_tolerance,
         x_min_m=-0.5e-3,
         x_max_m=(model.stroke_mm + 0.5) * 1e-3,
         x_jump_m=sup.position_jump_mm * 1e-3,
@@ -229,6 +240,7 @@ def supervisor_config(params: Params) -> SupervisorConfig:
         i_err_a=sup.current_error_a,
         i_flat_a=0.1,
         i_samples=float(sup.current_samples),
+        i_fault_a=sup.current_fault_fraction * model.current_limit_a,
         map_thr_pa=sup.map_residual_bar * 1e5,
         map_rel=sup.map_residual_fraction,
         map_ticks=float(sup.map_ticks),
@@ -240,6 +252,7 @@ def initial_state(params: Params) -> np.ndarray:
     """State at rest: piston retracted, no pressure, estimates = the controller's model."""
     state = np.zeros(STATE_SIZE)
     state[S_EVENT] = -1.0
+    state[S_LAG_S] = params.controller.model.pressure_lag_s
     model = params.controller.model
     state[S_RLS : S_RLS + 5] = rls_init(model.b_bar_per_mm, model.a_bar_per_mm2, _RLS_INFORMATION0)
     state[S_SUP : S_SUP + SUP_STATE_SIZE] = initial_supervisor_state(

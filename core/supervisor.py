@@ -17,8 +17,9 @@ independent view of the same quantity:
   and the piston motion, ``A p = Q i - M a - c v - K x`` (the controller's model, all
   four signals through one low-pass filter so that the derivatives are clean), whose
   disagreement with the filtered reading beyond ``force_thr_pa + force_rel * p`` plus
-  the model's uncertainty (``force_damping_tol`` of the damping force and
-  ``force_mass_tol`` of the inertial force) flags an offset or drift that no single
+  the model's uncertainty (``force_damping_tol`` of the damping force,
+  ``force_mass_tol`` of the inertial force and ``force_gain_tol`` of the motor force)
+  flags an offset or drift that no single
   reading shows;
 * **position sensor** (1 kHz): a reading outside the stroke or not finite is rejected;
   the second difference of the readings is the piston's acceleration times dt^2,
@@ -28,7 +29,8 @@ independent view of the same quantity:
 * **current** (1 kHz): the measured current flat for ``i_samples`` while the command is
   ``i_err_a`` beyond it means the drive delivers less than the controller's limit; the
   limit actually reached is adopted (anti-windup and planning then use it) until the
-  next release;
+  next release, and reported as a fault only below ``i_fault_fraction`` of the model's
+  limit (a drive within its tolerance is not a fault);
 * **map** (200 Hz): with both sensors plausible, a prediction error of the estimated
   map beyond ``map_thr_pa + map_rel * p`` for ``map_ticks`` is a map change larger than
   the estimator follows; its information is reset so that it re-learns quickly, and at
@@ -52,6 +54,7 @@ import numpy as np
 from numba import njit
 
 __all__ = [
+    "COMPARE_TRAVEL_MM",
     "FAULT_BITS",
     "FAULT_CURRENT",
     "FAULT_LEVER",
@@ -165,6 +168,7 @@ class SupervisorConfig(NamedTuple):
     force_rel: float
     force_damping_tol: float
     force_mass_tol: float
+    force_gain_tol: float
     x_min_m: float
     x_max_m: float
     x_jump_m: float
@@ -174,6 +178,7 @@ class SupervisorConfig(NamedTuple):
     i_err_a: float
     i_flat_a: float
     i_samples: float
+    i_fault_a: float
     map_thr_pa: float
     map_rel: float
     map_ticks: float
@@ -206,8 +211,8 @@ SUP_PRE_MAP = SUP_MAPSEEN + 1  # 2 slots: estimates b, a from before that change
 SUP_XFILT = SUP_PRE_MAP + 2  # low-passed position, what the position loop uses on noise, m
 #: Length of the supervisor state.
 SUP_STATE_SIZE = SUP_XFILT + 1
-# Travel at which two maps are compared (which one is softer), mm.
-_COMPARE_TRAVEL_MM = 2.0
+#: Travel at which two maps are compared (which one is softer), mm.
+COMPARE_TRAVEL_MM = 2.0
 # Ticks of the last-good-estimates pipeline (a candidate is promoted after a calm window).
 _GOOD_WINDOW_TICKS = 10.0
 
@@ -359,6 +364,7 @@ def observe_force(
     sup[SUP_FTOL] = (
         scfg.force_damping_tol * damping_n_s_per_m * abs(sup[SUP_OBS + 1])
         + scfg.force_mass_tol * mass_kg * abs(acc_x)
+        + scfg.force_gain_tol * abs(sup[SUP_OBS + 2])
     ) / area_m2
     sup[SUP_PFORCE] = (
         sup[SUP_OBS + 2]
@@ -380,7 +386,8 @@ def check_current(sup: np.ndarray, scfg: SupervisorConfig, i_ref_a: float, i_mea
         sup[SUP_ICOUNT] += 1.0
         if sup[SUP_ICOUNT] >= scfg.i_samples:
             sup[SUP_ILIM] = abs(i_meas_a)
-            _evidence(sup, FAULT_CURRENT)
+            if abs(i_meas_a) < scfg.i_fault_a:
+                _evidence(sup, FAULT_CURRENT)
     else:
         sup[SUP_ICOUNT] = 0.0
 
@@ -453,7 +460,7 @@ def release_map_change(sup: np.ndarray, rls: np.ndarray) -> bool:
     if sup[SUP_MAPSEEN] == 0.0:
         return False
     sup[SUP_MAPSEEN] = 0.0
-    d = _COMPARE_TRAVEL_MM
+    d = COMPARE_TRAVEL_MM
     p_now = rls[0] * d + rls[1] * d * d
     p_before = sup[SUP_PRE_MAP] * d + sup[SUP_PRE_MAP + 1] * d * d
     if p_now >= p_before:

@@ -1,0 +1,59 @@
+"""Caution of the tuned preset: the map the controller plans against while the
+estimator has not earned its confidence.
+
+The estimator's confidence (``S_CONFIDENCE`` in :mod:`bbw.core.kernel_state`, in
+[0, 1]) grows by ``confidence_rate`` of what is left with every estimator update and
+falls to 0 on a map change the supervisor reports. At zero confidence the controller
+plans, inverts and feeds forward with a map ``caution_stiffness`` times the estimate
+(a first contact against a stiffer map than expected does not over-brake), relaxing
+to the estimate itself as the confidence grows; the correction PI's bandwidth rises
+with it from ``corr_caution_ratio`` of its own. At the start of a braking event the
+confidence is cut in proportion to how much the estimate softened during the last one
+(a knock-off the estimator followed, which the next application undoes).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from bbw.core.kernel_state import S_CONFIDENCE, S_P_EVENT_START, KernelConfig
+from bbw.core.supervisor import COMPARE_TRAVEL_MM
+
+__all__ = ["begin_event_caution", "caution_factor", "correction_scale", "gain_confidence"]
+
+
+@njit(cache=True)
+def begin_event_caution(state: np.ndarray, cfg: KernelConfig, rls: np.ndarray) -> None:
+    """At the start of a braking event: if the estimate softened during the last one
+    (a knock-off the estimator followed, which the next application undoes), lose
+    confidence in proportion, so that this event is planned against a stiffer map.
+    ``rls`` is the estimator's slots of ``state``."""
+    d = COMPARE_TRAVEL_MM
+    p_now = rls[0] * d + rls[1] * d * d
+    p_start = state[S_P_EVENT_START]
+    if p_start > p_now > 0.0:
+        drop = 1.0 - p_now / p_start
+        state[S_CONFIDENCE] *= 1.0 - min(drop / cfg.caution_softening, 1.0)
+    state[S_P_EVENT_START] = p_now
+
+
+@njit(cache=True, inline="always")
+def gain_confidence(state: np.ndarray, cfg: KernelConfig) -> None:
+    """After an estimator update: ``confidence_rate`` of the confidence still missing."""
+    state[S_CONFIDENCE] += (1.0 - state[S_CONFIDENCE]) * cfg.confidence_rate
+
+
+@njit(cache=True)
+def correction_scale(state: np.ndarray, cfg: KernelConfig) -> float:
+    """Factor on the correction PI's gains (its bandwidth): ``corr_caution_ratio`` at
+    zero confidence, where the mismatch the estimator cannot exclude is widest and the
+    sampled-data certificate needs the lower bandwidth, rising to 1 with the confidence."""
+    return float(cfg.corr_caution_ratio + (1.0 - cfg.corr_caution_ratio) * state[S_CONFIDENCE])
+
+
+@njit(cache=True)
+def caution_factor(state: np.ndarray, cfg: KernelConfig) -> float:
+    """Factor on the estimated map the controller plans, inverts and feeds forward with:
+    ``caution_stiffness`` at zero confidence, relaxing to 1 as the estimator gains it."""
+    return float(1.0 + (cfg.caution_stiffness - 1.0) * (1.0 - state[S_CONFIDENCE]))
