@@ -76,8 +76,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     s.add_argument("--hold", default="interpolate", metavar="interpolate|zoh",
                    help="sampled mode: how the 200 Hz target is held (the kernel interpolates)")
     s.add_argument("--seed", default="0", metavar="N", help="seed of the Monte-Carlo draws")
-    s.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
-                   help="override a parameter, e.g. --set plant.pressure_lag_s=0.008")
+    bbw_cli.add_set_option(s, "override a parameter, e.g. --set plant.pressure_lag_s=0.008")
     s.add_argument("--json", action="store_true", help="print one JSON document")
     s.set_defaults(func=cmd_stability)
 
@@ -89,9 +88,9 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
                    help="a session telemetry MCAP (or lever file with measured telemetry) "
                         "instead of the simulated plant's experiments")
     i.add_argument("--seed", default="0", metavar="N", help="seed of the sensor noise")
-    i.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
-                   help="override a parameter (the plant for the experiments, and the "
-                        "physical parameters the gray-box fits assume)")
+    bbw_cli.add_set_option(
+        i, "override a parameter (the plant for the experiments, and the "
+        "physical parameters the gray-box fits assume)")
     i.add_argument("--json", action="store_true", help="print one JSON document")
     i.set_defaults(func=identify_cli.cmd_identify)
 

@@ -78,8 +78,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
         "hybrid, no-retract) on the same reference.",
     )
     p.add_argument("scenario", help="scenario name (see `bbw scenarios`)")
-    p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
-                   help="override a parameter for every strategy (repeatable)")
+    bbw_cli.add_set_option(p, "override a parameter for every strategy (repeatable)")
     p.add_argument("--json", action="store_true", help="print one JSON list, one per strategy")
     p.set_defaults(func=cmd_compare)
     return p

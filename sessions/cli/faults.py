@@ -14,8 +14,6 @@ import argparse
 import sys
 from typing import Any
 
-from bbw.core.errors import ParameterError
-from bbw.core.params import Params, with_overrides
 from bbw.sessions.cli import common as bbw_cli
 from bbw.sessions.fault_report import BOUNDS, fault_table, format_fault_table
 from bbw.sessions.io.json_safe import dumps
@@ -30,8 +28,8 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
         description="Run every fault-* scenario and its fault-free twin; report detection "
                     "time, pressure over the request, finiteness and recovery.",
     )
-    f.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
-                   help="override a parameter in every run, e.g. --set supervisor.enabled=false")
+    bbw_cli.add_set_option(
+        f, "override a parameter in every run, e.g. --set supervisor.enabled=false")
     f.add_argument("--json", action="store_true", help="print one JSON document")
     f.set_defaults(func=cmd_faults)
     return f
@@ -40,9 +38,8 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
 def cmd_faults(args: argparse.Namespace) -> int:
     """``bbw analyze faults``."""
     try:
-        overrides = bbw_cli.parse_overrides(args.set)
-        with_overrides(Params(), overrides)
-    except (bbw_cli.UsageError, ParameterError) as exc:
+        overrides = bbw_cli.checked_overrides(args.set)
+    except bbw_cli.UsageError as exc:
         print(f"bbw analyze faults: {exc}", file=sys.stderr)
         return bbw_cli.EXIT_USAGE
     rows = fault_table(overrides)

@@ -20,8 +20,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from bbw.core.errors import CoreError, ParameterError
-from bbw.core.params import Params, with_overrides
+from bbw.core.errors import CoreError
 from bbw.sessions.cli import common as bbw_cli
 from bbw.sessions.errors import SessionsError
 from bbw.sessions.figures import FIGURES, make_figures
@@ -42,8 +41,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, required=True, metavar="DIR", help="output directory")
     p.add_argument("--only", default=None, metavar="IDS",
                    help=f"comma-separated subset of {','.join(FIGURES)}")
-    p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
-                   help="override a parameter for every run (repeatable)")
+    bbw_cli.add_set_option(p, "override a parameter for every run (repeatable)")
     p.add_argument("--json", action="store_true", help="print a JSON summary")
     p.set_defaults(func=cmd_figures)
     return p
@@ -52,17 +50,11 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
 def cmd_figures(args: argparse.Namespace) -> int:
     """Run ``bbw figures``; returns the exit status (0 ok, 1 failed, 2 usage)."""
     try:
-        overrides = bbw_cli.parse_overrides(args.set)
-        with_overrides(Params(), overrides)
+        overrides = bbw_cli.checked_overrides(args.set)
         ids = None
         if args.only is not None:
-            ids = [i.strip() for i in args.only.split(",") if i.strip()]
-            unknown = [i for i in ids if i not in FIGURES]
-            if unknown or not ids:
-                raise bbw_cli.UsageError(
-                    f"--only {args.only!r}: unknown figure(s) {', '.join(unknown) or '(none)'}; "
-                    f"known: {', '.join(FIGURES)}")
-    except (bbw_cli.UsageError, ParameterError) as exc:
+            ids = bbw_cli.parse_subset("--only", args.only, FIGURES, "figure(s)")
+    except bbw_cli.UsageError as exc:
         print(f"bbw: error: {exc}", file=sys.stderr)
         return bbw_cli.EXIT_USAGE
     progress = None

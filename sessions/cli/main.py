@@ -21,6 +21,7 @@ from bbw.sessions.cli.common import (
     EXIT_OK,
     EXIT_USAGE,
     UsageError,
+    add_set_option,
     parse_overrides,
     read_params_file,
 )
@@ -178,8 +179,7 @@ def build_parser(
 
     p = sub.add_parser("run", help="run a scenario through the closed loop")
     p.add_argument("scenario", help="scenario name (see `bbw scenarios`)")
-    p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
-                   help="override a parameter, e.g. --set plant.x_dz_mm=2.2 (repeatable)")
+    add_set_option(p, "override a parameter, e.g. --set plant.x_dz_mm=2.2 (repeatable)")
     p.add_argument("--params", type=Path, metavar="FILE",
                    help="a JSON object of NAME: VALUE overrides (e.g. from `bbw tune`); "
                         "--set wins over it")

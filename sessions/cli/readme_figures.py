@@ -295,12 +295,10 @@ def cmd_readme_figures(args: argparse.Namespace) -> int:
     """Run ``bbw readme-figures``; returns the exit status (0, 1 drift or failure, 2 usage)."""
     names = list(TABLES)
     if args.only is not None:
-        names = [n.strip() for n in args.only.split(",") if n.strip()]
-        unknown = [n for n in names if n not in TABLES]
-        if unknown or not names:
-            print(f"bbw: error: --only {args.only!r}: unknown table(s) "
-                  f"{', '.join(unknown) or '(none)'}; known: {', '.join(TABLES)}",
-                  file=sys.stderr)
+        try:
+            names = bbw_cli.parse_subset("--only", args.only, TABLES, "table(s)")
+        except bbw_cli.UsageError as exc:
+            print(f"bbw: error: {exc}", file=sys.stderr)
             return bbw_cli.EXIT_USAGE
     try:
         text = args.readme.read_text()

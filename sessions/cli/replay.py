@@ -32,6 +32,7 @@ from bbw.sessions.io.json_safe import dumps
 
 __all__ = [
     "ProgressBar", "add_parser", "batch_mode", "check_mode", "collect_inputs", "output_name",
+    "run_with_progress",
     "parse_grid",
 ]
 
@@ -72,8 +73,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
                    help="run on a local Dask cluster (distributed.LocalCluster)")
     p.add_argument("--grid", action="append", default=[], metavar="NAME=v1,v2,...",
                    help="run every input for each value (repeatable: all combinations)")
-    p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
-                   help="override a parameter, e.g. --set plant.x_dz_mm=2.2 (repeatable)")
+    bbw_cli.add_set_option(p, "override a parameter, e.g. --set plant.x_dz_mm=2.2 (repeatable)")
     p.add_argument("--rrd", type=Path, metavar="FILE",
                    help="write one Rerun recording with every replayed lap overlaid on lap_time")
     p.add_argument("--connect", metavar="URL",
@@ -202,10 +202,7 @@ def _plan(args: argparse.Namespace) -> list[LapJob]:
                 )
             )
     if out_dir is not None:
-        try:
-            out_dir.mkdir(parents=True, exist_ok=True)
-        except OSError as exc:
-            raise bbw_cli.UsageError(f"--out {args.out}: cannot be created ({exc})") from exc
+        bbw_cli.created_dir("--out", args.out)
     return jobs
 
 
@@ -414,6 +411,19 @@ def _write_recording(outcomes: list[LapOutcome], *, rrd: Path | None, url: str |
     write_laps_rrd(rrd, laps, session_id=str(uuid.uuid4()), url=url)
 
 
+def run_with_progress(
+    jobs: list[LapJob], *, unit: str = "laps", **batch: Any
+) -> tuple[list[LapOutcome], float]:
+    """:func:`bbw.sessions.batch.run_batch` of ``jobs`` (``batch``: its other keywords),
+    with a :class:`ProgressBar` on stderr if it is a TTY; the outcomes and the wall time [s]."""
+    progress = ProgressBar(sys.stderr, len(jobs), unit=unit) if sys.stderr.isatty() else None
+    if progress is not None:
+        progress.draw(0)  # workers take a moment to start: show the bar at once
+    start_s = time.perf_counter()
+    outcomes = run_batch(jobs, progress=progress, **batch)
+    return outcomes, time.perf_counter() - start_s
+
+
 def cmd_replay(args: argparse.Namespace) -> int:
     """Run ``bbw replay``; returns the exit status (0 all ok, 1 some failed, 2 usage)."""
     try:
@@ -421,17 +431,12 @@ def cmd_replay(args: argparse.Namespace) -> int:
     except (bbw_cli.UsageError, ParameterError) as exc:
         _error(exc)
         return bbw_cli.EXIT_USAGE
-    progress = ProgressBar(sys.stderr, len(jobs)) if sys.stderr.isatty() else None
-    if progress is not None:
-        progress.draw(0)  # workers take a moment to start: show the bar at once
-    start_s = time.perf_counter()
     try:
-        outcomes = run_batch(jobs, progress=progress, **batch_mode(
+        outcomes, elapsed_s = run_with_progress(jobs, **batch_mode(
             workers=args.workers, scheduler=args.scheduler, dask=args.dask))
     except (OSError, TimeoutError) as exc:  # the Dask scheduler cannot be reached
         _error(f"cannot run the batch: {exc}")
         return bbw_cli.EXIT_FAILED
-    elapsed_s = time.perf_counter() - start_s
     if args.rrd is not None or args.connect is not None:
         try:
             _write_recording(outcomes, rrd=args.rrd, url=args.connect)

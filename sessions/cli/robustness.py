@@ -32,7 +32,6 @@ import argparse
 import dataclasses
 import math
 import sys
-import time
 from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
@@ -45,7 +44,7 @@ from bbw.core.params import Params, PlantParams, with_overrides
 from bbw.sessions.batch import LapJob, run_batch
 from bbw.sessions.cli import common as bbw_cli
 from bbw.sessions.cli import worst_case as wcli
-from bbw.sessions.cli.replay import ProgressBar
+from bbw.sessions.cli.replay import run_with_progress
 from bbw.sessions.io.json_safe import dumps
 from bbw.sessions.scenarios import SCENARIOS, scenario_names
 from bbw.sessions.uncertainty import UNCERTAINTY_SETS
@@ -91,8 +90,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
                    help="save the worst runs of each scenario here as telemetry MCAPs")
     r.add_argument("--worst", default=str(DEFAULT_WORST), metavar="K",
                    help=f"worst runs to list (and save) per scenario (default {DEFAULT_WORST})")
-    r.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
-                   help="override the base parameters, e.g. --set plant.x_dz_mm=2.2")
+    bbw_cli.add_set_option(r, "override the base parameters, e.g. --set plant.x_dz_mm=2.2")
     r.add_argument("--json", action="store_true", help="print one JSON document")
     r.set_defaults(func=cmd_robustness)
     return r
@@ -162,13 +160,7 @@ def plan_campaign(args: argparse.Namespace) -> Plan:
         except ParameterError as exc:
             raise bbw_cli.UsageError(
                 f"--set: plant {plant.index} of the draw has {exc}") from None
-    out_dir = None
-    if args.out is not None:
-        out_dir = args.out.expanduser().absolute()
-        try:
-            out_dir.mkdir(parents=True, exist_ok=True)
-        except OSError as exc:
-            raise bbw_cli.UsageError(f"--out {args.out}: cannot be created ({exc})") from None
+    out_dir = None if args.out is None else bbw_cli.created_dir("--out", args.out)
     return Plan(plants, spreads, scenarios, overrides, base, seed, worst, out_dir, mode)
 
 
@@ -372,15 +364,11 @@ def cmd_robustness(args: argparse.Namespace) -> int:
         return bbw_cli.EXIT_USAGE
     pairs = [(plant, name) for plant in plan.plants for name in plan.scenarios]
     jobs = [plan.job(plant, name) for plant, name in pairs]
-    progress = ProgressBar(sys.stderr, len(jobs), unit="runs") if sys.stderr.isatty() else None
-    if progress is not None:
-        progress.draw(0)
-    start_s = time.perf_counter()
     try:
-        outcomes = run_batch(jobs, progress=progress, _task=rob.campaign_task, **plan.mode)
+        outcomes, elapsed_s = run_with_progress(jobs, unit="runs", _task=rob.campaign_task,
+                                                **plan.mode)
         records = [rob.run_record(plant, name, o)
                    for (plant, name), o in zip(pairs, outcomes, strict=True)]
-        elapsed_s = time.perf_counter() - start_s
         worst = {name: rob.worst_records([r for r in records if r.scenario == name], plan.worst)
                  for name in plan.scenarios}
         failures: list[dict[str, Any]] = []

@@ -74,9 +74,9 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
                    help="mismatch range of the stability certificate (default 0.5 2)")
     p.add_argument("--headroom", default=str(DEFAULT_HEADROOM), metavar="H",
                    help="aim this fraction above the target bandwidth (default 0.05)")
-    p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
-                   help="the plant or controller to start from (repeatable; written to "
-                        "the parameter file too)")
+    bbw_cli.add_set_option(
+        p, "the plant or controller to start from (repeatable; written to "
+        "the parameter file too)")
     p.add_argument("--json", action="store_true", help="print the parameter document")
     p.set_defaults(func=cmd_tune)
     return p

@@ -20,7 +20,6 @@ from __future__ import annotations
 import argparse
 import math
 import sys
-import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -31,7 +30,7 @@ from bbw.core.errors import ParameterError
 from bbw.core.params import Params, PlantParams, with_overrides
 from bbw.sessions.batch import LapJob, run_batch
 from bbw.sessions.cli import common as bbw_cli
-from bbw.sessions.cli.replay import ProgressBar, batch_mode, check_mode
+from bbw.sessions.cli.replay import batch_mode, check_mode, run_with_progress
 from bbw.sessions.io.json_safe import dumps
 
 __all__ = ["DEFAULT_PLANTS", "WorstCasePlan", "campaign_mode", "cmd_worst_case",
@@ -134,13 +133,7 @@ def plan_worst_case(args: argparse.Namespace) -> WorstCasePlan:
             with_overrides(base, plant.overrides(uset, base.plant))
         except ParameterError as exc:
             raise bbw_cli.UsageError(f"plant {plant.index} of the set has {exc}") from None
-    out_dir = None
-    if args.out is not None:
-        out_dir = args.out.expanduser().absolute()
-        try:
-            out_dir.mkdir(parents=True, exist_ok=True)
-        except OSError as exc:
-            raise bbw_cli.UsageError(f"--out {args.out}: cannot be created ({exc})") from None
+    out_dir = None if args.out is None else bbw_cli.created_dir("--out", args.out)
     return WorstCasePlan(uset, plants, overrides, base.plant, seed, mode, out_dir)
 
 
@@ -223,17 +216,13 @@ def cmd_worst_case(args: argparse.Namespace) -> int:
         print(f"bbw: error: {exc}", file=sys.stderr)
         return bbw_cli.EXIT_USAGE
     pairs = [(plant, name) for plant in plan.plants for name in wc.SCENARIOS]
-    progress = ProgressBar(sys.stderr, len(pairs), unit="runs") if sys.stderr.isatty() else None
-    if progress is not None:
-        progress.draw(0)
-    start_s = time.perf_counter()
     try:
-        outcomes = run_batch([plan.job(p, s) for p, s in pairs], progress=progress,
-                             _task=wc.worst_case_task, **plan.mode)
+        outcomes, elapsed_s = run_with_progress(
+            [plan.job(p, s) for p, s in pairs], unit="runs", _task=wc.worst_case_task,
+            **plan.mode)
     except (OSError, TimeoutError) as exc:  # the Dask scheduler cannot be reached
         print(f"bbw: error: cannot run the campaign: {exc}", file=sys.stderr)
         return bbw_cli.EXIT_FAILED
-    elapsed_s = time.perf_counter() - start_s
     records, failures = [], []
     for (plant, name), o in zip(pairs, outcomes, strict=True):
         doc = None if o.result_json is None else o.result_json.get("worst_case")
