@@ -49,9 +49,9 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections import Counter
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
@@ -74,6 +74,7 @@ __all__ = [
     "Spread",
     "campaign_task",
     "certify_run",
+    "condensed_run",
     "covering_sector",
     "group_stats",
     "mismatch_factors",
@@ -271,6 +272,30 @@ def run_params(job: LapJob) -> Params:
     return params
 
 
+def condensed_run(
+    job: LapJob, key: Literal["robustness", "worst_case"],
+    condense: Callable[[Telemetry, Params], dict[str, Any]],
+) -> LapOutcome:
+    """:func:`bbw.sessions.batch.run_job` of ``job`` condensed in the worker: its
+    ``result_json[key]`` is ``condense(telemetry, params)`` of the run (``params`` from
+    :func:`run_params`) and its telemetry is dropped. A failed run comes back as
+    :func:`run_job` gave it."""
+    outcome = run_job(dataclasses.replace(job, keep_telemetry=True))
+    if not outcome.ok or outcome.result_json is None or outcome.telemetry is None:
+        return outcome
+    outcome.result_json[key] = condense(Telemetry(outcome.telemetry), run_params(job))
+    outcome.telemetry = None
+    return outcome
+
+
+def _robustness(telemetry: Telemetry, params: Params) -> dict[str, Any]:
+    verdict = classify(telemetry, current_limit_a=params.plant.current_limit_a)
+    return {
+        "boundedness": verdict.as_dict(), "certificate": certify_run(params).as_dict(),
+        "faults_detected": detected_faults(telemetry),
+    }
+
+
 def campaign_task(job: LapJob) -> LapOutcome:
     """:func:`bbw.sessions.batch.run_job` condensed in the worker: the task of the campaign.
 
@@ -279,18 +304,7 @@ def campaign_task(job: LapJob) -> LapOutcome:
     "faults_detected": detected_faults(...)}`` and drops the telemetry. A failed run
     comes back as :func:`run_job` gave it.
     """
-    outcome = run_job(dataclasses.replace(job, keep_telemetry=True))
-    if not outcome.ok or outcome.result_json is None or outcome.telemetry is None:
-        return outcome
-    params = run_params(job)
-    telemetry = Telemetry(outcome.telemetry)
-    verdict = classify(telemetry, current_limit_a=params.plant.current_limit_a)
-    outcome.result_json["robustness"] = {
-        "boundedness": verdict.as_dict(), "certificate": certify_run(params).as_dict(),
-        "faults_detected": detected_faults(telemetry),
-    }
-    outcome.telemetry = None
-    return outcome
+    return condensed_run(job, "robustness", _robustness)
 
 
 # --- aggregation --------------------------------------------------------------------------

@@ -22,7 +22,6 @@ gives the worst plant of each, :func:`markdown_table` the README table.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
@@ -35,9 +34,9 @@ from bbw.core.metrics import ABOVE_BAND, NO_COHERENT_BANDWIDTH, step_metrics
 from bbw.core.params import Params
 from bbw.core.supervisor import fault_names
 from bbw.core.telemetry import Telemetry
-from bbw.sessions.batch import LapJob, LapOutcome, run_job
+from bbw.sessions.batch import LapJob, LapOutcome
 from bbw.sessions.boundedness import detected_faults
-from bbw.sessions.robustness import run_params
+from bbw.sessions.robustness import condensed_run
 from bbw.sessions.runner import run_scenario
 from bbw.sessions.scenarios import sweep_response
 
@@ -144,18 +143,15 @@ def worst_case_task(job: LapJob) -> LapOutcome:
     """:func:`bbw.sessions.batch.run_job` condensed in the worker: adds
     ``result_json["worst_case"] = {"figures": ..., "faults_detected": mask,
     "play_mm": ...}`` and drops the telemetry. A failed run comes back as is."""
-    outcome = run_job(dataclasses.replace(job, keep_telemetry=True))
-    if not outcome.ok or outcome.result_json is None or outcome.telemetry is None:
-        return outcome
-    params = run_params(job)
-    tel = Telemetry(outcome.telemetry)
-    outcome.result_json["worst_case"] = {
-        "figures": extract_figures(str(job.scenario), tel, params),
-        "faults_detected": detected_faults(tel),
-        "play_mm": params.plant.hysteresis_mm,
-    }
-    outcome.telemetry = None
-    return outcome
+
+    def condense(tel: Telemetry, params: Params) -> dict[str, Any]:
+        return {
+            "figures": extract_figures(str(job.scenario), tel, params),
+            "faults_detected": detected_faults(tel),
+            "play_mm": params.plant.hysteresis_mm,
+        }
+
+    return condensed_run(job, "worst_case", condense)
 
 
 # --- the table ------------------------------------------------------------------------
