@@ -32,6 +32,7 @@ from typing import Any, TypedDict
 from bbw.server.batch_runner import BatchProcess, BatchRunSpec, BatchSpec
 from bbw.server.errors import CapacityError, ConflictError, UnavailableError
 from bbw.server.live import LiveSession
+from bbw.server.monitor import cancel_and_wait
 from bbw.server.records import LapInfo, SessionRow, Status
 from bbw.server.settings import Settings
 from bbw.server.store import Store
@@ -114,10 +115,7 @@ class Engine:
         """Stop cleanly: live sessions write their files, a batch is stopped, the whole
         sessions in a worker are waited for (20 s at most), queued ones are marked."""
         self._closing = True
-        if self._batch_loop is not None:
-            self._batch_loop.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await self._batch_loop
+        await cancel_and_wait(self._batch_loop)
         if self._batch is not None:
             self._batch.terminate("server stopped before the batch finished")
             with contextlib.suppress(TimeoutError):

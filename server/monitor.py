@@ -12,8 +12,17 @@ import asyncio
 import contextlib
 import time
 from collections import deque
+from typing import Any
 
-__all__ = ["LoopLagMonitor"]
+__all__ = ["LoopLagMonitor", "cancel_and_wait"]
+
+
+async def cancel_and_wait(task: asyncio.Task[Any] | None) -> None:
+    """Cancel ``task`` (if any) and wait until it has ended."""
+    if task is not None:
+        task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await task
 
 
 class LoopLagMonitor:
@@ -54,11 +63,8 @@ class LoopLagMonitor:
 
     async def stop(self) -> None:
         """Stop measuring."""
-        if self._task is not None:
-            self._task.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await self._task
-            self._task = None
+        await cancel_and_wait(self._task)
+        self._task = None
 
     async def _run(self) -> None:
         while True:

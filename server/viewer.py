@@ -28,6 +28,7 @@ from pathlib import Path
 from typing import Any
 from urllib.parse import quote
 
+from bbw.server.monitor import cancel_and_wait
 from bbw.sessions.io.rerun_viewer import grpc_url, spawn_viewer_command, web_viewer_url
 
 __all__ = ["ViewerSupervisor", "free_port"]
@@ -150,11 +151,8 @@ class ViewerSupervisor:
 
     async def stop(self) -> None:
         """Stop supervising and stop the viewer (SIGTERM, then SIGKILL after 5 s)."""
-        if self._monitor is not None:
-            self._monitor.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await self._monitor
-            self._monitor = None
+        await cancel_and_wait(self._monitor)
+        self._monitor = None
         await asyncio.to_thread(self._terminate)
         self._pidfile.unlink(missing_ok=True)
 
