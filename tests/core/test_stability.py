@@ -151,6 +151,16 @@ def _paper_loop_at(k3: float) -> Params:
     })
 
 
+def _paper_model_at_8_bar(params: Params, k3: float) -> control.StateSpace:
+    """The sampled model of the paper loop at 8 bar on the nominal map (a = b = 2)."""
+    a, b = 2.0, 2.0
+    d = 2 * 8.0 / (b + math.sqrt(b * b + 4 * a * 8.0))
+    ctrl = design_position_controller(
+        params.controller.model, crossover_hz=params.controller.position_crossover_hz)
+    return sampled_loop(params.plant, ctrl, slope_bar_per_mm=2 * a * d + b,
+                        kp_rad_per_s=2 * math.pi * 15, ti_star_s=0.005 * k3)
+
+
 @pytest.mark.parametrize("k3", [0.25, 1.0, 2.5])
 def test_sampled_loop_model_matches_the_kernel_small_signal(k3):
     """The 200 Hz model (PI, the kernel's interpolating hold, 1 kHz PID, current loop,
@@ -166,12 +176,7 @@ def test_sampled_loop_model_matches_the_kernel_small_signal(k3):
     ref[k0:] += 0.001
     sim = (simulate(params, Inputs(ref))["p_bar"] - simulate(params, Inputs(ref0))["p_bar"])
     sim = sim[k0:k0 + 11] / 0.001
-    a, b = 2.0, 2.0
-    d = 2 * 8.0 / (b + math.sqrt(b * b + 4 * a * 8.0))
-    ctrl = design_position_controller(
-        params.controller.model, crossover_hz=params.controller.position_crossover_hz)
-    loop = sampled_loop(params.plant, ctrl, slope_bar_per_mm=2 * a * d + b,
-                        kp_rad_per_s=2 * math.pi * 15, ti_star_s=0.005 * k3)
+    loop = _paper_model_at_8_bar(params, k3)
     _, model = control.step_response(control.feedback(loop, 1), T=np.arange(11) * 0.005)
     np.testing.assert_allclose(sim, np.squeeze(model), atol=0.05)
 
@@ -182,12 +187,7 @@ def test_sampled_loop_model_and_kernel_agree_where_the_loop_is_unstable():
     and the kernel, asked to hold 8 bar, settles into a limit cycle instead of on 8 bar."""
     k3 = 3.0
     params = _paper_loop_at(k3)
-    a, b = 2.0, 2.0
-    d = 2 * 8.0 / (b + math.sqrt(b * b + 4 * a * 8.0))
-    ctrl = design_position_controller(
-        params.controller.model, crossover_hz=params.controller.position_crossover_hz)
-    loop = sampled_loop(params.plant, ctrl, slope_bar_per_mm=2 * a * d + b,
-                        kp_rad_per_s=2 * math.pi * 15, ti_star_s=0.005 * k3)
+    loop = _paper_model_at_8_bar(params, k3)
     assert np.abs(np.linalg.eigvals(control.feedback(loop, 1).A)).max() > 1.0
     p_bar = simulate(params, Inputs(np.full(1000, 8.0)))["p_bar"]
     # a stable loop holds 8 bar to well under a millibar after 4.5 s (k3 = 2.5: 1e-7 bar)
