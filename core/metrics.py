@@ -171,12 +171,12 @@ class FrequencyResponse:
     @property
     def magnitude_db(self) -> np.ndarray:
         """``20 log10 |G|``, dB."""
-        return 20 * np.log10(np.abs(self.gain))
+        return np.asarray(20 * np.log10(np.abs(self.gain)))
 
     @property
     def phase_deg(self) -> np.ndarray:
         """Unwrapped phase of ``G``, degrees."""
-        return np.degrees(np.unwrap(np.angle(self.gain)))
+        return np.asarray(np.degrees(np.unwrap(np.angle(self.gain))))
 
     def bandwidth_hz(self, *, drop_db: float = 3.0) -> float:
         """First frequency where the magnitude falls ``drop_db`` below its

@@ -316,8 +316,8 @@ class Params:
     scenario: ScenarioParams = field(default_factory=ScenarioParams)
 
 
-def _leaf_fields(node: Any, prefix: str = "") -> dict[str, dataclasses.Field]:
-    out: dict[str, dataclasses.Field] = {}
+def _leaf_fields(node: Any, prefix: str = "") -> dict[str, dataclasses.Field[Any]]:
+    out: dict[str, dataclasses.Field[Any]] = {}
     for f in dataclasses.fields(node):
         name = f"{prefix}{f.name}"
         value = getattr(node, f.name)
@@ -328,7 +328,7 @@ def _leaf_fields(node: Any, prefix: str = "") -> dict[str, dataclasses.Field]:
     return out
 
 
-def _allowed(f: dataclasses.Field) -> str:
+def _allowed(f: dataclasses.Field[Any]) -> str:
     meta = f.metadata
     if "choices" in meta:
         return "one of " + ", ".join(repr(c) for c in meta["choices"])
@@ -338,7 +338,7 @@ def _allowed(f: dataclasses.Field) -> str:
     return f"{kind} with {meta['lo']:g} <= value <= {meta['hi']:g} {meta['unit']}"
 
 
-def _coerce(name: str, f: dataclasses.Field, raw: Any) -> Any:
+def _coerce(name: str, f: dataclasses.Field[Any], raw: Any) -> Any:
     """Convert ``raw`` (a JSON value or a command-line string) to the leaf's type."""
     allowed = _allowed(f)
     meta = f.metadata

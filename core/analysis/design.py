@@ -39,7 +39,7 @@ def discrete_bandwidth_hz(sys: control.LTI, *, drop_db: float = 3.0) -> float:
     level = abs(complex(np.squeeze(sys(1.0)))) * 10 ** (-drop_db / 20)
 
     def gap(w: np.ndarray | float) -> np.ndarray:
-        return np.abs(np.squeeze(sys(np.exp(1j * np.asarray(w) * dt)))) - level
+        return np.asarray(np.abs(np.squeeze(sys(np.exp(1j * np.asarray(w) * dt)))) - level)
 
     w = np.linspace(1e-3, math.pi / dt, 20000)
     below = np.flatnonzero(gap(w) < 0)

@@ -34,7 +34,8 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from bbw.core.kernel import S_I, S_P, S_X, S_XH, STATE_SIZE, KernelConfig, _plant_substeps
+from bbw.core.kernel import _plant_substeps
+from bbw.core.kernel_state import S_I, S_P, S_X, S_XH, STATE_SIZE, KernelConfig
 from bbw.core.params import Params, PlantParams
 from bbw.core.position_loop import POSITION_DT_S, position_step
 from bbw.core.pressure_map import map_slope_pa_per_m, static_pressure_pa
@@ -124,7 +125,9 @@ def multisine(
     n = len(lines_hz)
     k = np.arange(1, n + 1)
     phases = -np.pi * k * (k - 1) / n
-    return np.cos(2 * np.pi * np.outer(t_s, lines_hz) + phases) @ np.asarray(amplitudes, float)
+    return np.asarray(
+        np.cos(2 * np.pi * np.outer(t_s, lines_hz) + phases) @ np.asarray(amplitudes, float)
+    )
 
 
 def _odd_lines(period_s: float, f_min_hz: float, f_max_hz: float) -> np.ndarray:

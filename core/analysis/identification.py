@@ -192,7 +192,7 @@ def fit_quasi_static_map(
 
     def residual(theta: np.ndarray) -> np.ndarray:
         d = np.maximum(x_avg - theta[0], 0.0)
-        return theta[1] * d**2 + theta[2] * d - levels
+        return np.asarray(theta[1] * d**2 + theta[2] * d - levels)
 
     # start: a quadratic through the average curve, its root below the data as x_dz
     roots = np.roots(np.polyfit(x_avg, levels, 2))
@@ -425,19 +425,23 @@ class HammersteinFit(AsDict):
         return {**super().as_dict(), "lag_ms": 1e3 * self.lag_s}
 
 
-def _first_order(data: list[tuple[np.ndarray, np.ndarray]], theta: np.ndarray) -> list:
+def _first_order(
+    data: list[tuple[np.ndarray, np.ndarray]], theta: np.ndarray
+) -> list[np.ndarray]:
     """``K_j / (T s + 1)`` for ``theta = [log T, log K_1, ...]``."""
     lag = math.exp(theta[0])
     return [math.exp(lk) / (lag * 2j * np.pi * f + 1.0)
             for (f, _), lk in zip(data, theta[1:], strict=True)]
 
 
-def _fit_first_order(data: list, theta0: np.ndarray) -> np.ndarray:
+def _fit_first_order(
+    data: list[tuple[np.ndarray, np.ndarray]], theta0: np.ndarray
+) -> np.ndarray:
     def residual(theta: np.ndarray) -> np.ndarray:
         return np.concatenate([_log_misfit(m, g) for m, (_, g) in
                                zip(_first_order(data, theta), data, strict=True)])
 
-    return optimize.least_squares(residual, theta0).x
+    return np.asarray(optimize.least_squares(residual, theta0).x)
 
 
 def fit_hammerstein(

@@ -106,7 +106,9 @@ class MonteCarloResult:
 
 
 def _mc_draws(n_random: int, sector: tuple[float, float], cert: tuple[float, float] | None,
-              rng: np.random.Generator, grid: bool, spreads: tuple, plant: PlantParams) -> list:
+              rng: np.random.Generator, grid: bool,
+              spreads: tuple[tuple[float, float], tuple[float, float], tuple[float, float]],
+              plant: PlantParams) -> list[tuple[float, ...]]:
     lag_spread, damping_spread, hysteresis_mm = spreads
     nominal = (plant.pressure_lag_s, plant.damping_n_s_per_m, plant.hysteresis_mm)
     pts: list[tuple[float, ...]] = []

@@ -32,6 +32,7 @@ import dataclasses
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import control
 import numpy as np
@@ -271,7 +272,7 @@ class _LoopFamily:
         z = np.exp(1j * w * PRESSURE_DT_S)
         vals, vecs = linalg.eig(a)  # C (zI - A)^-1 B through the eigen-decomposition
         weights = (c @ vecs)[0] * np.linalg.solve(vecs, b)[:, 0]
-        return (weights[None, :] / (z[:, None] - vals[None, :])).sum(axis=1)
+        return np.asarray((weights[None, :] / (z[:, None] - vals[None, :])).sum(axis=1))
 
     def response(self, j: int, k3: float, w: np.ndarray | None = None) -> np.ndarray:
         """``L`` at ``w`` (default the family's grid), working point ``j``."""
@@ -286,7 +287,7 @@ class _LoopFamily:
         else:
             h = self._h(j, w)
         br, dr = _pi(self.kp, t_star)
-        return (dr + br / (np.exp(1j * w * PRESSURE_DT_S) - 1.0)) * h
+        return np.asarray((dr + br / (np.exp(1j * w * PRESSURE_DT_S) - 1.0)) * h)
 
     def stable(self, j: int, k3: float, gain: float) -> bool:
         """The loop ``L`` closed with the static gain ``gain`` is stable."""
@@ -367,7 +368,7 @@ def _certify(
     # inside the one of (hi, lo), so outside that one is outside all, and closest to it
     k1, k2 = hi, lo
     bounds = sector_bounds(k1, k2)
-    best: tuple = (math.inf,)
+    best: tuple[Any, ...] = (math.inf,)
     stable = True
     for fam in families:
         for j in range(len(fam.slopes)):
@@ -442,13 +443,13 @@ def certificate(
 
 
 def continuous_certificate(params: Params | None = None,
-                           sector: Sequence[float] = DEFAULT_SECTOR, **kw) -> Certificate:
+                           sector: Sequence[float] = DEFAULT_SECTOR, **kw: Any) -> Certificate:
     """Proposition 1 as the paper states it: :func:`certificate` in continuous mode."""
     return certificate(params, sector, mode="continuous", **kw)
 
 
 def sampled_certificate(params: Params | None = None,
-                        sector: Sequence[float] = DEFAULT_SECTOR, **kw) -> Certificate:
+                        sector: Sequence[float] = DEFAULT_SECTOR, **kw: Any) -> Certificate:
     """The loop as it runs: :func:`certificate` in sampled mode."""
     return certificate(params, sector, mode="sampled", **kw)
 

@@ -30,7 +30,8 @@ from dataclasses import asdict, dataclass
 import numpy as np
 from numba import njit
 
-from bbw.core.kernel import S_I, S_P, S_V, S_X, S_XH, STATE_SIZE, KernelConfig, _plant_substeps
+from bbw.core.kernel import _plant_substeps
+from bbw.core.kernel_state import S_I, S_P, S_V, S_X, S_XH, STATE_SIZE, KernelConfig
 from bbw.core.metrics import DEAD_ZONE_CROSSED_BAR
 from bbw.core.params import Params, PlantParams
 from bbw.core.pressure_map import invert_map_m

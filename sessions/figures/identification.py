@@ -15,7 +15,7 @@ from matplotlib.figure import Figure
 import bbw.core.analysis.experiments as exps
 import bbw.core.analysis.identification as ident
 from bbw.core.analysis.design import design_from_identification
-from bbw.core.kernel import S_I
+from bbw.core.kernel_state import S_I
 from bbw.core.metrics import step_metrics
 from bbw.core.params import Params, with_overrides
 from bbw.core.position_loop import position_step

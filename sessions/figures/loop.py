@@ -17,6 +17,7 @@ from bbw.core.analysis.autotune import TuneTarget
 from bbw.core.metrics import step_metrics
 from bbw.core.params import Params
 from bbw.core.position_loop import design_position_controller
+from bbw.core.rates import PRESSURE_DT_S
 from bbw.sessions.figures.base import (
     COLORS,
     DT_S,
@@ -81,7 +82,7 @@ def fig10(ctx: FigureContext) -> tuple[Figure, dict[str, Any]]:
                   f"{'CERTIFIED' if cont.certified else 'NOT certified'}, margin "
                   f"{cont.margin:.3f}", fontsize=10)
     axc.legend(fontsize=7, loc="lower left")
-    wd = np.linspace(0.5, math.pi / stab.PRESSURE_DT_S * 0.999, 3000)
+    wd = np.linspace(0.5, math.pi / PRESSURE_DT_S * 0.999, 3000)
     slope = samp.worst_slope_bar_per_mm
     for k3, color in zip(k3s, cmap, strict=True):
         val = _sampled_response(params, slope, float(k3), wd)
