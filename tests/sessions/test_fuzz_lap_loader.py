@@ -323,9 +323,10 @@ def _check_file(path: Path, raw: bytes) -> bool:
         np.testing.assert_array_equal(salvaged.t_s, strict.t_s)
         np.testing.assert_array_equal(salvaged.p_ref_bar, strict.p_ref_bar)
     info = bbw.server.worker.inspect_lap(str(path))
-    assert info["ok"] == (strict is not None), info
-    if not info["ok"]:
-        assert isinstance(info["error"], str) and info["error"], info
+    rejected = isinstance(info, bbw.server.worker.LapRejected)
+    assert rejected == (strict is None), info
+    if isinstance(info, bbw.server.worker.LapRejected):
+        assert info.error and "\n" not in info.error, info
     return strict is not None
 
 
