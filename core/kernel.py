@@ -16,7 +16,10 @@ One tick of :func:`advance` is: the sensors (:func:`read_sensors`), the supervis
 200 Hz step (:func:`bbw.core.strategy_steps.pressure_step`), then five position-loop
 ticks, each integrating the plant (:func:`_plant_substeps`), and the telemetry row
 (:func:`write_row`). ``KernelConfig.strategy`` selects the architecture
-(:data:`bbw.core.strategies.STRATEGIES`). The cascade's 1 kHz step (planner, play
+(:data:`bbw.core.strategies.STRATEGIES`). For the tuned preset, the on-line lag estimate
+(:mod:`bbw.core.lag_estimate`) takes its statistics in the position ticks and moves after
+the estimator; the steps then use its lag and the map scaled by the caution
+(:mod:`bbw.core.caution`). The cascade's 1 kHz step (planner, play
 inverse, feed-forward, position PID) is written inside the position-tick loop: as a
 function of its own, inlined by numba or called, the kernel runs 10 to 40 % slower
 (the arrays it hands to the planner are reference-counted on every tick).
