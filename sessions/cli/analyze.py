@@ -39,7 +39,7 @@ import bbw.sessions.cli.robustness as robustness_cli
 from bbw.core.analysis.monte_carlo import monte_carlo
 from bbw.core.errors import ParameterError
 from bbw.core.params import Params
-from bbw.sessions.cli import common as bbw_cli
+from bbw.sessions.cli import common
 from bbw.sessions.io.json_safe import dumps
 
 __all__ = ["add_parser", "cmd_stability", "stability_document"]
@@ -76,7 +76,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     s.add_argument("--hold", default="interpolate", metavar="interpolate|zoh",
                    help="sampled mode: how the 200 Hz target is held (the kernel interpolates)")
     s.add_argument("--seed", default="0", metavar="N", help="seed of the Monte-Carlo draws")
-    bbw_cli.add_set_option(s, "override a parameter, e.g. --set plant.pressure_lag_s=0.008")
+    common.add_set_option(s, "override a parameter, e.g. --set plant.pressure_lag_s=0.008")
     s.add_argument("--json", action="store_true", help="print one JSON document")
     s.set_defaults(func=cmd_stability)
 
@@ -88,7 +88,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
                    help="a session telemetry MCAP (or lever file with measured telemetry) "
                         "instead of the simulated plant's experiments")
     i.add_argument("--seed", default="0", metavar="N", help="seed of the sensor noise")
-    bbw_cli.add_set_option(
+    common.add_set_option(
         i, "override a parameter (the plant for the experiments, and the "
         "physical parameters the gray-box fits assume)")
     i.add_argument("--json", action="store_true", help="print one JSON document")
@@ -105,11 +105,11 @@ def _sector_arg(items: list[str] | None) -> tuple[float, float]:
     try:
         lo, hi = (float(v) for v in items)
     except ValueError:
-        raise bbw_cli.UsageError(f"--sector {' '.join(items)}: LO and HI must be numbers") from None
+        raise common.UsageError(f"--sector {' '.join(items)}: LO and HI must be numbers") from None
     try:
         return stab.check_sector((lo, hi))
     except stab.StabilityError as exc:
-        raise bbw_cli.UsageError(f"--sector {' '.join(items)}: {exc}") from None
+        raise common.UsageError(f"--sector {' '.join(items)}: {exc}") from None
 
 
 # --- stability --------------------------------------------------------------------------
@@ -217,16 +217,16 @@ def cmd_stability(args: argparse.Namespace) -> int:
     """``bbw analyze stability``."""
     try:
         if args.mode not in ("continuous", "sampled"):
-            raise bbw_cli.UsageError(f"--mode {args.mode!r}: expected continuous or sampled")
+            raise common.UsageError(f"--mode {args.mode!r}: expected continuous or sampled")
         if args.hold not in ("interpolate", "zoh"):
-            raise bbw_cli.UsageError(f"--hold {args.hold!r}: expected interpolate or zoh")
+            raise common.UsageError(f"--hold {args.hold!r}: expected interpolate or zoh")
         sector = _sector_arg(args.sector)
-        runs = bbw_cli.parse_int("--monte-carlo", args.monte_carlo)
-        seed = bbw_cli.parse_int("--seed", args.seed)
+        runs = common.parse_int("--monte-carlo", args.monte_carlo)
+        seed = common.parse_int("--seed", args.seed)
         params = identify_cli.params_from(args.set)
         doc = stability_document(params, mode=args.mode, sector=sector,
                                  monte_carlo_runs=runs, hold=args.hold, seed=seed)
-    except (bbw_cli.UsageError, ParameterError, stab.StabilityError) as exc:
+    except (common.UsageError, ParameterError, stab.StabilityError) as exc:
         return identify_cli.usage(str(exc))
     print(dumps(doc) if args.json else _stability_text(doc))
-    return bbw_cli.EXIT_OK
+    return common.EXIT_OK

@@ -38,7 +38,7 @@ from bbw.core.errors import CoreError, ParameterError
 from bbw.core.params import Params, with_overrides
 from bbw.core.strategies import STRATEGY_NAMES
 from bbw.core.telemetry import Telemetry
-from bbw.sessions.cli import common as bbw_cli
+from bbw.sessions.cli import common
 from bbw.sessions.errors import SessionsError
 from bbw.sessions.io.json_safe import dumps
 from bbw.sessions.runner import SessionResult, run_scenario
@@ -78,7 +78,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
         "hybrid, no-retract) on the same reference.",
     )
     p.add_argument("scenario", help="scenario name (see `bbw scenarios`)")
-    bbw_cli.add_set_option(p, "override a parameter for every strategy (repeatable)")
+    common.add_set_option(p, "override a parameter for every strategy (repeatable)")
     p.add_argument("--json", action="store_true", help="print one JSON list, one per strategy")
     p.set_defaults(func=cmd_compare)
     return p
@@ -136,7 +136,7 @@ def _check(scenario: str, overrides: dict[str, str]) -> None:
     """UnknownScenarioError / UsageError / ParameterError before anything runs."""
     get_scenario(scenario)
     if "controller.strategy" in overrides:
-        raise bbw_cli.UsageError(
+        raise common.UsageError(
             "--set controller.strategy: compare runs every strategy; leave it out"
         )
     for strategy in STRATEGIES:
@@ -194,18 +194,18 @@ def compare_table(rows: list[dict[str, Any]]) -> str:
 def cmd_compare(args: argparse.Namespace) -> int:
     """Run ``bbw compare``; returns the exit status (0 ok, 1 a run failed, 2 usage)."""
     try:
-        overrides = bbw_cli.parse_overrides(args.set)
+        overrides = common.parse_overrides(args.set)
         _check(args.scenario, overrides)
-    except (bbw_cli.UsageError, ParameterError, UnknownScenarioError) as exc:
+    except (common.UsageError, ParameterError, UnknownScenarioError) as exc:
         print(f"bbw: error: {exc}", file=sys.stderr)
-        return bbw_cli.EXIT_USAGE
+        return common.EXIT_USAGE
     try:
         rows = compare(args.scenario, overrides)
     except ParameterError as exc:  # one the tree accepts but a design cannot meet
         print(f"bbw: error: {exc}", file=sys.stderr)
-        return bbw_cli.EXIT_USAGE
+        return common.EXIT_USAGE
     except (CoreError, SessionsError, ValueError) as exc:
         print(f"bbw: error: {exc}", file=sys.stderr)
-        return bbw_cli.EXIT_FAILED
+        return common.EXIT_FAILED
     print(dumps(rows) if args.json else compare_table(rows))
-    return bbw_cli.EXIT_OK
+    return common.EXIT_OK

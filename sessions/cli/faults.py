@@ -14,7 +14,7 @@ import argparse
 import sys
 from typing import Any
 
-from bbw.sessions.cli import common as bbw_cli
+from bbw.sessions.cli import common
 from bbw.sessions.fault_report import BOUNDS, fault_table, format_fault_table
 from bbw.sessions.io.json_safe import dumps
 
@@ -28,7 +28,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
         description="Run every fault-* scenario and its fault-free twin; report detection "
                     "time, pressure over the request, finiteness and recovery.",
     )
-    bbw_cli.add_set_option(
+    common.add_set_option(
         f, "override a parameter in every run, e.g. --set supervisor.enabled=false")
     f.add_argument("--json", action="store_true", help="print one JSON document")
     f.set_defaults(func=cmd_faults)
@@ -38,10 +38,10 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
 def cmd_faults(args: argparse.Namespace) -> int:
     """``bbw analyze faults``."""
     try:
-        overrides = bbw_cli.checked_overrides(args.set)
-    except bbw_cli.UsageError as exc:
+        overrides = common.checked_overrides(args.set)
+    except common.UsageError as exc:
         print(f"bbw analyze faults: {exc}", file=sys.stderr)
-        return bbw_cli.EXIT_USAGE
+        return common.EXIT_USAGE
     rows = fault_table(overrides)
     if args.json:
         print(dumps({"bounds": BOUNDS, "faults": rows}))
@@ -50,4 +50,4 @@ def cmd_faults(args: argparse.Namespace) -> int:
     failed = [r["kind"] for r in rows if not all(r["meets"].values())]
     if failed and not args.json:
         print(f"outside a bound: {', '.join(failed)}", file=sys.stderr)
-    return bbw_cli.EXIT_FAILED if failed else bbw_cli.EXIT_OK
+    return common.EXIT_FAILED if failed else common.EXIT_OK

@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from bbw.core.errors import CoreError
-from bbw.sessions.cli import common as bbw_cli
+from bbw.sessions.cli import common
 from bbw.sessions.errors import SessionsError
 from bbw.sessions.figures import FIGURES, make_figures
 from bbw.sessions.figures.report import write_report
@@ -41,7 +41,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, required=True, metavar="DIR", help="output directory")
     p.add_argument("--only", default=None, metavar="IDS",
                    help=f"comma-separated subset of {','.join(FIGURES)}")
-    bbw_cli.add_set_option(p, "override a parameter for every run (repeatable)")
+    common.add_set_option(p, "override a parameter for every run (repeatable)")
     p.add_argument("--json", action="store_true", help="print a JSON summary")
     p.set_defaults(func=cmd_figures)
     return p
@@ -50,13 +50,13 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
 def cmd_figures(args: argparse.Namespace) -> int:
     """Run ``bbw figures``; returns the exit status (0 ok, 1 failed, 2 usage)."""
     try:
-        overrides = bbw_cli.checked_overrides(args.set)
+        overrides = common.checked_overrides(args.set)
         ids = None
         if args.only is not None:
-            ids = bbw_cli.parse_subset("--only", args.only, FIGURES, "figure(s)")
-    except bbw_cli.UsageError as exc:
+            ids = common.parse_subset("--only", args.only, FIGURES, "figure(s)")
+    except common.UsageError as exc:
         print(f"bbw: error: {exc}", file=sys.stderr)
-        return bbw_cli.EXIT_USAGE
+        return common.EXIT_USAGE
     progress = None
     if sys.stderr.isatty():
         def progress(line: str) -> None:
@@ -67,7 +67,7 @@ def cmd_figures(args: argparse.Namespace) -> int:
         report = write_report(outputs, args.out, overrides)
     except (CoreError, SessionsError, ValueError, OSError) as exc:
         print(f"bbw: error: {exc}", file=sys.stderr)
-        return bbw_cli.EXIT_FAILED
+        return common.EXIT_FAILED
     finally:
         if progress is not None:
             sys.stderr.write("\r\033[K")
@@ -79,4 +79,4 @@ def cmd_figures(args: argparse.Namespace) -> int:
         for o in outputs:
             print(f"{o.path}  {o.title}")
         print(f"{report}  report")
-    return bbw_cli.EXIT_OK
+    return common.EXIT_OK

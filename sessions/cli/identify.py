@@ -29,7 +29,7 @@ import bbw.core.analysis.identification as ident
 from bbw.core.analysis.design import design_from_identification, identified_plant
 from bbw.core.errors import ParameterError
 from bbw.core.params import Params, with_overrides
-from bbw.sessions.cli import common as bbw_cli
+from bbw.sessions.cli import common
 from bbw.sessions.errors import SessionsError
 from bbw.sessions.io.json_safe import dumps
 
@@ -55,12 +55,12 @@ class LogColumnsError(SessionsError, ValueError):
 def usage(message: str) -> int:
     """Print ``bbw: error: message`` on stderr; the usage exit status."""
     print(f"bbw: error: {message}", file=sys.stderr)
-    return bbw_cli.EXIT_USAGE
+    return common.EXIT_USAGE
 
 
 def params_from(overrides: list[str], base: Params | None = None) -> Params:
     """``base`` (default the defaults) with the ``--set`` overrides."""
-    return with_overrides(base or Params(), bbw_cli.parse_overrides(overrides))
+    return with_overrides(base or Params(), common.parse_overrides(overrides))
 
 
 def load_log_columns(path: Path) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
@@ -423,19 +423,19 @@ def cmd_identify(args: argparse.Namespace) -> int:
 
     try:
         if args.part not in IDENTIFY_PARTS:
-            raise bbw_cli.UsageError(
+            raise common.UsageError(
                 f"unknown part {args.part!r}; expected one of {', '.join(IDENTIFY_PARTS)}"
             )
-        seed = bbw_cli.parse_int("--seed", args.seed)
+        seed = common.parse_int("--seed", args.seed)
         if args.source is None:
             doc = identify_simulated(params_from(args.set), args.part, seed=seed)
         else:
             columns, flat = load_log_columns(args.source)
             params = params_from(args.set, _session_params(flat))
             doc = identify_from_log(columns, params, args.part, source=args.source.name)
-    except (bbw_cli.UsageError, ParameterError, ident.IdentificationError, LogColumnsError,
+    except (common.UsageError, ParameterError, ident.IdentificationError, LogColumnsError,
             TelemetryFileError, LeverFileError) as exc:
         return usage(str(exc))
     print(dumps(doc) if args.json else _identify_text(doc))
-    return bbw_cli.EXIT_OK
+    return common.EXIT_OK
 

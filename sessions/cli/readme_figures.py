@@ -33,7 +33,7 @@ from pathlib import Path
 from typing import Any
 
 from bbw.core.params import Params
-from bbw.sessions.cli import common as bbw_cli
+from bbw.sessions.cli import common
 
 __all__ = ["TABLES", "Table", "add_parser", "cmd_readme_figures", "render_tables",
            "rewrite"]
@@ -296,30 +296,30 @@ def cmd_readme_figures(args: argparse.Namespace) -> int:
     names = list(TABLES)
     if args.only is not None:
         try:
-            names = bbw_cli.parse_subset("--only", args.only, TABLES, "table(s)")
-        except bbw_cli.UsageError as exc:
+            names = common.parse_subset("--only", args.only, TABLES, "table(s)")
+        except common.UsageError as exc:
             print(f"bbw: error: {exc}", file=sys.stderr)
-            return bbw_cli.EXIT_USAGE
+            return common.EXIT_USAGE
     try:
         text = args.readme.read_text()
         tables = render_tables(names)
         new, changed = rewrite(text, tables)
     except OSError as exc:
         print(f"bbw: error: {args.readme}: cannot be read ({exc.strerror})", file=sys.stderr)
-        return bbw_cli.EXIT_FAILED
+        return common.EXIT_FAILED
     except ReadmeFiguresError as exc:
         print(f"bbw: error: {args.readme}: {exc}", file=sys.stderr)
-        return bbw_cli.EXIT_FAILED
+        return common.EXIT_FAILED
     if args.check:
         old = {m["name"]: m["body"] for m in _MARKERS.finditer(text)}
         for name in changed:
             print(f"{args.readme}: table {name} drifted (`make readme-figures` rewrites it):")
             print("\n".join("  " + line for line in _changed_lines(old[name], tables[name])))
         if changed:
-            return bbw_cli.EXIT_FAILED
+            return common.EXIT_FAILED
         print(f"{args.readme}: {', '.join(names)} current")
-        return bbw_cli.EXIT_OK
+        return common.EXIT_OK
     if changed:
         args.readme.write_text(new)
     print(f"{args.readme}: rewrote {', '.join(changed) or 'nothing (all current)'}")
-    return bbw_cli.EXIT_OK
+    return common.EXIT_OK

@@ -27,7 +27,7 @@ from bbw.core.errors import ParameterError
 from bbw.core.params import Params, with_overrides
 from bbw.sessions.batch import LapJob, LapOutcome, expand_grid, grid_label, run_batch
 from bbw.sessions.batch_summary import RUN_KPIS, summarize
-from bbw.sessions.cli import common as bbw_cli
+from bbw.sessions.cli import common
 from bbw.sessions.io.json_safe import dumps
 
 __all__ = [
@@ -73,7 +73,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
                    help="run on a local Dask cluster (distributed.LocalCluster)")
     p.add_argument("--grid", action="append", default=[], metavar="NAME=v1,v2,...",
                    help="run every input for each value (repeatable: all combinations)")
-    bbw_cli.add_set_option(p, "override a parameter, e.g. --set plant.x_dz_mm=2.2 (repeatable)")
+    common.add_set_option(p, "override a parameter, e.g. --set plant.x_dz_mm=2.2 (repeatable)")
     p.add_argument("--rrd", type=Path, metavar="FILE",
                    help="write one Rerun recording with every replayed lap overlaid on lap_time")
     p.add_argument("--connect", metavar="URL",
@@ -99,13 +99,13 @@ def parse_grid(items: list[str]) -> dict[str, list[str]]:
         name = name.strip()
         choices = [v.strip() for v in values.split(",")]
         if not sep or not name or not all(choices):
-            raise bbw_cli.UsageError(
+            raise common.UsageError(
                 f"--grid {item!r}: expected NAME=v1,v2,..., e.g. plant.x_dz_mm=1.8,2.0,2.2"
             )
         if name in grid:
-            raise bbw_cli.UsageError(f"--grid {name} is given twice; list all values in one")
+            raise common.UsageError(f"--grid {name} is given twice; list all values in one")
         if len(set(choices)) != len(choices):
-            raise bbw_cli.UsageError(f"--grid {item!r} repeats a value")
+            raise common.UsageError(f"--grid {item!r} repeats a value")
         grid[name] = choices
     return grid
 
@@ -138,7 +138,7 @@ def output_name(stem: str, grid_point: dict[str, Any]) -> str:
 def _check_parameters(overrides: dict[str, str], grid: dict[str, list[str]]) -> None:
     both = sorted(set(overrides) & set(grid))
     if both:
-        raise bbw_cli.UsageError(f"{both[0]} is given in both --set and --grid")
+        raise common.UsageError(f"{both[0]} is given in both --set and --grid")
     with_overrides(Params(), overrides)  # names the bad --set before any grid value
     for name, values in grid.items():
         for value in values:
@@ -152,11 +152,11 @@ def check_mode(args: argparse.Namespace) -> None:
     ``--workers``, or a scheduler address that is not ``tcp://HOST:PORT``."""
     if args.scheduler is not None:
         if args.dask:
-            raise bbw_cli.UsageError("--scheduler and --dask exclude each other")
+            raise common.UsageError("--scheduler and --dask exclude each other")
         if args.workers is not None:
-            raise bbw_cli.UsageError("--workers has no effect with --scheduler")
+            raise common.UsageError("--workers has no effect with --scheduler")
         if not _SCHEDULER.match(args.scheduler):
-            raise bbw_cli.UsageError(
+            raise common.UsageError(
                 f"--scheduler {args.scheduler!r}: expected tcp://HOST:PORT, "
                 "e.g. tcp://10.0.0.5:8786"
             )
@@ -165,12 +165,12 @@ def check_mode(args: argparse.Namespace) -> None:
 def _plan(args: argparse.Namespace) -> list[LapJob]:
     """Every job of the command, or UsageError / ParameterError before anything runs."""
     check_mode(args)
-    overrides = bbw_cli.parse_overrides(args.set)
+    overrides = common.parse_overrides(args.set)
     grid = parse_grid(args.grid)
     _check_parameters(overrides, grid)
     inputs = collect_inputs(args.inputs)
     if not inputs:
-        raise bbw_cli.UsageError(
+        raise common.UsageError(
             f"no input files found in {' '.join(args.inputs)} (expected *.mcap or *.csv)"
         )
     points = expand_grid(grid)
@@ -178,7 +178,7 @@ def _plan(args: argparse.Namespace) -> list[LapJob]:
     if args.out is not None:
         out_dir = args.out.expanduser().absolute()
         if out_dir.exists() and not out_dir.is_dir():
-            raise bbw_cli.UsageError(f"--out {args.out}: exists and is not a directory")
+            raise common.UsageError(f"--out {args.out}: exists and is not a directory")
     jobs: list[LapJob] = []
     targets: dict[Path, Path] = {}
     for path in inputs:
@@ -187,12 +187,12 @@ def _plan(args: argparse.Namespace) -> list[LapJob]:
             if out_dir is not None:
                 out = out_dir / output_name(path.stem, point)
                 if out in targets:
-                    raise bbw_cli.UsageError(
+                    raise common.UsageError(
                         f"{targets[out]} and {path} would both write {out.name} in --out;"
                         " rename one of them"
                     )
                 if out in inputs:
-                    raise bbw_cli.UsageError(f"--out would overwrite the input {out}")
+                    raise common.UsageError(f"--out would overwrite the input {out}")
                 targets[out] = path
                 out_path = str(out)
             jobs.append(
@@ -202,7 +202,7 @@ def _plan(args: argparse.Namespace) -> list[LapJob]:
                 )
             )
     if out_dir is not None:
-        bbw_cli.created_dir("--out", args.out)
+        common.created_dir("--out", args.out)
     return jobs
 
 
@@ -428,24 +428,24 @@ def cmd_replay(args: argparse.Namespace) -> int:
     """Run ``bbw replay``; returns the exit status (0 all ok, 1 some failed, 2 usage)."""
     try:
         jobs = _plan(args)
-    except (bbw_cli.UsageError, ParameterError) as exc:
+    except (common.UsageError, ParameterError) as exc:
         _error(exc)
-        return bbw_cli.EXIT_USAGE
+        return common.EXIT_USAGE
     try:
         outcomes, elapsed_s = run_with_progress(jobs, **batch_mode(
             workers=args.workers, scheduler=args.scheduler, dask=args.dask))
     except (OSError, TimeoutError) as exc:  # the Dask scheduler cannot be reached
         _error(f"cannot run the batch: {exc}")
-        return bbw_cli.EXIT_FAILED
+        return common.EXIT_FAILED
     if args.rrd is not None or args.connect is not None:
         try:
             _write_recording(outcomes, rrd=args.rrd, url=args.connect)
         except (OSError, RuntimeError, ValueError) as exc:
             _error(f"cannot write the Rerun recording: {exc}")
-            return bbw_cli.EXIT_FAILED
+            return common.EXIT_FAILED
     if args.json:
         print(dumps([_document(o) for o in outcomes]))
     else:
         out_dir = args.out.expanduser().absolute() if args.out is not None else None
         print(summary_text(outcomes, elapsed_s, out_dir))
-    return bbw_cli.EXIT_OK if all(o.ok for o in outcomes) else bbw_cli.EXIT_FAILED
+    return common.EXIT_OK if all(o.ok for o in outcomes) else common.EXIT_FAILED

@@ -42,7 +42,7 @@ import bbw.sessions.robustness as rob
 from bbw.core.errors import ParameterError
 from bbw.core.params import Params, PlantParams, with_overrides
 from bbw.sessions.batch import LapJob, run_batch
-from bbw.sessions.cli import common as bbw_cli
+from bbw.sessions.cli import common
 from bbw.sessions.cli import worst_case as wcli
 from bbw.sessions.cli.replay import run_with_progress
 from bbw.sessions.io.json_safe import dumps
@@ -90,7 +90,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
                    help="save the worst runs of each scenario here as telemetry MCAPs")
     r.add_argument("--worst", default=str(DEFAULT_WORST), metavar="K",
                    help=f"worst runs to list (and save) per scenario (default {DEFAULT_WORST})")
-    bbw_cli.add_set_option(r, "override the base parameters, e.g. --set plant.x_dz_mm=2.2")
+    common.add_set_option(r, "override the base parameters, e.g. --set plant.x_dz_mm=2.2")
     r.add_argument("--json", action="store_true", help="print one JSON document")
     r.set_defaults(func=cmd_robustness)
     return r
@@ -124,13 +124,13 @@ class Plan:
 def _base(overrides: dict[str, str]) -> Params:
     drawn = sorted(set(overrides) & set(rob.DRAWN_PARAMETERS))
     if drawn:
-        raise bbw_cli.UsageError(f"--set {drawn[0]}: the campaign draws it; it cannot be set")
+        raise common.UsageError(f"--set {drawn[0]}: the campaign draws it; it cannot be set")
     try:
         params = with_overrides(Params(), overrides)
     except ParameterError as exc:
-        raise bbw_cli.UsageError(f"--set {exc}") from None
+        raise common.UsageError(f"--set {exc}") from None
     if params.controller.strategy != "adaptive-cascade":
-        raise bbw_cli.UsageError(
+        raise common.UsageError(
             f"--set controller.strategy={params.controller.strategy}: the certificates "
             "cover the adaptive cascade only"
         )
@@ -140,27 +140,27 @@ def _base(overrides: dict[str, str]) -> Params:
 def plan_campaign(args: argparse.Namespace) -> Plan:
     """The checked plan of the command; :class:`bbw.sessions.cli.main.UsageError` on bad usage."""
     mode = wcli.campaign_mode(args)
-    n = bbw_cli.parse_int("--plants", args.plants or str(DEFAULT_PLANTS), minimum=1)
-    seed = bbw_cli.parse_int("--seed", args.seed, minimum=0)
-    worst = bbw_cli.parse_int("--worst", args.worst, minimum=0)
+    n = common.parse_int("--plants", args.plants or str(DEFAULT_PLANTS), minimum=1)
+    seed = common.parse_int("--seed", args.seed, minimum=0)
+    worst = common.parse_int("--worst", args.worst, minimum=0)
     scenarios = tuple(dict.fromkeys(args.scenario or rob.DEFAULT_SCENARIOS))
     for name in scenarios:
         if name not in SCENARIOS:
-            raise bbw_cli.UsageError(
+            raise common.UsageError(
                 f"--scenario {name!r}: unknown; known: {', '.join(scenario_names())}")
-    overrides = bbw_cli.parse_overrides(args.set)
+    overrides = common.parse_overrides(args.set)
     base = _base(overrides).plant
     if args.markdown:
-        raise bbw_cli.UsageError("--markdown: only with --uncertainty")
+        raise common.UsageError("--markdown: only with --uncertainty")
     spreads = _spreads(args.set_range)
     plants = rob.sample_plants(n, seed, spreads)
     for plant in plants:  # a --set base may push a scaled map or damping off its bounds
         try:
             with_overrides(Params(), {**overrides, **plant.overrides(base)})
         except ParameterError as exc:
-            raise bbw_cli.UsageError(
+            raise common.UsageError(
                 f"--set: plant {plant.index} of the draw has {exc}") from None
-    out_dir = None if args.out is None else bbw_cli.created_dir("--out", args.out)
+    out_dir = None if args.out is None else common.created_dir("--out", args.out)
     return Plan(plants, spreads, scenarios, overrides, base, seed, worst, out_dir, mode)
 
 
@@ -169,10 +169,10 @@ def _spreads(items: list[str]) -> tuple[rob.Spread, ...]:
     spreads = {s.field: s for s in rob.SPREADS}
     for name, (lo, hi) in wcli.range_changes(items).items():
         if name not in spreads:
-            raise bbw_cli.UsageError(f"--set-range {name!r}: not a spread of the campaign; "
+            raise common.UsageError(f"--set-range {name!r}: not a spread of the campaign; "
                                      f"its spreads: {', '.join(spreads)}")
         if spreads[name].log and lo <= 0:
-            raise bbw_cli.UsageError(
+            raise common.UsageError(
                 f"--set-range {name}={lo:g}:{hi:g}: a log-uniform range must be positive")
         spreads[name] = dataclasses.replace(spreads[name], lo=lo, hi=hi)
     return tuple(spreads.values())
@@ -359,9 +359,9 @@ def cmd_robustness(args: argparse.Namespace) -> int:
         return wcli.cmd_worst_case(args)
     try:
         plan = plan_campaign(args)
-    except (bbw_cli.UsageError, ParameterError) as exc:
+    except (common.UsageError, ParameterError) as exc:
         print(f"bbw: error: {exc}", file=sys.stderr)
-        return bbw_cli.EXIT_USAGE
+        return common.EXIT_USAGE
     pairs = [(plant, name) for plant in plan.plants for name in plan.scenarios]
     jobs = [plan.job(plant, name) for plant, name in pairs]
     try:
@@ -376,7 +376,7 @@ def cmd_robustness(args: argparse.Namespace) -> int:
             worst, failures = _save_worst(plan, worst)
     except (OSError, TimeoutError) as exc:  # the Dask scheduler cannot be reached
         print(f"bbw: error: cannot run the campaign: {exc}", file=sys.stderr)
-        return bbw_cli.EXIT_FAILED
+        return common.EXIT_FAILED
     doc = campaign_document(plan, records, worst, failures, elapsed_s)
     print(dumps(doc) if args.json else campaign_text(doc))
-    return bbw_cli.EXIT_OK if doc["target_met"] else bbw_cli.EXIT_FAILED
+    return common.EXIT_OK if doc["target_met"] else common.EXIT_FAILED

@@ -40,7 +40,7 @@ from bbw.core.analysis.autotune import (
 )
 from bbw.core.analysis.stability import StabilityError, check_sector
 from bbw.core.errors import CoreError, ParameterError
-from bbw.sessions.cli import common as bbw_cli
+from bbw.sessions.cli import common
 from bbw.sessions.errors import SessionsError
 from bbw.sessions.io.json_safe import dumps
 from bbw.sessions.tuning import run_tune
@@ -74,7 +74,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
                    help="mismatch range of the stability certificate (default 0.5 2)")
     p.add_argument("--headroom", default=str(DEFAULT_HEADROOM), metavar="H",
                    help="aim this fraction above the target bandwidth (default 0.05)")
-    bbw_cli.add_set_option(
+    common.add_set_option(
         p, "the plant or controller to start from (repeatable; written to "
         "the parameter file too)")
     p.add_argument("--json", action="store_true", help="print the parameter document")
@@ -152,27 +152,27 @@ def _number(name: str, text: str) -> float:
     try:
         value = float(text)
     except ValueError:
-        raise bbw_cli.UsageError(f"{name} {text!r} is not a number") from None
+        raise common.UsageError(f"{name} {text!r} is not a number") from None
     if not math.isfinite(value):
-        raise bbw_cli.UsageError(f"{name} {text!r} must be finite")
+        raise common.UsageError(f"{name} {text!r} must be finite")
     return value
 
 
 def _arguments(args: argparse.Namespace) -> tuple[TuneTarget, dict[str, Any], int, tuple]:
     if args.preset not in ("tuned", "paper"):
-        raise bbw_cli.UsageError(f"--preset {args.preset!r}: expected tuned or paper")
+        raise common.UsageError(f"--preset {args.preset!r}: expected tuned or paper")
     bandwidth = _number("--bandwidth-hz", args.bandwidth_hz)
     overshoot = _number("--max-overshoot-pct", args.max_overshoot_pct)
     limit = (None if args.current_limit_a is None
              else _number("--current-limit-a", args.current_limit_a))
     headroom = _number("--headroom", args.headroom)
-    budget = bbw_cli.parse_int("--max-simulations", args.max_simulations, minimum=6)
+    budget = common.parse_int("--max-simulations", args.max_simulations, minimum=6)
     sector = DEFAULT_SECTOR
     if args.sector is not None:
         lo, hi = (_number("--sector", v) for v in args.sector)
         sector = check_sector((lo, hi))
     target = TuneTarget(bandwidth, overshoot, limit, headroom)  # TuneError: usage
-    return target, bbw_cli.parse_overrides(args.set), budget, sector
+    return target, common.parse_overrides(args.set), budget, sector
 
 
 def _progress() -> Any:
@@ -193,12 +193,12 @@ def cmd_tune(args: argparse.Namespace) -> int:
         progress = _progress()
         result = run_tune(target, preset=args.preset, overrides=overrides,
                           max_simulations=budget, sector=sector, progress=progress)
-    except (bbw_cli.UsageError, TuneError, ParameterError, StabilityError) as exc:
+    except (common.UsageError, TuneError, ParameterError, StabilityError) as exc:
         print(f"bbw: error: {exc}", file=sys.stderr)
-        return bbw_cli.EXIT_USAGE
+        return common.EXIT_USAGE
     except (CoreError, SessionsError, ValueError) as exc:
         print(f"bbw: error: {exc}", file=sys.stderr)
-        return bbw_cli.EXIT_FAILED
+        return common.EXIT_FAILED
     if progress is not None:
         sys.stderr.write("\r\033[K")
         sys.stderr.flush()
@@ -210,6 +210,6 @@ def cmd_tune(args: argparse.Namespace) -> int:
         except OSError as exc:
             print(f"bbw: error: --out {args.out}: cannot be written ({exc.strerror})",
                   file=sys.stderr)
-            return bbw_cli.EXIT_FAILED
+            return common.EXIT_FAILED
     print(dumps(doc) if args.json else tune_text(result, args.out))
-    return bbw_cli.EXIT_OK if result.met else bbw_cli.EXIT_FAILED
+    return common.EXIT_OK if result.met else common.EXIT_FAILED

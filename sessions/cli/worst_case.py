@@ -29,7 +29,7 @@ import bbw.sessions.worst_case as wc
 from bbw.core.errors import ParameterError
 from bbw.core.params import Params, PlantParams, with_overrides
 from bbw.sessions.batch import LapJob, run_batch
-from bbw.sessions.cli import common as bbw_cli
+from bbw.sessions.cli import common
 from bbw.sessions.cli.replay import batch_mode, check_mode, run_with_progress
 from bbw.sessions.io.json_safe import dumps
 
@@ -88,7 +88,7 @@ def range_changes(items: list[str]) -> dict[str, tuple[float, float]]:
         try:
             name, lo, hi = unc.parse_range(item)
         except ValueError as exc:
-            raise bbw_cli.UsageError(f"--set-range {exc}") from None
+            raise common.UsageError(f"--set-range {exc}") from None
         out[name] = (lo, hi)
     return out
 
@@ -98,7 +98,7 @@ def campaign_mode(args: argparse.Namespace) -> dict[str, Any]:
     and ``--dask`` (checked; UsageError otherwise)."""
     check_mode(args)
     workers = (
-        None if args.workers is None else bbw_cli.parse_int("--workers", args.workers, minimum=1)
+        None if args.workers is None else common.parse_int("--workers", args.workers, minimum=1)
     )
     return batch_mode(workers=workers, scheduler=args.scheduler, dask=args.dask)
 
@@ -106,34 +106,34 @@ def campaign_mode(args: argparse.Namespace) -> dict[str, Any]:
 def plan_worst_case(args: argparse.Namespace) -> WorstCasePlan:
     """The checked plan; :class:`bbw.sessions.cli.common.UsageError` on bad usage."""
     mode = campaign_mode(args)
-    n = bbw_cli.parse_int("--plants", args.plants or str(DEFAULT_PLANTS), minimum=0)
-    seed = bbw_cli.parse_int("--seed", args.seed, minimum=0)
+    n = common.parse_int("--plants", args.plants or str(DEFAULT_PLANTS), minimum=0)
+    seed = common.parse_int("--seed", args.seed, minimum=0)
     if args.scenario:
-        raise bbw_cli.UsageError(
+        raise common.UsageError(
             "--scenario: a campaign over a set runs " + ", ".join(wc.SCENARIOS))
     uset = unc.UNCERTAINTY_SETS[args.uncertainty]
     try:
         uset = unc.with_ranges(uset, range_changes(args.set_range))
     except (KeyError, ValueError) as exc:
-        raise bbw_cli.UsageError(f"--set-range {exc.args[0]}") from None
-    overrides = bbw_cli.parse_overrides(args.set)
+        raise common.UsageError(f"--set-range {exc.args[0]}") from None
+    overrides = common.parse_overrides(args.set)
     drawn = sorted({f"plant.{leaf}" for r in uset.ranges for leaf in r.targets}
                    | set(uset.fixed))
     clash = sorted(set(overrides) & set(drawn))
     if clash:
-        raise bbw_cli.UsageError(f"--set {clash[0]}: the set {uset.name} draws it; "
+        raise common.UsageError(f"--set {clash[0]}: the set {uset.name} draws it; "
                                  "change its range with --set-range")
     try:
         base = with_overrides(Params(), overrides)
     except ParameterError as exc:
-        raise bbw_cli.UsageError(f"--set {exc}") from None
+        raise common.UsageError(f"--set {exc}") from None
     plants = unc.campaign_plants(uset, n, seed)
     for plant in plants:  # a range or a --set base may push a plant off its bounds
         try:
             with_overrides(base, plant.overrides(uset, base.plant))
         except ParameterError as exc:
-            raise bbw_cli.UsageError(f"plant {plant.index} of the set has {exc}") from None
-    out_dir = None if args.out is None else bbw_cli.created_dir("--out", args.out)
+            raise common.UsageError(f"plant {plant.index} of the set has {exc}") from None
+    out_dir = None if args.out is None else common.created_dir("--out", args.out)
     return WorstCasePlan(uset, plants, overrides, base.plant, seed, mode, out_dir)
 
 
@@ -212,9 +212,9 @@ def cmd_worst_case(args: argparse.Namespace) -> int:
     """The campaign over a set; returns the exit status."""
     try:
         plan = plan_worst_case(args)
-    except (bbw_cli.UsageError, ParameterError) as exc:
+    except (common.UsageError, ParameterError) as exc:
         print(f"bbw: error: {exc}", file=sys.stderr)
-        return bbw_cli.EXIT_USAGE
+        return common.EXIT_USAGE
     pairs = [(plant, name) for plant in plan.plants for name in wc.SCENARIOS]
     try:
         outcomes, elapsed_s = run_with_progress(
@@ -222,7 +222,7 @@ def cmd_worst_case(args: argparse.Namespace) -> int:
             **plan.mode)
     except (OSError, TimeoutError) as exc:  # the Dask scheduler cannot be reached
         print(f"bbw: error: cannot run the campaign: {exc}", file=sys.stderr)
-        return bbw_cli.EXIT_FAILED
+        return common.EXIT_FAILED
     records, failures = [], []
     for (plant, name), o in zip(pairs, outcomes, strict=True):
         doc = None if o.result_json is None else o.result_json.get("worst_case")
@@ -239,7 +239,7 @@ def cmd_worst_case(args: argparse.Namespace) -> int:
             sessions, saving = _save_worst(plan, rows)
         except (OSError, TimeoutError) as exc:
             print(f"bbw: error: cannot run the campaign: {exc}", file=sys.stderr)
-            return bbw_cli.EXIT_FAILED
+            return common.EXIT_FAILED
         failures += saving
     doc = _document(plan, rows, wc.fault_plants(masks), wc.no_coherent_counts(figures, play),
                     failures, elapsed_s)
@@ -253,4 +253,4 @@ def cmd_worst_case(args: argparse.Namespace) -> int:
         print(table)
     else:
         print(_text(doc, table))
-    return bbw_cli.EXIT_OK if doc["targets_met"] else bbw_cli.EXIT_FAILED
+    return common.EXIT_OK if doc["targets_met"] else common.EXIT_FAILED
