@@ -9,31 +9,33 @@ A :class:`LapJob` names one lever-reference file (docs/design.md §4.3) or one b
 same :func:`run_job` in every case - and returns the outcomes in input order.
 :func:`bbw.sessions.batch_summary.summarize` condenses them per grid point.
 
-With a Dask scheduler, the workers read the inputs and write the outputs themselves:
-paths must be valid on the workers (absolute paths on a shared file system) and the
-workers need bbw installed.
+Jobs go to the workers in chunks (several per worker call, :func:`chunk_size_for`). On
+Dask the workers need bbw installed but no view of this machine's files: each lap's bytes
+are shipped to them and each telemetry file comes back (:func:`run_shipped`).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import os
+import tempfile
 from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, wait
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, NotRequired, TypedDict
+from typing import Any, NotRequired
 
 import numpy as np
 
 from bbw.core.errors import CoreError
 from bbw.core.params import Params, flatten, with_overrides
 from bbw.core.simulation import PRESSURE_RATE_HZ
-from bbw.core.telemetry import BrakingEvent, Telemetry
 from bbw.sessions.errors import SessionsError, one_line
 from bbw.sessions.io.atomic import write_atomically
 from bbw.sessions.io.lever import read_lever, resample
+from bbw.sessions.measured import EventComparison, MeasuredComparison, compare_measured
 from bbw.sessions.pool import WorkerPool, pool_context
 from bbw.sessions.runner import RunDocument, SessionResult, run_reference, run_scenario
 from bbw.sessions.scenarios import get_scenario
@@ -48,41 +50,33 @@ __all__ = [
     "compare_measured",
     "expand_grid",
     "grid_label",
+    "chunk_size_for",
     "run_batch",
+    "run_chunk",
     "run_job",
+    "run_shipped",
 ]
 
 Progress = Callable[[int, int, "LapOutcome"], None]
 Task = Callable[["LapJob"], "LapOutcome"]
 #: A parameter value as ``--set`` or ``--grid`` gives it (typed, or a string to parse).
 Value = str | float | bool
-
-
-class EventComparison(TypedDict):
-    """Simulated against measured over one braking event."""
-
-    event: int
-    rms_p_error_bar: float | None
-    rms_x_error_mm: float | None
-
-
-class MeasuredComparison(TypedDict):
-    """What :func:`compare_measured` gives."""
-
-    events: list[EventComparison]
-    rms_p_error_bar: float | None
-    rms_x_error_mm: float | None
-    ticks_compared: int
+#: Most jobs in one worker call (:func:`chunk_size_for`).
+MAX_CHUNK = 32
+#: Worker calls per worker a batch is cut into, at least (:func:`chunk_size_for`).
+CHUNKS_PER_WORKER = 4
 
 
 class LapDocument(RunDocument):
     """:class:`~bbw.sessions.runner.RunDocument` of a job, with its ``source``
-    (:attr:`LapJob.source`); for a lever file ``salvaged`` and, if the file carried
+    (:attr:`LapJob.source`); for a lever file ``lap`` (its ``bbw.lap`` metadata: ``track``,
+    ``lap``, ``rider``, ``date`` where known), ``salvaged`` and, if the file carried
     measured telemetry, ``measured``; ``robustness`` when the task of
     :mod:`bbw.sessions.robustness` ran it, ``worst_case`` when that of
     :mod:`bbw.sessions.worst_case` did."""
 
     source: str
+    lap: NotRequired[dict[str, str]]
     salvaged: NotRequired[bool]
     measured: NotRequired[MeasuredComparison]
     robustness: NotRequired[dict[str, Any]]
@@ -191,74 +185,6 @@ class LapOutcome:
 # --- one job --------------------------------------------------------------------------
 
 
-def _rms(err: np.ndarray) -> float | None:
-    return float(np.sqrt(np.mean(err**2))) if err.size else None
-
-
-def _measured_on(t_s: np.ndarray, measured: dict[str, np.ndarray], name: str) -> np.ndarray | None:
-    """Measured column ``name`` interpolated at ``t_s`` (NaN outside its span), or None."""
-    if name not in measured:
-        return None
-    t_m, y_m = measured["t_s"], measured[name]
-    keep = np.isfinite(t_m) & np.isfinite(y_m)
-    t_m, y_m = t_m[keep], y_m[keep]
-    if t_m.size < 2:
-        return None
-    order = np.argsort(t_m, kind="stable")
-    t_m, y_m = t_m[order], y_m[order]
-    out: np.ndarray = np.interp(t_s, t_m, y_m)
-    out[(t_s < t_m[0]) | (t_s > t_m[-1])] = np.nan
-    return out
-
-
-def compare_measured(
-    telemetry: Telemetry, events: Sequence[BrakingEvent], measured: dict[str, np.ndarray]
-) -> MeasuredComparison:
-    """RMS differences between simulated and measured pressure and position.
-
-    The measured columns (``t_s``, ``p_bar``, ``x_mm``, as read from a lever file's
-    ``/bbw/telemetry``) are interpolated linearly at the simulated ticks; samples that
-    are ``null`` and ticks outside the measured span are left out.
-
-    Returns
-    -------
-    MeasuredComparison
-        ``events``: per braking event ``{"event", "rms_p_error_bar", "rms_x_error_mm"}``
-        over the ticks of the event; ``rms_p_error_bar``, ``rms_x_error_mm``: over the
-        ticks of all events; ``ticks_compared``: the number of those ticks with a
-        measured pressure. A figure is None if the file has no such column or no
-        sample overlaps.
-    """
-    t_s = telemetry["t_s"]
-    sim = {"p_bar": telemetry["p_bar"], "x_mm": telemetry["x_mm"]}
-    err: dict[str, np.ndarray | None] = {}
-    for name, values in sim.items():
-        on_ticks = _measured_on(t_s, measured, name)
-        err[name] = None if on_ticks is None else values - on_ticks
-    in_event = telemetry.event_index >= 0
-
-    def rms_where(name: str, mask: np.ndarray) -> float | None:
-        e = err[name]
-        if e is None:
-            return None
-        e = e[mask]
-        return _rms(e[np.isfinite(e)])
-
-    rows = []
-    for event in events:
-        mask = (t_s >= event.t_start_s) & (t_s <= event.t_end_s)
-        rows.append(EventComparison(
-            event=event.event, rms_p_error_bar=rms_where("p_bar", mask),
-            rms_x_error_mm=rms_where("x_mm", mask),
-        ))
-    p_err = err["p_bar"]
-    compared = 0 if p_err is None else int(np.count_nonzero(np.isfinite(p_err[in_event])))
-    return MeasuredComparison(
-        events=rows, rms_p_error_bar=rms_where("p_bar", in_event),
-        rms_x_error_mm=rms_where("x_mm", in_event), ticks_compared=compared,
-    )
-
-
 def _document(run: RunDocument, source: str) -> LapDocument:
     return LapDocument(
         scenario=run["scenario"], kpis=run["kpis"], events=run["events"], faults=run["faults"],
@@ -276,6 +202,7 @@ def _simulate(job: LapJob, overrides: dict[str, Any]) -> tuple[SessionResult, La
     _, p_ref_bar = resample(ref, PRESSURE_RATE_HZ)
     result = run_reference(p_ref_bar, source=ref.source, overrides=overrides)
     document = _document(result.as_json(), job.path)
+    document["lap"] = dict(ref.metadata)
     document["salvaged"] = ref.salvaged
     if ref.measured is not None:
         comparison = compare_measured(result.telemetry, result.events, ref.measured)
@@ -379,44 +306,138 @@ class _Collector:
         return [o for o in self.outcomes if o is not None]
 
 
-def _run_pool(jobs: Sequence[LapJob], workers: int, task: Task, out: _Collector) -> None:
-    """The jobs on a :class:`~bbw.sessions.pool.WorkerPool`, ``workers`` at a time.
+def run_chunk(task: Task, jobs: Sequence[LapJob]) -> list[LapOutcome]:
+    """``task`` of each job in turn, in one worker call: the unit a batch is submitted in."""
+    return [task(job) for job in jobs]
+
+
+def chunk_size_for(n_jobs: int, workers: int) -> int:
+    """Jobs per worker call: about :data:`CHUNKS_PER_WORKER` calls per worker, at most
+    :data:`MAX_CHUNK` jobs each (a chunk's outcomes arrive together)."""
+    return max(1, min(MAX_CHUNK, n_jobs // (workers * CHUNKS_PER_WORKER)))
+
+
+def chunks(indices: Sequence[int], size: int) -> list[list[int]]:
+    """``indices`` cut into runs of ``size`` (the last may be shorter)."""
+    return [list(indices[k:k + size]) for k in range(0, len(indices), size)]
+
+
+def _run_pool(jobs: Sequence[LapJob], workers: int, task: Task, out: _Collector,
+              chunk_size: int) -> None:
+    """The jobs on a :class:`~bbw.sessions.pool.WorkerPool` in chunks of ``chunk_size``,
+    ``workers`` chunks at a time.
 
     No more than that many are submitted at once, so a worker death takes down only
-    those; each of them is rerun alone, holding its place, and only the one that kills
-    its worker again is failed.
+    those; each of them is rerun alone, holding its place; a chunk that kills its worker
+    again is split into its jobs, each run alone, and only the one that kills its worker
+    again is failed.
     """
     pool = WorkerPool(min(workers, len(jobs)), pool_context(["bbw.sessions.batch"]))
-    queue = list(reversed(range(len(jobs))))
-    in_flight: dict[Future[LapOutcome], int] = {}
+    queue = list(reversed(chunks(range(len(jobs)), chunk_size)))
+    in_flight: dict[Future[list[LapOutcome]], list[int]] = {}
     try:
         while queue or in_flight:
             while queue and len(in_flight) < pool.workers:
-                index = queue.pop()
-                in_flight[pool.submit(task, jobs[index])] = index
+                part = queue.pop()
+                in_flight[pool.submit(run_chunk, task, [jobs[k] for k in part])] = part
             finished, _ = wait(in_flight, return_when=FIRST_COMPLETED)
             for future in finished:
-                index = in_flight.pop(future)
+                part = in_flight.pop(future)
                 try:
-                    out.put(index, future.result())
+                    for index, outcome in zip(part, future.result(), strict=True):
+                        out.put(index, outcome)
                 except Exception as exc:  # a worker died twice, or a bug in the task
-                    out.put(index, _crash_outcome(jobs[index], exc))
+                    if len(part) > 1:
+                        queue.extend([k] for k in reversed(part))  # find the culprit alone
+                        continue
+                    out.put(part[0], _crash_outcome(jobs[part[0]], exc))
     finally:
         pool.shutdown(wait=True)
 
 
-def _run_dask(client: Any, jobs: Sequence[LapJob], task: Task, out: _Collector) -> None:
+# --- Dask, without a shared disk ---------------------------------------------------------
+
+
+def run_shipped(task: Task, job: LapJob, lap: bytes | None) -> tuple[LapOutcome, bytes | None]:
+    """``task(job)`` on a worker that sees none of the client's files.
+
+    The lap's bytes (``lap``, None for a scenario job) are written to a private temporary
+    folder under the file's own name, the job runs there, and the telemetry file it wrote
+    comes back as bytes; the outcome names the client's paths, as :func:`run_job` would.
+    """
+    with tempfile.TemporaryDirectory(prefix="bbw-job-") as tmp:
+        local = dataclasses.replace(
+            job,
+            path=None if job.path is None else str(Path(tmp, Path(job.path).name)),
+            out_path=None if job.out_path is None else str(Path(tmp, "telemetry.mcap")),
+        )
+        if local.path is not None and lap is not None:
+            Path(local.path).write_bytes(lap)
+        outcome = task(local)
+        written = None
+        if outcome.ok and local.out_path is not None:
+            written = Path(local.out_path).read_bytes()
+    if outcome.result_json is not None:
+        outcome.result_json["source"] = job.source
+    outcome.path, outcome.out_path = job.source, job.out_path
+    return outcome, written
+
+
+def run_shipped_chunk(
+    task: Task, shipped: list[tuple[LapJob, bytes | None]]
+) -> list[tuple[LapOutcome, bytes | None]]:
+    """:func:`run_shipped` of each ``(job, lap bytes)`` in turn, in one worker call."""
+    return [run_shipped(task, job, lap) for job, lap in shipped]
+
+
+def _received(outcome: LapOutcome, written: bytes | None) -> LapOutcome:
+    """The outcome, with the telemetry file that came back written where the job asked."""
+    if written is None or outcome.out_path is None:
+        return outcome
+    try:
+        write_atomically(outcome.out_path, lambda path: path.write_bytes(written))
+    except OSError as exc:
+        return LapOutcome(outcome.path, outcome.grid_point, ok=False, error=one_line(exc))
+    return outcome
+
+
+def _run_dask(client: Any, jobs: Sequence[LapJob], task: Task, out: _Collector,
+              chunk_size: int) -> None:
+    """The jobs on a Dask cluster in chunks; each lap file is read here and its bytes
+    scattered once, however many grid points run it."""
     from distributed import as_completed
 
-    futures = [client.submit(task, job, pure=False) for job in jobs]
-    index_of = {future.key: k for k, future in enumerate(futures)}
+    laps: dict[str, Any] = {}
+    where: list[int] = []  # the jobs that run on the cluster
+    shipped: list[tuple[LapJob, Any]] = []  # and what each is sent with
+    for index, job in enumerate(jobs):
+        if job.path is not None and job.path not in laps:
+            try:
+                laps[job.path] = client.scatter(Path(job.path).read_bytes(), hash=False)
+            except OSError:
+                laps[job.path] = None
+        if job.path is not None and laps[job.path] is None:
+            out.put(index, task(job))  # unreadable here: fails here, with run_job's reason
+            continue
+        where.append(index)
+        shipped.append((job, None if job.path is None else laps[job.path]))
+    positions = chunks(range(len(where)), chunk_size)
+    futures = [
+        client.submit(run_shipped_chunk, task, [shipped[k] for k in part], pure=False)
+        for part in positions
+    ]
+    part_of = {future.key: [where[k] for k in part]
+               for future, part in zip(futures, positions, strict=True)}
     for future in as_completed(futures):
-        index = index_of[future.key]
+        part = part_of[future.key]
         try:
-            outcome = future.result()
+            results = future.result()
         except Exception as exc:  # KilledWorker after repeated worker deaths, or a bug
-            outcome = _crash_outcome(jobs[index], exc)
-        out.put(index, outcome)
+            for index in part:
+                out.put(index, _crash_outcome(jobs[index], exc))
+        else:
+            for index, (outcome, written) in zip(part, results, strict=True):
+                out.put(index, _received(outcome, written))
         future.release()
 
 
@@ -427,6 +448,7 @@ def run_batch(
     scheduler: str | None = None,
     dask_local_workers: int | None = None,
     progress: Progress | None = None,
+    chunk_size: int | None = None,
     _task: Task = run_job,
 ) -> list[LapOutcome]:
     """Replay ``jobs`` in parallel; the outcomes come back in input order.
@@ -439,12 +461,18 @@ def run_batch(
         the number of jobs). Ignored with ``scheduler`` or ``dask_local_workers``.
     scheduler : str, optional
         Address of a running Dask scheduler, ``"tcp://host:port"``; the jobs run on its
-        workers (which must see the same paths).
+        workers, which need no view of this machine's files: each lap file is read here
+        and its bytes sent to the workers (once per file), and each telemetry file comes
+        back as bytes and is written here.
     dask_local_workers : int, optional
         Start a ``distributed.LocalCluster`` of that many single-threaded worker
         processes for this batch.
     progress : callable, optional
-        ``progress(done, total, outcome)``, called in this process as each job ends.
+        ``progress(done, total, outcome)``, called in this process as each job ends
+        (the jobs of a chunk end together).
+    chunk_size : int, optional
+        Jobs per worker call (default :func:`chunk_size_for` the jobs and workers): short
+        runs then cost one call, one pickling round trip, per chunk instead of per job.
     _task : callable, optional
         What runs each job in the workers (default :func:`run_job`): a module-level
         function ``task(job) -> LapOutcome``, so that it pickles; e.g. one that wraps
@@ -453,21 +481,23 @@ def run_batch(
     Returns
     -------
     list of LapOutcome
-        One per job. A worker that dies fails only the lap it was running: the laps in
-        flight with it are each rerun alone (:class:`bbw.sessions.pool.WorkerPool`), and
-        the one that kills a worker again is marked failed with the reason; the rest of
-        the batch completes.
+        One per job. A worker that dies fails only the lap it was running: the chunks in
+        flight with it are each rerun alone (:class:`bbw.sessions.pool.WorkerPool`), a
+        chunk that kills a worker again is split into its jobs, and the job that kills a
+        worker again is marked failed with the reason; the rest of the batch completes.
 
     Raises
     ------
     ValueError
-        For ``workers`` or ``dask_local_workers`` < 1, or both Dask options at once.
+        For ``workers``, ``dask_local_workers`` or ``chunk_size`` < 1, or both Dask
+        options at once.
     OSError
         If the Dask scheduler cannot be reached.
     """
     if scheduler is not None and dask_local_workers is not None:
         raise ValueError("give either scheduler or dask_local_workers, not both")
-    for name, value in (("workers", workers), ("dask_local_workers", dask_local_workers)):
+    for name, value in (("workers", workers), ("dask_local_workers", dask_local_workers),
+                        ("chunk_size", chunk_size)):
         if value is not None and not (isinstance(value, int) and value >= 1):
             raise ValueError(f"{name}={value!r} must be a positive integer")
     out = _Collector(len(jobs), progress)
@@ -478,7 +508,8 @@ def run_batch(
 
         if scheduler is not None:
             with Client(scheduler) as client:
-                _run_dask(client, jobs, _task, out)
+                n = len(client.scheduler_info()["workers"]) or 1
+                _run_dask(client, jobs, _task, out, chunk_size or chunk_size_for(len(jobs), n))
         else:
             with (
                 LocalCluster(
@@ -487,7 +518,9 @@ def run_batch(
                 ) as cluster,
                 Client(cluster) as client,
             ):
-                _run_dask(client, jobs, _task, out)
+                size = chunk_size or chunk_size_for(len(jobs), dask_local_workers or 1)
+                _run_dask(client, jobs, _task, out, size)
     else:
-        _run_pool(jobs, workers or os.cpu_count() or 1, _task, out)
+        n = min(workers or os.cpu_count() or 1, len(jobs))
+        _run_pool(jobs, n, _task, out, chunk_size or chunk_size_for(len(jobs), n))
     return out.result()

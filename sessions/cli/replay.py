@@ -1,6 +1,7 @@
 """``bbw replay``: replay logged laps in parallel (docs/design.md §4.6).
 
-``bbw replay FILE|DIR... [--out DIR] [--workers N] [--scheduler tcp://HOST:PORT] [--dask]
+``bbw replay FILE|DIR... [--out DIR] [--telemetry all|worst:N|none] [--table FILE]
+[--workers N] [--scheduler tcp://HOST:PORT] [--dask]
 [--grid NAME=v1,v2,...]... [--set NAME=VALUE]... [--salvage] [--json]``
 
 A DIR stands for its ``*.mcap`` and ``*.csv`` files, sorted by name. Every input is run
@@ -8,6 +9,9 @@ once per grid point (the cartesian product of the ``--grid`` values, on top of t
 ``--set`` values). Everything that can be checked before the first lap runs is checked
 first (parameter names and values, inputs, output names): bad usage exits with 2 and
 starts nothing. A bad input fails alone (exit 1) and the others are still replayed.
+With ``--out``, the KPI table of every run is written as ``DIR/kpis.parquet`` (or to
+``--table``) and the telemetry MCAP of the runs ``--telemetry`` chooses (default: the
+worst 10 and every salvaged one, :mod:`bbw.sessions.batch_output`).
 
 Wired into the ``bbw`` parser by ``bbw.sessions.cli.main`` through :func:`add_parser`.
 """
@@ -25,7 +29,8 @@ from typing import IO, Any
 
 from bbw.core.errors import ParameterError
 from bbw.core.params import Params, with_overrides
-from bbw.sessions.batch import LapJob, LapOutcome, expand_grid, grid_label, run_batch
+from bbw.sessions.batch import LapJob, LapOutcome, expand_grid, grid_label
+from bbw.sessions.batch_output import DEFAULT_TELEMETRY, TelemetryChoice, run_batch_keeping
 from bbw.sessions.batch_summary import RUN_KPIS, summarize
 from bbw.sessions.cli import common
 from bbw.sessions.io.json_safe import dumps
@@ -54,6 +59,20 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def _telemetry_choice(text: str) -> TelemetryChoice:
+    try:
+        return TelemetryChoice.parse(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def table_path(args: argparse.Namespace) -> Path | None:
+    """``--table``, else ``kpis.parquet`` in ``--out``, else None."""
+    if args.table is not None:
+        return Path(args.table).expanduser().absolute()
+    return None if args.out is None else args.out.expanduser().absolute() / "kpis.parquet"
+
+
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     """Add the ``replay`` command to ``subparsers`` (from ``add_subparsers``)."""
     p = subparsers.add_parser(
@@ -65,6 +84,13 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
                    help="lever-reference files; a directory stands for its *.mcap and *.csv")
     p.add_argument("--out", type=Path, metavar="DIR",
                    help="write one telemetry MCAP per input and grid point here")
+    p.add_argument("--telemetry", type=_telemetry_choice, metavar="all|worst:N|none",
+                   help="which runs write their telemetry MCAP in --out (default "
+                        f"{DEFAULT_TELEMETRY}: the worst {DEFAULT_TELEMETRY.worst} by mse_bar2"
+                        " and every salvaged run)")
+    p.add_argument("--table", type=Path, metavar="FILE",
+                   help="write the per-event KPI table of every run here as Parquet "
+                        "(default with --out: DIR/kpis.parquet)")
     p.add_argument("--workers", type=_positive_int, metavar="N",
                    help="worker processes (default: all cores); with --dask, LocalCluster size")
     p.add_argument("--scheduler", metavar="tcp://HOST:PORT",
@@ -201,6 +227,11 @@ def _plan(args: argparse.Namespace) -> list[LapJob]:
                     keep_telemetry=args.rrd is not None or args.connect is not None,
                 )
             )
+    if args.telemetry is not None and out_dir is None:
+        raise common.UsageError("--telemetry chooses the files of --out: give --out DIR")
+    table = table_path(args)
+    if table is not None and (table in targets or table in inputs):
+        raise common.UsageError(f"--table {table} would overwrite a telemetry file or input")
     if out_dir is not None:
         common.created_dir("--out", args.out)
     return jobs
@@ -414,13 +445,15 @@ def _write_recording(outcomes: list[LapOutcome], *, rrd: Path | None, url: str |
 def run_with_progress(
     jobs: list[LapJob], *, unit: str = "laps", **batch: Any
 ) -> tuple[list[LapOutcome], float]:
-    """:func:`bbw.sessions.batch.run_batch` of ``jobs`` (``batch``: its other keywords),
-    with a :class:`ProgressBar` on stderr if it is a TTY; the outcomes and the wall time [s]."""
+    """:func:`bbw.sessions.batch_output.run_batch_keeping` of ``jobs`` (``batch``: its other
+    keywords; ``telemetry`` "all" unless given), with a :class:`ProgressBar` on stderr if
+    it is a TTY; the outcomes and the wall time [s]."""
     progress = ProgressBar(sys.stderr, len(jobs), unit=unit) if sys.stderr.isatty() else None
     if progress is not None:
         progress.draw(0)  # workers take a moment to start: show the bar at once
     start_s = time.perf_counter()
-    outcomes = run_batch(jobs, progress=progress, **batch)
+    batch.setdefault("telemetry", TelemetryChoice("all"))
+    outcomes = run_batch_keeping(jobs, progress=progress, **batch)
     return outcomes, time.perf_counter() - start_s
 
 
@@ -432,10 +465,11 @@ def cmd_replay(args: argparse.Namespace) -> int:
         _error(exc)
         return common.EXIT_USAGE
     try:
-        outcomes, elapsed_s = run_with_progress(jobs, **batch_mode(
-            workers=args.workers, scheduler=args.scheduler, dask=args.dask))
+        outcomes, elapsed_s = run_with_progress(
+            jobs, telemetry=args.telemetry or DEFAULT_TELEMETRY, table=table_path(args),
+            **batch_mode(workers=args.workers, scheduler=args.scheduler, dask=args.dask))
     except (OSError, TimeoutError) as exc:  # the Dask scheduler cannot be reached
-        _error(f"cannot run the batch: {exc}")
+        _error(f"cannot run the batch or write its table: {exc}")
         return common.EXIT_FAILED
     if args.rrd is not None or args.connect is not None:
         try:
