@@ -14,20 +14,24 @@ The parent side (:class:`BatchProcess`) starts the process from a thread of its 
 from __future__ import annotations
 
 import concurrent.futures
+import logging
 import signal
 import sys
 import threading
 from collections import defaultdict, deque
 from dataclasses import dataclass
 from multiprocessing.connection import Connection
+from pathlib import Path
 from typing import Any, assert_never
 
-from bbw.server.records import RunResult, Status
+from bbw.server.records import ENDED_STATUSES, RunResult, Status
 from bbw.server.store import Store
 from bbw.server.worker import batch_task, exit_reason, start_parent_watchdog, watch_me
-from bbw.sessions.batch import LapJob, LapOutcome, grid_label, run_batch, run_job
+from bbw.sessions.batch import LapJob, LapOutcome, grid_label, run_job
+from bbw.sessions.batch_output import DEFAULT_TELEMETRY, run_batch_keeping
 from bbw.sessions.errors import one_line
 from bbw.sessions.io.json_safe import json_safe
+from bbw.sessions.kpi_table import KpiTable, TableRun
 from bbw.sessions.pool import ProcessContext
 
 __all__ = [
@@ -38,7 +42,11 @@ __all__ = [
     "BatchSpec",
     "RunFinished",
     "batch_main",
+    "telemetry_link",
+    "write_kpi_table",
 ]
+
+_log = logging.getLogger("bbw.batches")
 
 
 @dataclass(frozen=True)
@@ -133,8 +141,9 @@ def batch_main(conn: Connection, spec: BatchSpec) -> None:
         send(RunFinished(index, _result(outcome)))
 
     try:
-        run_batch(
+        run_batch_keeping(
             jobs,
+            telemetry=DEFAULT_TELEMETRY,
             workers=min(spec.workers, max(1, len(jobs))),
             scheduler=spec.scheduler,
             progress=progress,
@@ -187,7 +196,9 @@ class BatchProcess:
             try:
                 if self._stop_reason is not None:
                     return self._stop_reason
-                self.store.set_batch_running(self.batch_id)
+                if not self.store.start_batch(self.batch_id):
+                    self._stop_reason = "the batch ended before it started (cancelled)"
+                    return self._stop_reason
                 self.process.start()
             except OSError as exc:
                 return f"the batch process could not start ({one_line(exc)})"
@@ -210,6 +221,11 @@ class BatchProcess:
                 error = (f"the batch process ended unexpectedly"
                          f" ({exit_reason(self.process.exitcode)})")
             self.store.end_batch(self.batch_id, status, error=error)
+            try:
+                write_kpi_table(self.store, self.batch_id)
+            except OSError as exc:  # GET .../kpis.parquet tries again
+                _log.warning("batch %s: the KPI table could not be written: %s",
+                             self.batch_id, one_line(exc))
         finally:
             self._conn.close()
             self.store.release_connection()  # this thread ends here
@@ -240,3 +256,34 @@ class BatchProcess:
         if running:
             self.store.end_batch(self.batch_id, Status.INTERRUPTED, error=reason)
             self.process.terminate()
+
+
+def telemetry_link(store: Store, batch_id: str, index: int) -> str | None:
+    """The download link of a run's telemetry MCAP, None if the batch did not keep it."""
+    if not store.batch_run_file(batch_id, index).is_file():
+        return None
+    return f"/batches/{batch_id}/runs/{index}/telemetry.mcap"
+
+
+def write_kpi_table(store: Store, batch_id: str) -> Path:
+    """The batch's KPI table (:mod:`bbw.sessions.kpi_table`) over its runs that have ended,
+    written to :meth:`~bbw.server.store.Store.batch_table_file`; its path.
+
+    A run's ``source`` is its lap id, ``file_name`` the name the lap was uploaded with,
+    the provenance the lap's ``bbw.lap`` metadata, ``telemetry`` the download link of the
+    runs whose telemetry was kept.
+    """
+    runs = [r for r in store.batch_runs(batch_id) if r.status in ENDED_STATUSES]
+    laps = store.find_laps(sorted({r.lap_id for r in runs}))
+    table = KpiTable()
+    for r in runs:
+        lap = laps.get(r.lap_id)
+        table.add(TableRun(
+            run=r.idx, source=r.lap_id, file_name=None if lap is None else lap.filename,
+            lap={} if lap is None else lap.metadata, grid_point=r.grid_point,
+            ok=r.status == Status.DONE, error=r.error, kpis=r.kpis or {},
+            events=r.events or [], telemetry=telemetry_link(store, batch_id, r.idx),
+        ))
+    path = store.batch_table_file(batch_id)
+    table.write(path)
+    return path

@@ -286,6 +286,14 @@ class Engine:
             raise ConflictError("the server is shutting down")
         self._batches.put_nowait(batch_id)
 
+    def cancel_batch(self, batch_id: str, reason: str) -> None:
+        """Stop the batch's process if it is the one running; the store has already ended
+        the batch (:meth:`~bbw.server.store.Store.end_batch`), so a queued one never starts.
+        Blocking (it signals a process): call it off the event loop."""
+        batch = self._batch
+        if batch is not None and batch.batch_id == batch_id:
+            batch.terminate(reason)
+
     def _batch_spec(self, batch_id: str) -> BatchSpec:
         batch = self.store.get_batch(batch_id)
         laps = self.store.find_laps(batch.lap_ids)

@@ -528,7 +528,9 @@ class BatchSummary(BaseModel):
 class BatchPublic(BatchSummary):
     """A batch with its per-run results and their summary."""
 
-    results: list[BatchRunPublic]
+    results: list[BatchRunPublic] = Field(description="runs offset to offset + limit - 1")
+    offset: int = Field(0, ge=0, description="index of the first run in results")
+    limit: int = Field(100, ge=1, description="most runs results lists (?limit=)")
     summary: BatchReportPublic = Field(
         description="grid_points (mean/worst KPIs), worst_events, failures"
     )

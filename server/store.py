@@ -8,7 +8,8 @@ Layout of the data directory::
     sessions/<id>/telemetry.csv     the same as CSV
     sessions/<id>/recording.rrd     the Rerun recording
     laps/<id>.mcap | laps/<id>.csv  uploaded lever references (format told by content)
-    batches/<id>/<index>.mcap       telemetry of each run of a batch
+    batches/<id>/<index>.mcap       telemetry of each run of a batch (the runs kept)
+    batches/<id>/kpis.parquet       the batch's per-event KPI table
     tmp/                            uploads and files being written
 
 Ids are generated (``uuid4().hex``) and checked (:func:`~bbw.server.db.check_id`) before any path
@@ -410,6 +411,30 @@ class Store:
             BatchRunRow, "SELECT * FROM batch_runs WHERE batch_id = ? ORDER BY idx",
             (check_id("batch", batch_id),),
         )
+
+    def batch_runs_page(self, batch_id: str, *, offset: int, limit: int) -> list[BatchRunRow]:
+        """Runs ``offset`` to ``offset + limit - 1`` of a batch, in index order."""
+        return self._all(
+            BatchRunRow,
+            "SELECT * FROM batch_runs WHERE batch_id = ? AND idx >= ? ORDER BY idx LIMIT ?",
+            (check_id("batch", batch_id), int(offset), int(limit)),
+        )
+
+    def start_batch(self, batch_id: str) -> bool:
+        """``queued`` -> ``running`` with the start time, only if it is still queued (a
+        batch cancelled meanwhile stays ended); True if it started."""
+        with self.write("batches") as db:
+            changed = db.execute(
+                "UPDATE batches SET status = ?, started_at = ? WHERE id = ? AND status = ?",
+                (Status.RUNNING, time.time(), batch_id, Status.QUEUED),
+            ).rowcount
+        return bool(changed)
+
+    def batch_table_file(self, batch_id: str) -> Path:
+        """``batches/<id>/kpis.parquet``, the batch's KPI table (the directory is created)."""
+        folder = self._item("batch", batch_id)
+        folder.mkdir(exist_ok=True)
+        return folder / "kpis.parquet"
 
     def set_batch_running(self, batch_id: str) -> None:
         """``queued`` -> ``running`` with the start time."""
