@@ -10,7 +10,15 @@ telemetry MCAP of one lap.
 Targets: 2-worker speedup >= 1.7x over 1 worker; Dask/pool wall-time ratio <= 1.3x;
 one 100 s lap written in <= 0.5 s.
 
-Usage: ``python bench/replay.py [--laps 200] [--lap-s 100] [--no-write] [--keep DIR]``
+``--throughput N`` measures runs per second per core on 2 workers, one job per worker call
+(the code path before issue 12, ``chunk_size=1``) against jobs in chunks (the default), for
+N replay jobs and for N runs of the robustness campaign (``campaign_task``), in the same
+run. ``--grid-jobs N`` replays ``--laps`` laps x a grid of ``plant.x_dz_mm`` values, N
+jobs, on 2 workers with the KPI table and the default telemetry (the 10 worst runs), and
+reports the wall time, the files written and their size.
+
+Usage: ``python bench/replay.py [--laps 200] [--lap-s 100] [--no-write] [--keep DIR]
+[--skip-dask] [--throughput N] [--grid-jobs N] [--only-extra]``
 """
 
 from __future__ import annotations
@@ -27,6 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from bbw.sessions.batch import LapJob, LapOutcome, run_batch
+from bbw.sessions.batch_output import DEFAULT_TELEMETRY, run_batch_keeping
 
 TARGET_SPEEDUP = 1.7
 TARGET_DASK_RATIO = 1.3
@@ -130,6 +139,65 @@ def time_write(path: str) -> tuple[float, float, float]:
     return best, best_rrd, result.kpis["duration_s"]
 
 
+def _rate(label: str, jobs: list[LapJob], workers: int, **mode: object) -> float:
+    """Runs per second per core of ``jobs`` on ``workers`` workers (pool start included)."""
+    start = time.perf_counter()
+    outcomes = run_batch(jobs, workers=workers, **mode)
+    wall = time.perf_counter() - start
+    failed = [o for o in outcomes if not o.ok]
+    if failed:
+        raise SystemExit(f"{label}: {len(failed)} runs failed, e.g. {failed[0].error}")
+    per_core = len(jobs) / wall / workers
+    print(f"  {label:<44} {wall:7.2f} s  {per_core:7.2f} runs/s per core", flush=True)
+    return per_core
+
+
+def throughput(paths: list[str], n: int, workers: int = 2) -> None:
+    """Runs/s per core, one job per call (before) and in chunks (after)."""
+    from bbw.core.params import Params
+    from bbw.sessions.robustness import DEFAULT_SCENARIOS, campaign_task, sample_plants
+
+    replay = [LapJob(paths[k % len(paths)], {}, {}, None, False) for k in range(n)]
+    base = Params().plant
+    plants = sample_plants(max(1, n // len(DEFAULT_SCENARIOS)), seed=0)
+    campaign = [LapJob(scenario=s, grid_point=plant.overrides(base))
+                for plant in plants for s in DEFAULT_SCENARIOS]
+    print(f"\nthroughput on {workers} workers ({n} replay jobs, {len(campaign)} campaign runs)")
+    rows = {}
+    for name, jobs, task in (("replay", replay, None), ("campaign", campaign, campaign_task)):
+        extra = {} if task is None else {"_task": task}
+        before = _rate(f"{name}, one job per call (before)", jobs, workers, chunk_size=1,
+                       **extra)
+        after = _rate(f"{name}, in chunks (after)", jobs, workers, **extra)
+        rows[name] = (before, after)
+    for name, (before, after) in rows.items():
+        print(f"{name:<9} {before:7.2f} -> {after:7.2f} runs/s per core ({after / before:.2f}x)")
+
+
+def grid_replay(paths: list[str], n_jobs: int, out: Path, workers: int = 2) -> None:
+    """``n_jobs`` = laps x grid points with the KPI table and the default telemetry."""
+    points = -(-n_jobs // len(paths))
+    grid = [{"plant.x_dz_mm": round(1.0 + 2.0 * k / points, 4)} for k in range(points)]
+    jobs = [LapJob(p, {}, point, str(out / f"{Path(p).stem}__{k:04d}.mcap"), False)
+            for p in paths for k, point in enumerate(grid)][:n_jobs]
+    out.mkdir(parents=True, exist_ok=True)
+    clock = _Clock()
+    start = time.perf_counter()
+    outcomes = run_batch_keeping(jobs, telemetry=DEFAULT_TELEMETRY, table=out / "kpis.parquet",
+                                 workers=workers, progress=clock)
+    wall = time.perf_counter() - start
+    files = [f for f in out.iterdir() if f.is_file()]
+    size = sum(f.stat().st_size for f in files)
+    failed = sum(1 for o in outcomes if not o.ok)
+    print(f"\n{len(jobs)}-job grid replay ({len(paths)} laps x {points} grid points) on"
+          f" {workers} workers, KPI table and telemetry {DEFAULT_TELEMETRY}:")
+    print(f"  wall {wall:.1f} s ({len(jobs) / wall:.2f} runs/s, "
+          f"{len(jobs) / wall / workers:.2f} per core), {failed} failed;"
+          f" first pass ended {clock.times[-1] - start:.1f} s")
+    print(f"  {len(files)} files written, {size / 1e6:.1f} MB in total"
+          f" (kpis.parquet {(out / 'kpis.parquet').stat().st_size / 1e6:.2f} MB)")
+
+
 def _verdict(ok: bool) -> str:
     return "ok" if ok else "MISSED"
 
@@ -141,6 +209,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-write", action="store_true", help="do not write telemetry")
     parser.add_argument("--keep", type=Path, help="generate into (and reuse) this directory")
     parser.add_argument("--skip-dask", action="store_true", help="only the process pool")
+    parser.add_argument("--throughput", type=int, metavar="N",
+                        help="runs/s per core before/after chunking, N runs each")
+    parser.add_argument("--grid-jobs", type=int, metavar="N",
+                        help="an N-job grid replay with KPI table and default telemetry")
+    parser.add_argument("--only-extra", action="store_true",
+                        help="only --throughput and --grid-jobs, not the pool/Dask comparison")
     args = parser.parse_args(argv)
 
     root = Path(tempfile.mkdtemp(prefix="bbw-bench-replay-"))
@@ -161,6 +235,12 @@ def main(argv: list[str] | None = None) -> int:
                 for p in paths
             ]
 
+        if args.throughput:
+            throughput(paths, args.throughput)
+        if args.grid_jobs:
+            grid_replay(paths, args.grid_jobs, root / "grid")
+        if args.only_extra:
+            return 0
         one = timed_batch("process pool, 1 worker", jobs("pool1"), workers=1)
         two = timed_batch("process pool, 2 workers", jobs("pool2"), workers=2)
         dask = None

@@ -394,8 +394,11 @@ def _received(outcome: LapOutcome, written: bytes | None) -> LapOutcome:
     """The outcome, with the telemetry file that came back written where the job asked."""
     if written is None or outcome.out_path is None:
         return outcome
+    def write(path: Path) -> None:
+        path.write_bytes(written)
+
     try:
-        write_atomically(outcome.out_path, lambda path: path.write_bytes(written))
+        write_atomically(outcome.out_path, write)
     except OSError as exc:
         return LapOutcome(outcome.path, outcome.grid_point, ok=False, error=one_line(exc))
     return outcome

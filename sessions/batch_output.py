@@ -38,6 +38,11 @@ def _badness(outcome: LapOutcome) -> float:
     return float(value)
 
 
+def _salvaged(outcome: LapOutcome) -> bool:
+    doc = outcome.result_json
+    return doc is not None and doc.get("salvaged", False)
+
+
 @dataclass(frozen=True)
 class TelemetryChoice:
     """Which runs of a batch get their telemetry MCAP.
@@ -78,7 +83,7 @@ class TelemetryChoice:
         if self.mode == "none":
             return []
         ranked = sorted(ok, key=lambda k: -_badness(outcomes[k]))[:self.worst]
-        salvaged = [k for k in ok if (outcomes[k].result_json or {}).get("salvaged")]
+        salvaged = [k for k in ok if _salvaged(outcomes[k])]
         return sorted(set(ranked) | set(salvaged))
 
 
