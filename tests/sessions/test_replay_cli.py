@@ -143,7 +143,7 @@ def test_directory_with_bad_inputs(
     good = sorted(n for n in by_name if n not in BAD_REASONS)
     assert good == ["valle_lap00.mcap", "valle_lap01.mcap"]
     # only the accepted inputs have a telemetry file, named <stem>.mcap; no leftovers
-    assert sorted(p.name for p in out.iterdir()) == good
+    assert sorted(p.name for p in out.iterdir()) == sorted([*good, "kpis.parquet"])
     for name in good:
         assert _readable(out / name) == round(WINDOW_S * 200)
 
@@ -182,7 +182,8 @@ def test_grid_gives_one_result_per_point_and_dask_agrees(
     argv = ["replay", str(lap_dir), "--grid", "plant.x_dz_mm=1.8,2.2",
             "--grid", "estimator.enabled=true,false", "--set", "plant.current_limit_a=9.5",
             "--json"]
-    status, pool = _json_run(capsys, [*argv, "--workers", "2", "--out", str(out)])
+    status, pool = _json_run(capsys, [*argv, "--workers", "2", "--out", str(out),
+                                      "--telemetry", "all"])
     assert status == EXIT_OK
     assert len(pool) == 3 * 4
     points = [d["grid_point"] for d in pool[:4]]
@@ -196,7 +197,7 @@ def test_grid_gives_one_result_per_point_and_dask_agrees(
         f"valle_lap{k:02d}__plant.x_dz_mm={x}__estimator.enabled={e}.mcap"
         for k in range(3) for x in ("1.8", "2.2") for e in ("true", "false")
     )
-    assert sorted(p.name for p in out.iterdir()) == expected
+    assert sorted(p.name for p in out.iterdir()) == sorted([*expected, "kpis.parquet"])
     assert _readable(out / expected[0]) > 0
 
     status, dask = _json_run(capsys, [*argv, "--dask", "--workers", "2"])
