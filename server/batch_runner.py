@@ -220,12 +220,12 @@ class BatchProcess:
             if status != Status.DONE and error is None:
                 error = (f"the batch process ended unexpectedly"
                          f" ({exit_reason(self.process.exitcode)})")
-            self.store.end_batch(self.batch_id, status, error=error)
-            try:
+            try:  # before the batch shows as ended, so that its table is there then
                 write_kpi_table(self.store, self.batch_id)
-            except OSError as exc:  # GET .../kpis.parquet tries again
+            except OSError as exc:  # GET .../kpis.parquet writes it again
                 _log.warning("batch %s: the KPI table could not be written: %s",
                              self.batch_id, one_line(exc))
+            self.store.end_batch(self.batch_id, status, error=error)
         finally:
             self._conn.close()
             self.store.release_connection()  # this thread ends here

@@ -6,7 +6,8 @@ the telemetry of only its :data:`DEFAULT_WORST` worst runs (largest whole-run
 ``mse_bar2``) and of every run of a salvaged file. Which runs those are is known only at
 the end, so the batch runs without telemetry and then runs the chosen ones again with it:
 a replay is deterministic (it starts from rest with the same parameters), so the second
-run is the first one's telemetry, at the cost of a few runs.
+run is the first one's telemetry, at the cost of a few runs. A batch of no more runs than
+it would keep writes every run's telemetry in one pass.
 """
 
 from __future__ import annotations
@@ -120,8 +121,8 @@ def run_batch_keeping(
     OSError
         If the table cannot be written (and as ``run_batch``).
     """
-    if telemetry.mode == "all":
-        outcomes = run_batch(jobs, **batch)
+    if telemetry.mode == "all" or (telemetry.mode == "worst" and len(jobs) <= telemetry.worst):
+        outcomes = run_batch(jobs, **batch)  # every run that succeeds keeps its telemetry
     else:
         outcomes = run_batch([dataclasses.replace(j, out_path=None) for j in jobs], **batch)
         chosen = [k for k in telemetry.picks(outcomes) if jobs[k].out_path is not None]

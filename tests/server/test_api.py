@@ -223,4 +223,4 @@ def test_batch_of_five_generated_laps(
     assert len(topics["/bbw/telemetry"]) == 2000
     assert batch["id"] in {b["id"] for b in client.get("/batches").json()}
     files = sorted(p.name for p in (server.data_dir / "batches" / batch["id"]).iterdir())
-    assert files == sorted(f"{k}.mcap" for k in range(10))
+    assert files == sorted([*(f"{k}.mcap" for k in range(10)), "kpis.parquet"])
