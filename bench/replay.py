@@ -34,7 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bbw.sessions.batch import LapJob, LapOutcome, run_batch
+from bbw.sessions.batch import LapJob, LapOutcome, run_batch, run_job
 from bbw.sessions.batch_output import DEFAULT_TELEMETRY, run_batch_keeping
 
 TARGET_SPEEDUP = 1.7
@@ -152,23 +152,34 @@ def _rate(label: str, jobs: list[LapJob], workers: int, **mode: object) -> float
     return per_core
 
 
+def _run_job_as_before(job: LapJob) -> LapOutcome:
+    """:func:`run_job` reading its lap afresh, as every job did before issue 12."""
+    from bbw.sessions import batch
+
+    batch._read_resampled.cache_clear()
+    return batch.run_job(job)
+
+
 def throughput(paths: list[str], n: int, workers: int = 2) -> None:
     """Runs/s per core, one job per call (before) and in chunks (after)."""
     from bbw.core.params import Params
     from bbw.sessions.robustness import DEFAULT_SCENARIOS, campaign_task, sample_plants
 
-    replay = [LapJob(paths[k % len(paths)], {}, {}, None, False) for k in range(n)]
+    points = max(1, n // len(paths))  # laps x grid, lap-major as bbw replay orders them
+    replay = [LapJob(p, {}, {"plant.x_dz_mm": round(1.8 + 0.05 * k, 2)}, None, False)
+              for p in paths for k in range(points)][:n]
     base = Params().plant
     plants = sample_plants(max(1, n // len(DEFAULT_SCENARIOS)), seed=0)
     campaign = [LapJob(scenario=s, grid_point=plant.overrides(base))
                 for plant in plants for s in DEFAULT_SCENARIOS]
     print(f"\nthroughput on {workers} workers ({n} replay jobs, {len(campaign)} campaign runs)")
     rows = {}
-    for name, jobs, task in (("replay", replay, None), ("campaign", campaign, campaign_task)):
-        extra = {} if task is None else {"_task": task}
+    cases = (("replay", replay, _run_job_as_before, run_job),
+             ("campaign", campaign, campaign_task, campaign_task))
+    for name, jobs, old_task, task in cases:
         before = _rate(f"{name}, one job per call (before)", jobs, workers, chunk_size=1,
-                       **extra)
-        after = _rate(f"{name}, in chunks (after)", jobs, workers, **extra)
+                       _task=old_task)
+        after = _rate(f"{name}, in chunks (after)", jobs, workers, _task=task)
         rows[name] = (before, after)
     for name, (before, after) in rows.items():
         print(f"{name:<9} {before:7.2f} -> {after:7.2f} runs/s per core ({after / before:.2f}x)")

@@ -17,6 +17,7 @@ are shipped to them and each telemetry file comes back (:func:`run_shipped`).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import itertools
 import os
 import tempfile
@@ -34,7 +35,7 @@ from bbw.core.params import Params, flatten, with_overrides
 from bbw.core.simulation import PRESSURE_RATE_HZ
 from bbw.sessions.errors import SessionsError, one_line
 from bbw.sessions.io.atomic import write_atomically
-from bbw.sessions.io.lever import read_lever, resample
+from bbw.sessions.io.lever import LeverReference, read_lever, resample
 from bbw.sessions.measured import EventComparison, MeasuredComparison, compare_measured
 from bbw.sessions.pool import WorkerPool, pool_context
 from bbw.sessions.runner import RunDocument, SessionResult, run_reference, run_scenario
@@ -62,9 +63,12 @@ Task = Callable[["LapJob"], "LapOutcome"]
 #: A parameter value as ``--set`` or ``--grid`` gives it (typed, or a string to parse).
 Value = str | float | bool
 #: Most jobs in one worker call (:func:`chunk_size_for`).
-MAX_CHUNK = 32
-#: Worker calls per worker a batch is cut into, at least (:func:`chunk_size_for`).
-CHUNKS_PER_WORKER = 4
+MAX_CHUNK = 8
+#: Worker calls per worker a batch is cut into, at least (:func:`chunk_size_for`): the
+#: last chunks to end leave the other workers idle, so they stay small.
+CHUNKS_PER_WORKER = 16
+#: Laps a worker keeps read and resampled (the grid points of a lap run one after another).
+LAPS_CACHED = 4
 
 
 class LapDocument(RunDocument):
@@ -192,14 +196,33 @@ def _document(run: RunDocument, source: str) -> LapDocument:
     )
 
 
+@functools.lru_cache(maxsize=LAPS_CACHED)
+def _read_resampled(path: str, salvage: bool, _stamp: tuple[int, int, int]
+                    ) -> tuple[LeverReference, np.ndarray]:
+    ref = read_lever(path, salvage=salvage)
+    _, p_ref_bar = resample(ref, PRESSURE_RATE_HZ)
+    p_ref_bar.setflags(write=False)
+    return ref, p_ref_bar
+
+
+def _lever(path: str, salvage: bool) -> tuple[LeverReference, np.ndarray]:
+    """The lap and its reference resampled to the pressure-loop rate, read once per
+    worker for the grid points of a lap that follow each other (keyed by the file's
+    inode, size and mtime, so a changed file is read again; a bad one raises each time)."""
+    try:
+        st = os.stat(path)
+    except OSError:
+        return _read_resampled.__wrapped__(path, salvage, (0, 0, 0))  # its own reason
+    return _read_resampled(path, salvage, (st.st_ino, st.st_size, st.st_mtime_ns))
+
+
 def _simulate(job: LapJob, overrides: dict[str, Any]) -> tuple[SessionResult, LapDocument]:
     """Run the job's scenario or lever file; the result and its JSON document."""
     if job.scenario is not None:
         result = run_scenario(job.scenario, overrides)
         return result, _document(result.as_json(), job.source)
     assert job.path is not None  # LapJob guarantees one of path and scenario
-    ref = read_lever(job.path, salvage=job.salvage)
-    _, p_ref_bar = resample(ref, PRESSURE_RATE_HZ)
+    ref, p_ref_bar = _lever(job.path, job.salvage)
     result = run_reference(p_ref_bar, source=ref.source, overrides=overrides)
     document = _document(result.as_json(), job.path)
     document["lap"] = dict(ref.metadata)

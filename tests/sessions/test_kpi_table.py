@@ -137,8 +137,8 @@ def test_chunks_give_the_outcomes_of_single_jobs_in_input_order(
     for a, b in zip(single, chunked, strict=True):
         assert a.ok and b.ok
         assert a.result_json == b.result_json  # deterministic: bit-identical
-    assert chunk_size_for(10_000, 2) == 32 and chunk_size_for(7, 2) == 1
-    assert chunk_size_for(80, 2) == 10
+    assert chunk_size_for(10_000, 2) == 8 and chunk_size_for(7, 2) == 1
+    assert chunk_size_for(80, 2) == 2
 
 
 def test_a_crash_in_a_chunk_fails_only_its_job(laps: list[Path], tmp_path: Path) -> None:
