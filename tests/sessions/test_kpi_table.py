@@ -158,3 +158,18 @@ def test_run_of_outcome_keeps_a_scenario_source_without_a_file_name() -> None:
     assert outcome.ok, outcome.error
     assert run.source == "scenario:step" and run.file_name is None
     assert run.lap == {}
+
+
+def test_a_lap_rewritten_between_jobs_is_read_again(laps: list[Path], tmp_path: Path) -> None:
+    lap = tmp_path / "lap.mcap"
+    lap.write_bytes(laps[0].read_bytes())
+    first = run_job(LapJob(str(lap)))
+    lap.write_bytes(laps[1].read_bytes())  # another lap under the same name
+    second = run_job(LapJob(str(lap)))
+    expected = run_job(LapJob(str(laps[1])))
+    assert first.ok and second.ok and expected.ok
+    assert second.result_json["kpis"] == expected.result_json["kpis"]
+    assert second.result_json["kpis"] != first.result_json["kpis"]
+    lap.unlink()
+    gone = run_job(LapJob(str(lap)))
+    assert not gone.ok and "lap.mcap" in gone.error  # a cached lap does not hide its removal
