@@ -141,14 +141,8 @@ def time_write(path: str) -> tuple[float, float, float]:
 
 def _rate(label: str, jobs: list[LapJob], workers: int, **mode: object) -> float:
     """Runs per second per core of ``jobs`` on ``workers`` workers (pool start included)."""
-    start = time.perf_counter()
-    outcomes = run_batch(jobs, workers=workers, **mode)
-    wall = time.perf_counter() - start
-    failed = [o for o in outcomes if not o.ok]
-    if failed:
-        raise SystemExit(f"{label}: {len(failed)} runs failed, e.g. {failed[0].error}")
-    per_core = len(jobs) / wall / workers
-    print(f"  {label:<44} {wall:7.2f} s  {per_core:7.2f} runs/s per core", flush=True)
+    per_core = timed_batch(label, jobs, workers=workers, **mode)["laps_per_s"] / workers
+    print(f"  {'':<22} = {per_core:.2f} runs/s per core", flush=True)
     return per_core
 
 
