@@ -1,14 +1,18 @@
 """Lever-reference files (docs/design.md §4.3): the brake-pressure request that a replay follows.
 
 A lever reference is MCAP (topic ``/bbw/lever``, message encoding ``json``, schema
-``bbw.LeverReference``, one ``{"t_s", "p_ref_bar"}`` message per sample, optional
-``bbw.lap`` metadata and optional measured ``/bbw/telemetry`` from a real bike) or CSV
-with the header ``t_s,p_ref_bar`` (more columns may follow). The format is told by the
-content (the MCAP magic bytes), not by the file name.
+``bbw.LeverReference``, one ``{"t_s", "p_ref_bar"}`` message per sample with an optional
+``distance_m``, optional ``bbw.lap`` metadata and optional measured ``/bbw/telemetry``
+from a real bike) or CSV with the header ``t_s,p_ref_bar`` (more columns may follow; a
+``distance_m`` column is read). The format is told by the content (the MCAP magic
+bytes), not by the file name.
 
-MCAP is read in one pass with the mcap stream reader, validating every chunk CRC and the
-data-section CRC (the seeking reader checks neither the data-section CRC nor, in files
-without a summary, the chunk CRCs). A file that breaks part-way raises
+MCAP is read in one streaming pass (:class:`bbw.sessions.io.mcap_scan.McapStream`),
+validating every chunk CRC and the data-section CRC, each chunk's messages decoded in
+bulk and checked against the lap limits as they come (:class:`LapLimits`: at most
+``max_lap_s`` and :data:`MAX_SAMPLES`), so that a small file that decompresses into
+millions of messages is refused at the first chunk that crosses a limit. A file that
+breaks part-way raises
 :class:`~bbw.sessions.errors.TruncatedFileError` naming the byte offset and the number of
 readable samples; ``salvage=True`` returns that readable prefix instead, including the
 complete messages of a chunk cut short by the end of the file (those cannot be CRC
@@ -17,25 +21,25 @@ checked: their chunk's CRC covers the lost part too).
 
 from __future__ import annotations
 
-import json
+import dataclasses
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from mcap.records import Channel, Message
-from mcap.writer import Writer
 
+from bbw.core.params import SupervisorParams
 from bbw.sessions.errors import LeverFileError, TruncatedFileError
-from bbw.sessions.io.mcap_scan import MCAP_MAGIC, McapScan, scan_mcap
+from bbw.sessions.io.lap_columns import FlatColumns, PayloadError
+from bbw.sessions.io.mcap_chunk import KIND_MISSING, KIND_NULL, KIND_NUMBER, KIND_OTHER
+from bbw.sessions.io.mcap_scan import MCAP_MAGIC, McapLimitError, McapStream, MessageBatch
+from bbw.sessions.io.mcap_writer import ChunkedMcapWriter
 from bbw.sessions.io.telemetry_mcap import (
     FLOAT_FORMAT,
     TELEMETRY_TOPIC,
     encode_json_rows,
-    finish_mcap_writer,
     log_time_ns,
-    open_mcap_writer,
     telemetry_schema,
 )
 
@@ -43,8 +47,13 @@ __all__ = [
     "LAP_METADATA_NAME",
     "LEVER_SCHEMA_NAME",
     "LEVER_TOPIC",
+    "MAX_LAP_S",
+    "MAX_SAMPLES",
+    "MIN_DURATION_S",
     "MIN_RATE_HZ",
     "MIN_SAMPLES",
+    "P_REF_MAX_BAR",
+    "LapLimits",
     "LeverReference",
     "read_lever",
     "resample",
@@ -57,10 +66,23 @@ LEVER_SCHEMA_NAME = "bbw.LeverReference"
 LAP_METADATA_NAME = "bbw.lap"
 #: Lowest accepted median sample rate of a lever reference [Hz].
 MIN_RATE_HZ = 50.0
-#: Fewest samples a lever reference can have.
-MIN_SAMPLES = 2
+#: Shortest lap [s]: less is not a lap (a 0.02 s file of 3 samples was once accepted).
+MIN_DURATION_S = 1.0
+#: Fewest samples a lever reference can have: a second at the lowest rate.
+MIN_SAMPLES = int(MIN_DURATION_S * MIN_RATE_HZ)
+#: Longest lap read by default [s] (the service's ``BBW_MAX_LAP_S`` passes its own).
+MAX_LAP_S = 3600.0
+#: Most samples a lap file may hold: an hour at 1.1 kHz (~100 MB of columns).
+MAX_SAMPLES = 4_000_000
+#: Highest lever request a lap may hold [bar]: the top of the range of the supervisor's
+#: ``max_reference_bar`` (a request above it is a glitch at any setting).
+P_REF_MAX_BAR: float = {
+    f.name: f for f in dataclasses.fields(SupervisorParams)
+}["max_reference_bar"].metadata["hi"]
 
 _CSV_HEADER = ("t_s", "p_ref_bar")
+_DISTANCE = "distance_m"
+_KIND_WORDS = {KIND_MISSING: "missing", KIND_NULL: "null", KIND_OTHER: "a string or a boolean"}
 #: Small chunks keep what a cut-short lever file loses small (~1500 samples at most).
 _CHUNK_SIZE_BYTES = 64 * 1024
 _RATE_TOLERANCE = 1e-6  # relative: 50 Hz sampled with float jitter is still 50 Hz
@@ -75,7 +97,13 @@ _LEVER_SCHEMA: dict[str, Any] = {
         "p_ref_bar": {
             "type": "number",
             "minimum": 0,
+            "maximum": P_REF_MAX_BAR,
             "description": "brake pressure requested by the lever [bar]",
+        },
+        _DISTANCE: {
+            "type": "number",
+            "minimum": 0,
+            "description": "optional: distance along the lap, non-decreasing [m]",
         },
     },
     "required": list(_CSV_HEADER),
@@ -96,7 +124,8 @@ class LeverReference:
     t_s : ndarray
         Sample times [s], finite and strictly increasing (read-only).
     p_ref_bar : ndarray
-        Requested brake pressure at ``t_s`` [bar], finite and >= 0 (read-only).
+        Requested brake pressure at ``t_s`` [bar], finite, in [0, :data:`P_REF_MAX_BAR`]
+        (read-only).
     metadata : dict of str to str
         The ``bbw.lap`` metadata record (``track``, ``lap``, ``rider``, ``date``); empty
         if the file has none (always empty for CSV).
@@ -107,6 +136,9 @@ class LeverReference:
         True if the file was broken and this is its readable prefix.
     source : str
         Name of the file it was read from.
+    distance_m : ndarray or None
+        Distance along the lap at ``t_s`` [m], finite, >= 0 and non-decreasing
+        (read-only), if the file has it.
     """
 
     t_s: np.ndarray
@@ -115,13 +147,16 @@ class LeverReference:
     measured: dict[str, np.ndarray] | None = None
     salvaged: bool = False
     source: str = ""
+    distance_m: np.ndarray | None = None
 
     def __post_init__(self) -> None:
-        for name in ("t_s", "p_ref_bar"):
+        for name in ("t_s", "p_ref_bar", "distance_m"):
+            if getattr(self, name) is None:
+                continue
             values = np.array(getattr(self, name), dtype=np.float64)  # a copy we own
             values.setflags(write=False)
             object.__setattr__(self, name, values)
-        problem = _sample_problem(self.t_s, self.p_ref_bar)
+        problem = _sample_problem(self.t_s, self.p_ref_bar, self.distance_m)
         if problem is not None:
             raise ValueError(f"lever reference: {problem}")
 
@@ -148,166 +183,288 @@ def _first(mask: np.ndarray) -> int | None:
     return int(hits[0]) if hits.size else None
 
 
-def _sample_problem(t_s: np.ndarray, p_ref_bar: np.ndarray) -> str | None:
+def _time_problem(t_s: np.ndarray, first: int = 0, t_before_s: float | None = None) -> str | None:
+    """Non-finite or non-increasing times among samples ``first...`` (after ``t_before_s``)."""
+    k = _first(~np.isfinite(t_s))
+    if k is not None:
+        return f"t_s[{first + k}]={float(t_s[k])!r} is not finite"
+    t = t_s if t_before_s is None else np.concatenate([[t_before_s], t_s])
+    k = _first(np.diff(t) <= 0.0)
+    if k is not None:
+        k_here = k if t_before_s is None else k - 1
+        after_s, before_s = float(t[k + 1]), float(t[k])
+        return (
+            f"time does not increase at sample {first + k_here + 1}: t_s={after_s!r} after"
+            f" {before_s!r}"
+        )
+    return None
+
+
+def _pressure_problem(t_s: np.ndarray, p_ref_bar: np.ndarray, first: int = 0) -> str | None:
+    k = _first(~np.isfinite(p_ref_bar))
+    if k is not None:
+        return f"p_ref_bar[{first + k}]={float(p_ref_bar[k])!r} is not finite"
+    k = _first((p_ref_bar < 0.0) | (p_ref_bar > P_REF_MAX_BAR))
+    if k is not None:
+        return (
+            f"p_ref_bar[{first + k}]={float(p_ref_bar[k])!r} bar at t_s={float(t_s[k])!r} s"
+            f" is outside the physical range [0, {P_REF_MAX_BAR:g}] bar"
+        )
+    return None
+
+
+def _distance_problem(distance_m: np.ndarray, first: int = 0,
+                      before_m: float | None = None) -> str | None:
+    k = _first(~np.isfinite(distance_m) | (distance_m < 0.0))
+    if k is not None:
+        return f"distance_m[{first + k}]={float(distance_m[k])!r} is not finite and >= 0"
+    d = distance_m if before_m is None else np.concatenate([[before_m], distance_m])
+    k = _first(np.diff(d) < 0.0)
+    if k is not None:
+        k_here = k + 1 if before_m is None else k
+        return (
+            f"distance_m decreases at sample {first + k_here}: {float(d[k + 1])!r} m after"
+            f" {float(d[k])!r} m"
+        )
+    return None
+
+
+def _sample_problem(
+    t_s: np.ndarray, p_ref_bar: np.ndarray, distance_m: np.ndarray | None = None
+) -> str | None:
     """What makes these samples unusable as a lever reference, or None if nothing."""
     if t_s.ndim != 1 or t_s.shape != p_ref_bar.shape:
         return f"t_s {t_s.shape} and p_ref_bar {p_ref_bar.shape} must be 1-D of the same length"
+    if distance_m is not None and distance_m.shape != t_s.shape:
+        return f"distance_m {distance_m.shape} must have the shape of t_s {t_s.shape}"
     if len(t_s) < MIN_SAMPLES:
-        return f"has {len(t_s)} samples; at least {MIN_SAMPLES} are needed"
-    for name, values in (("t_s", t_s), ("p_ref_bar", p_ref_bar)):
-        k = _first(~np.isfinite(values))
-        if k is not None:
-            return f"{name}[{k}]={float(values[k])!r} is not finite"
-    dt_s = np.diff(t_s)
-    k = _first(dt_s <= 0.0)
-    if k is not None:
-        after_s, before_s = float(t_s[k + 1]), float(t_s[k])
-        return f"time does not increase at sample {k + 1}: t_s={after_s!r} after {before_s!r}"
-    rate_hz = 1.0 / float(np.median(dt_s))
+        return f"has {len(t_s)} samples; a lap needs at least {MIN_SAMPLES}"
+    problem = _time_problem(t_s) or _pressure_problem(t_s, p_ref_bar)
+    if problem is None and distance_m is not None:
+        problem = _distance_problem(distance_m)
+    if problem is not None:
+        return problem
+    duration_s = float(t_s[-1] - t_s[0])
+    if duration_s < MIN_DURATION_S:
+        return f"lasts {duration_s:g} s; a lap needs at least {MIN_DURATION_S:g} s"
+    rate_hz = 1.0 / float(np.median(np.diff(t_s)))
     if rate_hz < MIN_RATE_HZ * (1.0 - _RATE_TOLERANCE):
         return f"median sample rate {rate_hz:.4g} Hz is below {MIN_RATE_HZ:g} Hz"
-    k = _first(p_ref_bar < 0.0)
-    if k is not None:
-        return f"p_ref_bar[{k}]={float(p_ref_bar[k])!r} bar is negative"
     return None
+
+
+@dataclass(frozen=True)
+class LapLimits:
+    """How long a lap file may be, checked while it is read (before anything is kept).
+
+    Attributes
+    ----------
+    max_lap_s : float
+        Longest lap [s] (the service's ``BBW_MAX_LAP_S``).
+    max_samples : int
+        Most lever samples (and most measured-telemetry rows).
+    """
+
+    max_lap_s: float = MAX_LAP_S
+    max_samples: int = MAX_SAMPLES
+
+    def problem(self, t_s: np.ndarray, first: int, t_first_s: float) -> str | None:
+        """What in samples ``first...`` at ``t_s`` crosses a limit (lap started at
+        ``t_first_s``), or None."""
+        if first + len(t_s) > self.max_samples:
+            return f"holds over {self.max_samples} samples, the most a lap may have"
+        k = _first(t_s - t_first_s > self.max_lap_s)
+        if k is not None:
+            return (
+                f"lap lasts over {self.max_lap_s:g} s (the longest accepted): sample"
+                f" {first + k} is at t_s={float(t_s[k])!r} s"
+            )
+        return None
 
 
 def _reference(
     path: PathLike,
     t_s: np.ndarray,
     p_ref_bar: np.ndarray,
+    limits: LapLimits,
+    distance_m: np.ndarray | None = None,
     **extra: Any,
 ) -> LeverReference:
-    problem = _sample_problem(t_s, p_ref_bar)
+    problem = _sample_problem(t_s, p_ref_bar, distance_m)
+    if problem is None and len(t_s):
+        problem = limits.problem(t_s, 0, float(t_s[0]))
     if problem is not None:
         raise LeverFileError(path, problem)
-    return LeverReference(t_s=t_s, p_ref_bar=p_ref_bar, source=Path(path).name, **extra)
+    return LeverReference(t_s=t_s, p_ref_bar=p_ref_bar, source=Path(path).name,
+                          distance_m=distance_m, **extra)
 
 
-def _json_object(path: PathLike, topic: str, k: int, data: bytes) -> dict[str, Any]:
-    try:
-        row = json.loads(data)
-    except ValueError as exc:  # JSONDecodeError and UnicodeDecodeError
-        raise LeverFileError(path, f"{topic} message {k} is not JSON ({exc})") from exc
-    except RecursionError as exc:
-        raise LeverFileError(path, f"{topic} message {k} is JSON nested too deeply") from exc
-    if not isinstance(row, dict):
-        raise LeverFileError(path, f"{topic} message {k} is not a JSON object")
-    return row
+# --- reading MCAP ---------------------------------------------------------------------
 
 
-def _is_number(value: object) -> bool:
-    return isinstance(value, int | float) and not isinstance(value, bool)
+@dataclass
+class _LeverRead:
+    """The lever and measured columns of an MCAP file, read chunk by chunk."""
 
+    path: PathLike
+    limits: LapLimits
+    lever: FlatColumns = field(
+        default_factory=lambda: FlatColumns(LEVER_TOPIC, [*_CSV_HEADER, _DISTANCE])
+    )
+    measured: FlatColumns | None = None
+    measured_log_ns: list[np.ndarray] = field(default_factory=list)
+    _t_first_s: float = 0.0
+    _t_last_s: float | None = None
+    _d_last_m: float | None = None
 
-def _as_float(value: float | int | None) -> float:
-    """JSON number as float: null -> NaN, integers beyond float range -> +-inf."""
-    if value is None:
-        return float("nan")
-    try:
-        return float(value)
-    except OverflowError:
-        return float("inf") if value > 0 else float("-inf")
-
-
-def _lever_samples_fast(messages: list[Message]) -> tuple[np.ndarray, np.ndarray] | None:
-    """All messages decoded in one ``json.loads`` call; None if any message is unusual
-    (the per-message path then names the first bad one)."""
-    try:
-        rows = json.loads(b"[" + b",".join(m.data for m in messages) + b"]")
-        t_s = [row["t_s"] for row in rows]
-        p_ref = [row["p_ref_bar"] for row in rows]
-    except (ValueError, TypeError, KeyError, RecursionError):
-        return None
-    if len(rows) != len(messages) or not all(map(_is_number, t_s + p_ref)):
-        return None
-    try:
-        return np.array(t_s, dtype=np.float64), np.array(p_ref, dtype=np.float64)
-    except OverflowError:  # integers beyond float range: the slow path maps them to +-inf
-        return None
-
-
-def _lever_samples(path: PathLike, messages: list[Message]) -> tuple[np.ndarray, np.ndarray]:
-    fast = _lever_samples_fast(messages)
-    if fast is not None:
-        return fast
-    samples = np.empty((len(messages), 2))
-    for k, message in enumerate(messages):
-        row = _json_object(path, LEVER_TOPIC, k, message.data)
-        for j, name in enumerate(_CSV_HEADER):
-            value = row.get(name)
-            if not _is_number(value):
-                got = "missing" if name not in row else repr(value)
+    def _check_lever(
+        self, columns: dict[str, np.ndarray], kinds: dict[str, np.ndarray], first: int
+    ) -> None:
+        for name in _CSV_HEADER:
+            k = _first(kinds[name] != KIND_NUMBER)
+            if k is not None:
+                got = _KIND_WORDS[int(kinds[name][k])]
                 raise LeverFileError(
-                    path, f"{LEVER_TOPIC} message {k}: {name} is {got}, not a number"
+                    self.path, f"{LEVER_TOPIC} message {first + k}: {name} is {got}, not a number"
                 )
-            samples[k, j] = _as_float(value)
-    return samples[:, 0], samples[:, 1]
-
-
-def _measured(path: PathLike, messages: list[Message]) -> dict[str, np.ndarray] | None:
-    """Numeric columns of measured ``/bbw/telemetry`` (non-numeric fields are skipped)."""
-    if not messages:
-        return None
-    rows = [_json_object(path, TELEMETRY_TOPIC, k, m.data) for k, m in enumerate(messages)]
-    names = list(dict.fromkeys(name for row in rows for name in row))
-    columns = {}
-    for name in names:
-        values = [row.get(name) for row in rows]
-        if all(v is None or _is_number(v) for v in values):
-            columns[name] = np.array([_as_float(v) for v in values])
-    if "t_s" not in columns:
-        columns["t_s"] = np.array([m.log_time for m in messages], dtype=np.float64) * 1e-9
-    return columns
-
-
-def _lever_channel(path: PathLike, scan: McapScan) -> Channel | None:
-    channels = [c for c in scan.channels.values() if c.topic == LEVER_TOPIC]
-    for channel in channels:
-        if channel.message_encoding != "json":
-            raise LeverFileError(
-                path,
-                f"{LEVER_TOPIC} has message encoding {channel.message_encoding!r}; expected 'json'",
+        t_s = columns["t_s"]
+        if first == 0:
+            self._t_first_s = float(t_s[0])
+        problem = (
+            self.limits.problem(t_s, first, self._t_first_s)
+            or _time_problem(t_s, first, self._t_last_s)
+            or _pressure_problem(t_s, columns["p_ref_bar"], first)
+        )
+        d_kinds = kinds[_DISTANCE]
+        if problem is None and (d_kinds != KIND_MISSING).any():
+            if (d_kinds != KIND_NUMBER).any() or (first and self._d_last_m is None):
+                k = _first(d_kinds != KIND_NUMBER)
+                problem = (
+                    f"{LEVER_TOPIC} message {first + (k or 0)}: {_DISTANCE} is missing or not a"
+                    " number (it is optional, but then in every message)"
+                )
+            else:
+                problem = _distance_problem(columns[_DISTANCE], first, self._d_last_m)
+                self._d_last_m = float(columns[_DISTANCE][-1])
+        elif problem is None and self._d_last_m is not None:
+            problem = (
+                f"{LEVER_TOPIC} message {first}: {_DISTANCE} is missing (it is optional,"
+                " but then in every message)"
             )
-    return channels[0] if channels else None
+        if problem is not None:
+            raise LeverFileError(self.path, problem)
+        self._t_last_s = float(t_s[-1])
+
+    def _check_measured(
+        self, columns: dict[str, np.ndarray], kinds: dict[str, np.ndarray], first: int
+    ) -> None:
+        if first + len(next(iter(columns.values()), [])) > self.limits.max_samples:
+            raise LeverFileError(
+                self.path, f"{TELEMETRY_TOPIC} holds over {self.limits.max_samples} rows"
+            )
+
+    def add(self, batch: MessageBatch) -> None:
+        if batch.channel.topic == LEVER_TOPIC:
+            self.lever.add(batch, self._check_lever)
+        elif batch.channel.topic == TELEMETRY_TOPIC:
+            if self.measured is None:
+                self.measured = FlatColumns(TELEMETRY_TOPIC, [], open_keys=True)
+            self.measured.add(batch, self._check_measured)
+            self.measured_log_ns.append(batch.log_time_ns)
+
+    def samples(self) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        lever = self.lever
+        has_distance = self._d_last_m is not None
+        return (lever.column("t_s"), lever.column("p_ref_bar"),
+                lever.column(_DISTANCE) if has_distance else None)
+
+    def measured_columns(self) -> dict[str, np.ndarray] | None:
+        if self.measured is None:
+            return None
+        columns = {
+            name: self.measured.column(name)
+            for name in self.measured.keys
+            if KIND_OTHER not in self.measured.kinds[name]
+        }
+        if "t_s" not in columns:
+            columns["t_s"] = np.concatenate(self.measured_log_ns).astype(np.float64) * 1e-9
+        return columns
 
 
-def _truncated_error(path: PathLike, scan: McapScan, extra: str = "") -> TruncatedFileError:
+def _lever_channel_problem(stream: McapStream) -> str | None:
+    for channel in stream.channels.values():
+        if channel.topic == LEVER_TOPIC and channel.message_encoding != "json":
+            return (
+                f"{LEVER_TOPIC} has message encoding {channel.message_encoding!r};"
+                " expected 'json'"
+            )
+    return None
+
+
+def _truncated_error(
+    path: PathLike, stream: McapStream, read: _LeverRead, extra: str = ""
+) -> TruncatedFileError:
     return TruncatedFileError(
         path,
-        scan.break_reason + extra,
-        messages_read=len(scan.topic(LEVER_TOPIC)),
-        byte_offset=scan.break_offset,
+        stream.break_reason + extra,
+        messages_read=read.lever.n_rows,
+        byte_offset=stream.break_offset,
     )
 
 
-def _lever_from_mcap(path: PathLike, raw: bytes, *, salvage: bool) -> LeverReference:
-    scan = scan_mcap(raw)
-    if scan.broken and not salvage:
-        raise _truncated_error(path, scan)
-    channel = _lever_channel(path, scan)
-    if channel is None:
-        if scan.broken:
-            raise _truncated_error(path, scan, f"; no {LEVER_TOPIC} samples before the break")
-        topics = sorted({c.topic for c in scan.channels.values()})
+def _lever_from_mcap(
+    path: PathLike, raw: bytes, *, salvage: bool, limits: LapLimits
+) -> LeverReference:
+    stream = McapStream(raw, max_messages=2 * limits.max_samples + 2)
+    read = _LeverRead(path, limits)
+    try:
+        for batch in stream.batches():
+            problem = _lever_channel_problem(stream)
+            if problem is not None:
+                raise LeverFileError(path, problem)
+            read.add(batch)
+    except McapLimitError as exc:
+        raise LeverFileError(path, f"{exc} (a lap has at most {limits.max_samples}"
+                                   " samples)") from exc
+    except PayloadError as exc:
+        raise LeverFileError(path, str(exc)) from exc
+    if stream.broken and not salvage:
+        raise _truncated_error(path, stream, read)
+    problem = _lever_channel_problem(stream)
+    if problem is not None:
+        raise LeverFileError(path, problem)
+    if not any(c.topic == LEVER_TOPIC for c in stream.channels.values()):
+        if stream.broken:
+            raise _truncated_error(path, stream, read, f"; no {LEVER_TOPIC} samples before"
+                                   " the break")
+        topics = sorted({c.topic for c in stream.channels.values()})
         raise LeverFileError(path, f"has no {LEVER_TOPIC} channel (topics: {topics})")
-    t_s, p_ref_bar = _lever_samples(path, scan.topic(LEVER_TOPIC))
-    if scan.broken and len(t_s) < MIN_SAMPLES:
-        raise _truncated_error(path, scan, f"; salvage needs at least {MIN_SAMPLES} samples")
+    t_s, p_ref_bar, distance_m = read.samples()
+    if stream.broken and len(t_s) < MIN_SAMPLES:
+        raise _truncated_error(path, stream, read,
+                               f"; salvage needs at least {MIN_SAMPLES} samples")
     return _reference(
         path,
         t_s,
         p_ref_bar,
-        metadata=scan.metadata.get(LAP_METADATA_NAME, {}),
-        measured=_measured(path, scan.topic(TELEMETRY_TOPIC)),
-        salvaged=scan.broken,
+        limits,
+        distance_m,
+        metadata=stream.metadata.get(LAP_METADATA_NAME, {}),
+        measured=read.measured_columns(),
+        salvaged=stream.broken,
     )
 
 
 # --- reading CSV ----------------------------------------------------------------------
 
 
-def _csv_lines(path: PathLike, raw: bytes) -> list[str]:
+def _csv_lines(path: PathLike, raw: bytes, limits: LapLimits) -> tuple[list[str], int | None]:
+    """The data lines of a CSV lever file and the column of ``distance_m`` (or None)."""
+    if raw.count(b"\n") > limits.max_samples + 1:
+        raise LeverFileError(
+            path, f"has over {limits.max_samples} lines; a lap has at most"
+            f" {limits.max_samples} samples"
+        )
     try:
         text = raw.decode("utf-8-sig")
     except UnicodeDecodeError as exc:
@@ -319,33 +476,41 @@ def _csv_lines(path: PathLike, raw: bytes) -> list[str]:
     if tuple(header[:2]) != _CSV_HEADER:
         first = lines[0][:60] if lines else ""
         raise LeverFileError(path, f"CSV header {first!r} must start with 't_s,p_ref_bar'")
-    return lines[1:]
+    return lines[1:], header.index(_DISTANCE) if _DISTANCE in header else None
 
 
-def _lever_from_csv(path: PathLike, raw: bytes, *, salvage: bool) -> LeverReference:
-    rows: list[tuple[float, float]] = []
+def _lever_from_csv(
+    path: PathLike, raw: bytes, *, salvage: bool, limits: LapLimits
+) -> LeverReference:
+    lines, distance_at = _csv_lines(path, raw, limits)
+    columns = [0, 1] if distance_at is None else [0, 1, distance_at]
+    names = ",".join([*_CSV_HEADER, *([_DISTANCE] if distance_at is not None else [])])
+    rows: list[tuple[float, ...]] = []
     broken = False
-    for line_number, line in enumerate(_csv_lines(path, raw), start=2):
+    for line_number, line in enumerate(lines, start=2):
         if not line.strip():
             continue
         try:
             fields = line.split(",")
-            rows.append((float(fields[0]), float(fields[1])))
+            rows.append(tuple(float(fields[j]) for j in columns))
         except (IndexError, ValueError) as exc:
             if salvage and len(rows) >= MIN_SAMPLES:
                 broken = True
                 break
             raise LeverFileError(
-                path, f"line {line_number} ({line[:60]!r}) is not t_s,p_ref_bar numbers"
+                path, f"line {line_number} ({line[:60]!r}) is not {names} numbers"
             ) from exc
-    samples = np.array(rows, dtype=np.float64).reshape(-1, 2)
-    return _reference(path, samples[:, 0], samples[:, 1], salvaged=broken)
+    samples = np.array(rows, dtype=np.float64).reshape(-1, len(columns))
+    distance = samples[:, 2] if distance_at is not None else None
+    return _reference(path, samples[:, 0], samples[:, 1], limits, distance, salvaged=broken)
 
 
 # --- public API -----------------------------------------------------------------------
 
 
-def read_lever(path: PathLike, *, salvage: bool = False) -> LeverReference:
+def read_lever(
+    path: PathLike, *, salvage: bool = False, max_lap_s: float = MAX_LAP_S
+) -> LeverReference:
     """Read and validate a lever-reference file (MCAP or CSV, told by its content).
 
     Parameters
@@ -357,35 +522,44 @@ def read_lever(path: PathLike, *, salvage: bool = False) -> LeverReference:
         For a file broken part-way (MCAP cut short or corrupt, CSV with an unreadable
         line), return its readable prefix (at least :data:`MIN_SAMPLES` samples) with
         ``salvaged=True`` instead of raising.
+    max_lap_s : float, default :data:`MAX_LAP_S`
+        Longest lap accepted [s], from the first sample (the service passes
+        ``BBW_MAX_LAP_S``); checked while the file is read.
 
     Returns
     -------
     LeverReference
-        At least :data:`MIN_SAMPLES` finite samples, time strictly increasing, median
-        rate >= :data:`MIN_RATE_HZ`, ``p_ref_bar >= 0``.
+        At least :data:`MIN_SAMPLES` finite samples over at least
+        :data:`MIN_DURATION_S` and at most ``max_lap_s`` (and at most
+        :data:`MAX_SAMPLES`), time strictly increasing, median rate >=
+        :data:`MIN_RATE_HZ`, ``p_ref_bar`` in [0, :data:`P_REF_MAX_BAR`], and
+        ``distance_m`` (finite, >= 0, non-decreasing) if every sample has it.
 
     Raises
     ------
     TruncatedFileError
         The MCAP file breaks at ``byte_offset`` after ``messages_read`` readable
-        samples (and ``salvage`` is False, or fewer than two samples are readable): cut
+        samples (and ``salvage`` is False, or too few samples are readable): cut
         short, or a record there is corrupt (a CRC mismatch, a chunk that does not
         decompress, decompresses to another size than it declares or declares more than
         :data:`bbw.sessions.io.mcap_scan.MAX_CHUNK_BYTES`, a record that does not parse). The
         reason says which.
     LeverFileError
         Anything else: unreadable or empty file, no ``/bbw/lever`` channel, a message
-        that is not ``{"t_s": number, "p_ref_bar": number}`` (or is JSON nested too
-        deeply to decode), wrong CSV header, text that is not UTF-8, or samples that
-        fail the checks above.
+        that is not a flat JSON object ``{"t_s": number, "p_ref_bar": number}`` (nested
+        objects or arrays, even inside a string, are refused before decoding), wrong CSV
+        header, text that is not UTF-8, more samples or a longer lap than the limits
+        (named with the sample and its time), or samples that fail the checks above.
 
     Notes
     -----
     No other exception escapes for any content of the file, and what a damaged size
-    field declares is never allocated: memory is bounded by the file's size and
-    :data:`~bbw.sessions.io.mcap_scan.MAX_CHUNK_BYTES` per chunk
-    (``tests/sessions/test_fuzz_lap_loader.py`` checks both).
+    field declares is never allocated: memory is bounded by the file's size,
+    :data:`~bbw.sessions.io.mcap_scan.MAX_CHUNK_BYTES` per chunk and the columns of at
+    most :data:`MAX_SAMPLES` samples (``tests/sessions/test_fuzz_lap_loader.py`` checks
+    this, with a family of decompression bombs).
     """
+    limits = LapLimits(max_lap_s=max_lap_s)
     try:
         raw = Path(path).read_bytes()
     except OSError as exc:
@@ -393,64 +567,43 @@ def read_lever(path: PathLike, *, salvage: bool = False) -> LeverReference:
     if not raw:
         raise LeverFileError(path, "file is empty")
     if raw.startswith(MCAP_MAGIC):
-        return _lever_from_mcap(path, raw, salvage=salvage)
+        return _lever_from_mcap(path, raw, salvage=salvage, limits=limits)
     if Path(path).suffix.lower() == ".mcap":
         raise LeverFileError(path, "is not an MCAP file (it does not start with the magic)")
-    return _lever_from_csv(path, raw, salvage=salvage)
+    return _lever_from_csv(path, raw, salvage=salvage, limits=limits)
 
 
-def _checked_samples(path: PathLike, t_s: Any, p_ref_bar: Any) -> tuple[np.ndarray, np.ndarray]:
+def _checked_samples(
+    path: PathLike, t_s: Any, p_ref_bar: Any, distance_m: Any = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     t = np.asarray(t_s, dtype=np.float64)
     p = np.asarray(p_ref_bar, dtype=np.float64)
-    problem = _sample_problem(t, p)
+    d = None if distance_m is None else np.asarray(distance_m, dtype=np.float64)
+    problem = _sample_problem(t, p, d)
     if problem is not None:
         raise LeverFileError(path, f"refusing to write: {problem}")
-    return t, p
+    return t, p, d
 
 
-@dataclass(frozen=True)
-class _Stream:
-    """Encoded messages of one channel of a file being written."""
-
-    topic: str
-    schema: dict[str, Any]
-    rows: list[bytes]
-    t_ns: list[int]
-
-
-def _lever_stream(path: PathLike, t_s: np.ndarray, p_ref_bar: np.ndarray) -> _Stream:
+def _lever_rows(path: PathLike, t_s: np.ndarray, p_ref_bar: np.ndarray,
+                distance_m: np.ndarray | None) -> tuple[list[bytes], np.ndarray]:
+    columns = {"t_s": t_s, "p_ref_bar": p_ref_bar}
+    if distance_m is not None:
+        columns[_DISTANCE] = distance_m
     try:
-        rows = encode_json_rows({"t_s": t_s, "p_ref_bar": p_ref_bar})
-        t_ns = log_time_ns(t_s).tolist()
+        return encode_json_rows(columns), log_time_ns(t_s)
     except ValueError as exc:  # a negative time
         raise LeverFileError(path, f"refusing to write: {exc}") from exc
-    return _Stream(LEVER_TOPIC, _LEVER_SCHEMA, rows, t_ns)
 
 
-def _measured_stream(path: PathLike, measured: dict[str, Any]) -> _Stream:
+def _measured_rows(path: PathLike, measured: dict[str, Any]) -> tuple[list[bytes], np.ndarray]:
     columns = {name: np.asarray(values) for name, values in measured.items()}
     if "t_s" not in columns:
         raise LeverFileError(path, "measured telemetry needs a t_s column")
     try:
-        rows = encode_json_rows(columns)
-        t_ns = log_time_ns(columns["t_s"]).tolist()
+        return encode_json_rows(columns), log_time_ns(columns["t_s"])
     except ValueError as exc:
         raise LeverFileError(path, f"measured telemetry: {exc}") from exc
-    return _Stream(TELEMETRY_TOPIC, telemetry_schema(columns), rows, t_ns)
-
-
-def _write_in_time_order(writer: Writer, streams: list[_Stream]) -> None:
-    """Register the channels and add their messages merged by log time."""
-    channel_ids = []
-    for stream in streams:
-        data = json.dumps(stream.schema).encode()
-        schema_id = writer.register_schema(stream.schema["title"], "jsonschema", data)
-        channel_ids.append(writer.register_channel(stream.topic, "json", schema_id))
-    merged = sorted(  # stable: ties keep the channel order
-        (t, j, k) for j, stream in enumerate(streams) for k, t in enumerate(stream.t_ns)
-    )
-    for t, j, k in merged:
-        writer.add_message(channel_ids[j], log_time=t, data=streams[j].rows[k], publish_time=t)
 
 
 def write_lever_mcap(
@@ -460,6 +613,7 @@ def write_lever_mcap(
     *,
     metadata: dict[str, str] | None = None,
     measured: dict[str, np.ndarray] | None = None,
+    distance_m: np.ndarray | None = None,
 ) -> None:
     """Write a lever reference as MCAP (zstd chunks, jsonschema schema, JSON messages).
 
@@ -477,6 +631,9 @@ def write_lever_mcap(
     measured : dict of str to array_like, optional
         Measured ``/bbw/telemetry`` columns (must include ``t_s``), one message per row,
         NaN as ``null``; the messages of both topics are written in time order.
+    distance_m : array_like, optional
+        Distance along the lap at each sample [m] (finite, >= 0, non-decreasing),
+        written as the ``distance_m`` field of every ``/bbw/lever`` message.
 
     Raises
     ------
@@ -486,30 +643,38 @@ def write_lever_mcap(
     OSError
         If the file cannot be created.
     """
-    t, p = _checked_samples(path, t_s, p_ref_bar)
-    streams = [_lever_stream(path, t, p)]
-    if measured is not None:
-        streams.append(_measured_stream(path, measured))
+    t, p, d = _checked_samples(path, t_s, p_ref_bar, distance_m)
+    lever = _lever_rows(path, t, p, d)
+    extra = _measured_rows(path, measured) if measured is not None else None
     with open(path, "wb") as file:
-        writer = open_mcap_writer(file, chunk_size_bytes=_CHUNK_SIZE_BYTES)
+        writer = ChunkedMcapWriter(file, chunk_size_bytes=_CHUNK_SIZE_BYTES)
         if metadata is not None:
             lap = {str(key): str(value) for key, value in metadata.items()}
             writer.add_metadata(LAP_METADATA_NAME, lap)
-        _write_in_time_order(writer, streams)
-        finish_mcap_writer(writer)
+        streams = [(writer.add_channel(LEVER_TOPIC, _LEVER_SCHEMA), *lever)]
+        if extra is not None:
+            schema = telemetry_schema(list(measured or {}))
+            streams.append((writer.add_channel(TELEMETRY_TOPIC, schema), *extra))
+        writer.add_merged(streams)
+        writer.finish()
 
 
-def write_lever_csv(path: PathLike, t_s: np.ndarray, p_ref_bar: np.ndarray) -> None:
-    """Write a lever reference as CSV with the header ``t_s,p_ref_bar``.
+def write_lever_csv(
+    path: PathLike, t_s: np.ndarray, p_ref_bar: np.ndarray, *, distance_m: Any = None
+) -> None:
+    """Write a lever reference as CSV with the header ``t_s,p_ref_bar`` (and
+    ``distance_m`` when given).
 
     Values are written with :data:`bbw.sessions.io.telemetry_mcap.FLOAT_FORMAT` (12 significant
     digits). Raises :class:`LeverFileError` if the samples fail the checks of
     :func:`read_lever` (nothing is written then).
     """
-    t, p = _checked_samples(path, t_s, p_ref_bar)
-    row = f"{FLOAT_FORMAT},{FLOAT_FORMAT}"
-    pairs = zip(t.tolist(), p.tolist(), strict=True)
-    lines = [",".join(_CSV_HEADER), *(row % pair for pair in pairs)]
+    t, p, d = _checked_samples(path, t_s, p_ref_bar, distance_m)
+    columns = [t, p] if d is None else [t, p, d]
+    header = [*_CSV_HEADER] if d is None else [*_CSV_HEADER, _DISTANCE]
+    row = ",".join([FLOAT_FORMAT] * len(columns))
+    lines = [",".join(header), *(row % values for values in zip(*(c.tolist() for c in columns),
+                                                                strict=True))]
     Path(path).write_bytes(("\n".join(lines) + "\n").encode())
 
 

@@ -1,15 +1,19 @@
-"""Robust reading of an MCAP file's records: a single pass that stops where the file is
-cut short or corrupt and remembers where (byte offset, messages read), and, for salvage,
-recovers the whole records of a chunk cut by the end of the file.
+"""Robust streaming read of an MCAP file: a single pass that yields each chunk's messages
+in bulk, stops where the file is cut short or corrupt and remembers where (byte offset),
+and, for salvage, recovers the whole records of a chunk cut by the end of the file.
 
 Chunks are decompressed here, not by the mcap library: its one-shot decompression
 allocates whatever size a (possibly damaged) zstd frame header or Chunk record declares,
 gigabytes for one flipped byte. Here a chunk is decompressed in bounded steps, at most
 :data:`MAX_CHUNK_BYTES`, and must give exactly the size its record declares; all chunks
-of a file decompress to at most :data:`MAX_DECOMPRESSED_BYTES` (a small file cannot
-expand into gigabytes of messages). A zstd or lz4 error, a size or CRC mismatch or a
-record running past the chunk's end marks the chunk corrupt (as :class:`ChunkError`) at
-the chunk's byte offset.
+of a file decompress to at most the caller's budget (default
+:data:`MAX_DECOMPRESSED_BYTES`), and the messages are counted while a chunk is walked
+(:func:`bbw.sessions.io.mcap_chunk.walk_records`), so that a small file that expands into
+millions of messages is refused (:class:`McapLimitError`) before they are decoded. A zstd
+or lz4 error, a size or CRC mismatch or a record running past the chunk's end marks the
+chunk corrupt (as :class:`ChunkError`) at the chunk's byte offset. Nothing is kept per
+message: a :class:`MessageBatch` is a view of one chunk's bytes with the offsets of its
+messages, for the caller to decode and drop.
 """
 
 from __future__ import annotations
@@ -17,15 +21,19 @@ from __future__ import annotations
 import io
 import struct
 import zlib
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 
 import lz4.frame
+import numpy as np
 import zstandard
 from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
 from mcap.opcode import Opcode
-from mcap.records import Channel, Chunk, McapRecord, Message, Metadata
+from mcap.records import Channel, Chunk, Message, Metadata
 from mcap.stream_reader import StreamReader
+
+from bbw.sessions.io.mcap_chunk import WALK_CUT, WALK_OK, WALK_TOO_MANY, walk_records
 
 __all__ = [
     "MAX_CHUNK_BYTES",
@@ -33,9 +41,9 @@ __all__ = [
     "MCAP_MAGIC",
     "MCAP_READ_ERRORS",
     "ChunkError",
-    "McapScan",
-    "chunk_records",
-    "scan_mcap",
+    "McapLimitError",
+    "McapStream",
+    "MessageBatch",
 ]
 
 #: The eight bytes every MCAP file starts (and ends) with.
@@ -67,33 +75,43 @@ class ChunkError(McapError):
     """A Chunk record whose content cannot be read (its message says why)."""
 
 
-@dataclass
-class McapScan:
-    """What a linear read of an MCAP file got before it ended or broke."""
+class McapLimitError(Exception):
+    """The file holds more than the reader was allowed to decode (not damage: a refusal)."""
 
-    channels: dict[int, Channel] = field(default_factory=dict)
-    messages: dict[str, list[Message]] = field(default_factory=dict)
-    metadata: dict[str, dict[str, str]] = field(default_factory=dict)
-    break_offset: int = -1  # where reading broke; -1 if it reached the end
-    break_reason: str = ""
 
-    @property
-    def broken(self) -> bool:
-        return self.break_offset >= 0
+@dataclass(frozen=True, eq=False)
+class MessageBatch:
+    """Messages of one channel from one chunk: offsets into the chunk's bytes.
 
-    def add(self, record: McapRecord) -> None:
-        if isinstance(record, Channel):
-            self.channels[record.id] = record
-        elif isinstance(record, Message):
-            channel = self.channels.get(record.channel_id)
-            if channel is None:
-                raise McapError(f"message on undeclared channel id {record.channel_id}")
-            self.messages.setdefault(channel.topic, []).append(record)
-        elif isinstance(record, Metadata):
-            self.metadata[record.name] = dict(record.metadata)
+    Attributes
+    ----------
+    channel : Channel
+        Their channel.
+    data : ndarray of uint8
+        The decompressed chunk (shared by the batches of the chunk; read-only).
+    log_time_ns : ndarray of int64
+        Each message's log time [ns].
+    start, end : ndarray of int64
+        Each message's payload is ``data[start[k]:end[k]]``.
+    """
 
-    def topic(self, name: str) -> list[Message]:
-        return self.messages.get(name, [])
+    channel: Channel
+    data: np.ndarray
+    log_time_ns: np.ndarray
+    start: np.ndarray
+    end: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.start)
+
+    def payload(self, k: int) -> bytes:
+        """The payload of message ``k`` of the batch."""
+        return self.data[self.start[k] : self.end[k]].tobytes()
+
+    def payloads(self) -> list[bytes]:
+        """Every payload of the batch, in order."""
+        raw = self.data.tobytes() if len(self) else b""
+        return [raw[a:b] for a, b in zip(self.start.tolist(), self.end.tolist(), strict=True)]
 
 
 def _record_name(opcode: int) -> str:
@@ -141,61 +159,8 @@ def _decompressed(compression: str, body: bytes, limit: int) -> bytes:
     raise ChunkError(f"unknown compression {compression[:40]!r}")
 
 
-def _records_in(data: bytes, *, whole: bool) -> list[McapRecord]:
-    """The Channel and Message records of decompressed chunk ``data`` (others skipped).
-
-    With ``whole``, every record must fit and parse (:class:`ChunkError` if one does
-    not); without, the complete records before the first that does not are returned.
-    """
-    records: list[McapRecord] = []
-    pos = 0
-    while pos < len(data):
-        if pos + 9 > len(data):
-            if whole:
-                raise ChunkError(f"chunk data ends inside a record header at byte {pos}")
-            break
-        opcode, length = struct.unpack_from("<BQ", data, pos)
-        end = pos + 9 + length
-        if end > len(data):
-            if whole:
-                raise ChunkError(f"{_record_name(opcode)} at chunk byte {pos} runs past the chunk")
-            break
-        stream = ReadDataStream(io.BytesIO(data[pos + 9 : end]))
-        try:
-            if opcode == Opcode.CHANNEL:
-                records.append(Channel.read(stream))
-            elif opcode == Opcode.MESSAGE:
-                records.append(Message.read(stream, length))
-        except MCAP_READ_ERRORS as exc:
-            if whole:
-                detail = str(exc) or type(exc).__name__
-                raise ChunkError(
-                    f"{_record_name(opcode)} at chunk byte {pos} is unreadable ({detail})"
-                ) from exc
-            break
-        pos = end
-    return records
-
-
-def chunk_records(
-    chunk: Chunk, *, budget_bytes: int = MAX_DECOMPRESSED_BYTES
-) -> list[McapRecord]:
-    """The Channel and Message records of a whole Chunk, its sizes and CRC checked.
-
-    Parameters
-    ----------
-    chunk : Chunk
-        The record, as the mcap stream reader gives it (still compressed).
-    budget_bytes : int
-        What is left of :data:`MAX_DECOMPRESSED_BYTES` after the file's earlier chunks.
-
-    Raises
-    ------
-    ChunkError
-        The chunk declares more than :data:`MAX_CHUNK_BYTES` or ``budget_bytes``, does
-        not decompress to the size it declares, fails its CRC, or holds a record that
-        does not fit or parse.
-    """
+def _checked_chunk_data(chunk: Chunk, budget_bytes: int) -> bytes:
+    """The decompressed content of ``chunk``, its sizes and CRC checked."""
     size = chunk.uncompressed_size
     if size > MAX_CHUNK_BYTES:
         raise ChunkError(
@@ -204,8 +169,8 @@ def chunk_records(
         )
     if size > budget_bytes:
         raise ChunkError(
-            f"with the chunks before it, the file decompresses to over"
-            f" {MAX_DECOMPRESSED_BYTES} bytes"
+            f"with the chunks before it, the file decompresses to over its budget"
+            f" ({size} bytes here, {max(budget_bytes, 0)} left)"
         )
     data = _decompressed(chunk.compression, chunk.data, size + 1)
     if len(data) != size:
@@ -216,55 +181,145 @@ def chunk_records(
             f"crc validation failed in Chunk, expected: {chunk.uncompressed_crc},"
             f" calculated: {zlib.crc32(data)}"
         )
-    return _records_in(data, whole=True)
+    return data
 
 
-def _cut_chunk_records(raw: bytes, offset: int) -> list[McapRecord]:
-    """Records of the Chunk at ``offset`` that survive the end of the file (no CRC)."""
-    try:
-        pos = offset + 9 + 8 + 8 + 8 + 4  # opcode, length, start, end, size, crc
-        (name_length,) = struct.unpack_from("<I", raw, pos)
-        compression = raw[pos + 4 : pos + 4 + name_length].decode("ascii")
-        body = raw[pos + 4 + name_length + 8 :]
-        return _records_in(_decompressed(compression, body, MAX_CHUNK_BYTES), whole=False)
-    except MCAP_READ_ERRORS:
+@dataclass
+class McapStream:
+    """A linear read of an MCAP file, yielding its messages chunk by chunk.
+
+    Iterate :meth:`batches`; afterwards :attr:`broken` tells whether it ended before the
+    footer, :attr:`break_offset` and :attr:`break_reason` where and why. Channel and
+    Metadata records are collected as they come.
+
+    Parameters
+    ----------
+    raw : bytes
+        The file (its magic already checked by the caller).
+    max_messages : int
+        Most messages (of all channels) to decode; the next raises
+        :class:`McapLimitError` while its chunk is walked, before it is decoded.
+    budget_bytes : int
+        Most bytes the file's chunks may decompress to; a chunk declaring more is
+        corrupt (:class:`ChunkError`, a break).
+    """
+
+    raw: bytes
+    max_messages: int
+    budget_bytes: int = MAX_DECOMPRESSED_BYTES
+    channels: dict[int, Channel] = field(default_factory=dict)
+    metadata: dict[str, dict[str, str]] = field(default_factory=dict)
+    messages_read: int = 0
+    break_offset: int = -1  # where reading broke; -1 if it reached the end
+    break_reason: str = ""
+
+    @property
+    def broken(self) -> bool:
+        return self.break_offset >= 0
+
+    def _chunk_batches(self, data: bytes, *, whole: bool) -> list[MessageBatch]:
+        """The messages of decompressed chunk ``data`` by channel, in file order.
+
+        With ``whole``, every record must fit and parse (:class:`ChunkError`); without
+        (a chunk cut by the end of the file), the records before the cut are used.
+        """
+        array = np.frombuffer(data, dtype=np.uint8)
+        left = self.max_messages - self.messages_read
+        status, stop, rec = walk_records(array, max(left, 0))
+        if status == WALK_TOO_MANY:
+            raise McapLimitError(
+                f"holds over {self.max_messages} messages; refusing to decode more"
+            )
+        if status != WALK_OK and whole:
+            what = _record_name(data[stop])
+            raise ChunkError(
+                f"{what} at chunk byte {stop} runs past the chunk" if status == WALK_CUT
+                else f"{what} at chunk byte {stop} is too short for a message"
+            )
+        for a, b in zip(rec["channel_start"].tolist(), rec["channel_end"].tolist(), strict=True):
+            try:
+                channel = Channel.read(ReadDataStream(io.BytesIO(data[a:b])))
+            except MCAP_READ_ERRORS as exc:
+                detail = str(exc) or type(exc).__name__
+                raise ChunkError(f"Channel record at chunk byte {a - 9} is unreadable"
+                                 f" ({detail})") from exc
+            self.channels[channel.id] = channel
+        return self._by_channel(array, rec)
+
+    def _by_channel(self, array: np.ndarray, rec: dict[str, np.ndarray]) -> list[MessageBatch]:
+        ids = rec["channel"]
+        batches = []
+        for channel_id in np.unique(ids).tolist():
+            channel = self.channels.get(channel_id)
+            if channel is None:
+                raise ChunkError(f"message on undeclared channel id {channel_id}")
+            mine = ids == channel_id
+            batches.append(MessageBatch(channel, array, rec["log_time_ns"][mine],
+                                        rec["start"][mine], rec["end"][mine]))
+        self.messages_read += len(ids)
+        return batches
+
+    def _loose_message(self, message: Message) -> MessageBatch:
+        """A Message record outside any chunk, as a batch of one."""
+        data = np.frombuffer(message.data, dtype=np.uint8)
+        rec = {"channel": np.array([message.channel_id]),
+               "log_time_ns": np.array([message.log_time], dtype=np.int64),
+               "start": np.array([0]), "end": np.array([len(data)])}
+        if self.messages_read >= self.max_messages:
+            raise McapLimitError(
+                f"holds over {self.max_messages} messages; refusing to decode more"
+            )
+        return self._by_channel(data, rec)[0]
+
+    def _cut_chunk(self, offset: int) -> list[MessageBatch]:
+        """Messages of the Chunk at ``offset`` that survive the end of the file (no CRC)."""
+        raw = self.raw
+        try:
+            pos = offset + 9 + 8 + 8 + 8 + 4  # opcode, length, start, end, size, crc
+            (name_length,) = struct.unpack_from("<I", raw, pos)
+            compression = raw[pos + 4 : pos + 4 + name_length].decode("ascii")
+            body = raw[pos + 4 + name_length + 8 :]
+            limit = min(MAX_CHUNK_BYTES, self.budget_bytes)
+            return self._chunk_batches(_decompressed(compression, body, limit), whole=False)
+        except MCAP_READ_ERRORS:
+            return []
+
+    def _stop(self, offset: int, exc: Exception, *, in_chunk: bool) -> list[MessageBatch]:
+        self.break_offset = offset
+        self.break_reason, truncated = _break_reason(self.raw, offset, exc)
+        if truncated and not in_chunk and self.raw[offset : offset + 1] == bytes([Opcode.CHUNK]):
+            return self._cut_chunk(offset)
         return []
 
-
-def _stop(scan: McapScan, raw: bytes, offset: int, exc: Exception, *, in_chunk: bool) -> None:
-    scan.break_offset = offset
-    scan.break_reason, truncated = _break_reason(raw, offset, exc)
-    if truncated and not in_chunk and raw[offset : offset + 1] == bytes([Opcode.CHUNK]):
-        for record in _cut_chunk_records(raw, offset):
+    def batches(self) -> Iterator[MessageBatch]:
+        """The messages of the file, one batch per channel and chunk, in file order."""
+        buffer = io.BytesIO(self.raw)
+        reader = StreamReader(
+            buffer, emit_chunks=True, validate_crcs=True, record_size_limit=len(self.raw)
+        )
+        records = reader.records
+        while True:
+            offset = max(buffer.tell(), len(MCAP_MAGIC))  # the magic was checked by the caller
             try:
-                scan.add(record)
-            except McapError:
+                record = next(records)
+            except StopIteration:
                 return
-
-
-def scan_mcap(raw: bytes) -> McapScan:
-    """Read ``raw`` record by record until the footer or the first unreadable record."""
-    scan = McapScan()
-    remaining_bytes = MAX_DECOMPRESSED_BYTES
-    buffer = io.BytesIO(raw)
-    reader = StreamReader(buffer, emit_chunks=True, validate_crcs=True, record_size_limit=len(raw))
-    records = reader.records
-    while True:
-        offset = max(buffer.tell(), len(MCAP_MAGIC))  # the magic was checked by the caller
-        try:
-            record = next(records)
-        except StopIteration:
-            return scan
-        except MCAP_READ_ERRORS as exc:
-            _stop(scan, raw, offset, exc, in_chunk=False)
-            return scan
-        try:
-            items = [record]
-            if isinstance(record, Chunk):
-                items = chunk_records(record, budget_bytes=remaining_bytes)
-                remaining_bytes -= record.uncompressed_size
-            for item in items:
-                scan.add(item)
-        except MCAP_READ_ERRORS as exc:
-            _stop(scan, raw, offset, exc, in_chunk=True)
-            return scan
+            except MCAP_READ_ERRORS as exc:
+                yield from self._stop(offset, exc, in_chunk=False)
+                return
+            try:
+                batches = []
+                if isinstance(record, Chunk):
+                    data = _checked_chunk_data(record, self.budget_bytes)
+                    self.budget_bytes -= len(data)
+                    batches = self._chunk_batches(data, whole=True)
+                elif isinstance(record, Channel):
+                    self.channels[record.id] = record
+                elif isinstance(record, Message):
+                    batches = [self._loose_message(record)]
+                elif isinstance(record, Metadata):
+                    self.metadata[record.name] = dict(record.metadata)
+            except MCAP_READ_ERRORS as exc:
+                yield from self._stop(offset, exc, in_chunk=True)
+                return
+            yield from batches

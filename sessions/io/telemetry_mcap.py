@@ -21,26 +21,23 @@ digits), so a round trip agrees to a relative 5e-12.
 
 from __future__ import annotations
 
-import io
 import json
 import os
-import struct
 import sys
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, Any, cast
+from types import TracebackType
+from typing import IO, Any
 
 import numpy as np
-from mcap.exceptions import EndOfFile, RecordLengthLimitExceeded
-from mcap.records import Chunk, Message
-from mcap.stream_reader import StreamReader
-from mcap.writer import CompressionType, Writer
 
-from bbw.core.supervisor import fault_intervals, fault_label
+from bbw.core.supervisor import FaultInterval, fault_intervals, fault_label
 from bbw.core.telemetry import ZONE_NAMES, BrakingEvent, FieldKind, Telemetry
 from bbw.sessions.errors import TelemetryFileError
-from bbw.sessions.io.mcap_scan import MCAP_MAGIC, MCAP_READ_ERRORS, McapScan, chunk_records
+from bbw.sessions.io.mcap_chunk import PAYLOAD_NESTED, PAYLOAD_NOT_OBJECT, parse_flat_objects
+from bbw.sessions.io.mcap_scan import MCAP_MAGIC, MCAP_READ_ERRORS, McapStream, MessageBatch
+from bbw.sessions.io.mcap_writer import ChunkedMcapWriter
 from bbw.sessions.io.message_schemas import (
     EVENT_SCHEMA,
     FAULT_EVENT_SCHEMA,
@@ -59,11 +56,10 @@ __all__ = [
     "SESSION_METADATA_NAME",
     "TELEMETRY_FIELDS",
     "TELEMETRY_TOPIC",
+    "SessionMcapWriter",
     "TelemetryFile",
     "encode_json_rows",
-    "finish_mcap_writer",
     "log_time_ns",
-    "open_mcap_writer",
     "read_telemetry_mcap",
     "telemetry_csv",
     "telemetry_schema",
@@ -183,40 +179,6 @@ def log_time_ns(t_s: np.ndarray) -> np.ndarray:
     return np.round(t * 1e9).astype(np.int64)
 
 
-def open_mcap_writer(stream: IO[bytes], *, chunk_size_bytes: int = 1024 * 1024) -> Writer:
-    """A started MCAP writer with zstd chunks, chunk CRCs and the data-section CRC.
-
-    ``chunk_size_bytes`` is the uncompressed size at which a chunk is closed.
-    """
-    writer = Writer(
-        stream,
-        chunk_size=chunk_size_bytes,
-        compression=CompressionType.ZSTD,
-        enable_data_crcs=True,
-    )
-    writer.start()
-    return writer
-
-
-def finish_mcap_writer(writer: Writer) -> None:
-    """Write the summary and footer of ``writer`` (mcap's ``Writer.finish``, which has no
-    annotations, called through a typed reference)."""
-    finish = cast("Callable[[], None]", writer.finish)
-    finish()
-
-
-def _add_channel(writer: Writer, topic: str, schema: dict[str, Any]) -> int:
-    schema_id = writer.register_schema(
-        name=schema["title"], encoding="jsonschema", data=json.dumps(schema).encode()
-    )
-    return writer.register_channel(topic=topic, message_encoding="json", schema_id=schema_id)
-
-
-def _add_messages(writer: Writer, channel_id: int, rows: list[bytes], t_ns: np.ndarray) -> None:
-    for sequence, (data, t) in enumerate(zip(rows, t_ns.tolist(), strict=True)):
-        writer.add_message(channel_id, log_time=t, data=data, publish_time=t, sequence=sequence)
-
-
 def _zone_strings(codes: np.ndarray) -> np.ndarray:
     keys = np.array(sorted(ZONE_NAMES), dtype=np.float64)
     known = np.isin(codes, keys)
@@ -299,6 +261,95 @@ def _session_metadata(scenario: str, params: dict[str, Any], version: str) -> di
     return {"scenario": str(scenario), "params": params_json, "version": str(version)}
 
 
+class SessionMcapWriter:
+    """A session telemetry file written as the run goes (docs/design.md §4.4).
+
+    Telemetry is added chunk by chunk (:meth:`add_telemetry`) and goes to the file in
+    zstd chunks as they fill, so a run of any length is written in constant memory;
+    :meth:`finish` adds the events, fault intervals and parameter changes and the
+    summary. Used as a context manager, a file left unfinished by an exception is
+    removed.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        File to create (overwritten if it exists).
+    scenario, params, version
+        As for :func:`write_telemetry_mcap`.
+
+    Raises
+    ------
+    TelemetryFileError
+        If ``params`` cannot be stored as JSON, or (from :meth:`add_telemetry` and
+        :meth:`finish`) a row cannot be encoded.
+    """
+
+    def __init__(
+        self, path: str | os.PathLike[str], *, scenario: str, params: dict[str, Any],
+        version: str,
+    ) -> None:
+        self.path = path
+        try:
+            session = _session_metadata(scenario, params, version)
+        except ValueError as exc:
+            raise TelemetryFileError(path, f"cannot write session: {exc}") from exc
+        self._file: IO[bytes] = open(path, "wb")  # noqa: SIM115 - closed by finish/__exit__
+        self._writer = ChunkedMcapWriter(self._file)
+        self._writer.add_metadata(SESSION_METADATA_NAME, session)
+        self._telemetry_id = self._writer.add_channel(TELEMETRY_TOPIC, telemetry_schema())
+        self.rows = 0
+
+    def add_telemetry(self, telemetry: Telemetry) -> None:
+        """Append the rows of ``telemetry`` (one per pressure-loop tick)."""
+        if len(telemetry) == 0:
+            return
+        try:
+            rows = encode_json_rows(_file_columns(telemetry))
+            t_ns = log_time_ns(telemetry["t_s"])
+        except (ValueError, TypeError) as exc:
+            raise TelemetryFileError(self.path, f"cannot write session: {exc}") from exc
+        self._writer.add_messages(self._telemetry_id, rows, t_ns)
+        self.rows += len(rows)
+
+    def finish(
+        self,
+        events: Sequence[BrakingEvent],
+        faults: Sequence[FaultInterval],
+        parameter_changes: Sequence[Mapping[str, Any]] | None = None,
+    ) -> None:
+        """Write the events, the fault intervals, the parameter changes (a channel even
+        if empty, when not None) and the summary, and close the file."""
+        try:
+            event_rows, event_ns = _encode_events(events)
+            fault_rows = [_dumps(f) for f in faults]
+            fault_ns = log_time_ns(np.array([f["t_start_s"] for f in faults], dtype=float))
+            changes = None
+            if parameter_changes is not None:
+                changes = _encode_parameter_changes(parameter_changes)
+        except (ValueError, TypeError) as exc:
+            raise TelemetryFileError(self.path, f"cannot write session: {exc}") from exc
+        writer = self._writer
+        writer.add_messages(writer.add_channel(EVENTS_TOPIC, EVENT_SCHEMA), event_rows, event_ns)
+        writer.add_messages(writer.add_channel(FAULTS_TOPIC, FAULT_EVENT_SCHEMA), fault_rows,
+                            fault_ns)
+        if changes is not None:
+            channel_id = writer.add_channel(PARAMETER_CHANGES_TOPIC, PARAMETER_CHANGE_SCHEMA)
+            writer.add_messages(channel_id, *changes)
+        writer.finish()
+        self._file.close()
+
+    def __enter__(self) -> SessionMcapWriter:
+        return self
+
+    def __exit__(
+        self, kind: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        if not self._file.closed:
+            self._file.close()
+            if kind is not None:
+                Path(self.path).unlink(missing_ok=True)
+
+
 def write_telemetry_mcap(
     path: str | os.PathLike[str],
     telemetry: Telemetry,
@@ -338,31 +389,19 @@ def write_telemetry_mcap(
         If the file cannot be created.
     """
     try:
-        rows = encode_json_rows(_file_columns(telemetry))
-        rows_ns = log_time_ns(telemetry["t_s"])
-        event_rows, event_ns = _encode_events(events)
-        faults = fault_intervals(telemetry["t_s"], telemetry["fault"])
-        fault_rows = [_dumps(f) for f in faults]
-        fault_ns = log_time_ns(np.array([f["t_start_s"] for f in faults], dtype=float))
-        changes = None
+        columns = _file_columns(telemetry)
+        log_time_ns(telemetry["t_s"])
+        _encode_events(events)
         if parameter_changes is not None:
-            changes = _encode_parameter_changes(parameter_changes)
-        session = _session_metadata(scenario, params, version)
+            _encode_parameter_changes(parameter_changes)
+        _session_metadata(scenario, params, version)
     except (ValueError, TypeError) as exc:
         raise TelemetryFileError(path, f"cannot write session: {exc}") from exc
-    with open(path, "wb") as stream:
-        writer = open_mcap_writer(stream)
-        writer.add_metadata(SESSION_METADATA_NAME, session)
-        telemetry_id = _add_channel(writer, TELEMETRY_TOPIC, telemetry_schema())
-        _add_messages(writer, telemetry_id, rows, rows_ns)
-        events_id = _add_channel(writer, EVENTS_TOPIC, EVENT_SCHEMA)
-        _add_messages(writer, events_id, event_rows, event_ns)
-        faults_id = _add_channel(writer, FAULTS_TOPIC, FAULT_EVENT_SCHEMA)
-        _add_messages(writer, faults_id, fault_rows, fault_ns)
-        if changes is not None:
-            channel_id = _add_channel(writer, PARAMETER_CHANGES_TOPIC, PARAMETER_CHANGE_SCHEMA)
-            _add_messages(writer, channel_id, *changes)
-        finish_mcap_writer(writer)
+    del columns
+    faults = fault_intervals(telemetry["t_s"], telemetry["fault"])
+    with SessionMcapWriter(path, scenario=scenario, params=params, version=version) as out:
+        out.add_telemetry(telemetry)
+        out.finish(events, faults, parameter_changes)
 
 
 def telemetry_csv(telemetry: Telemetry) -> str:
@@ -423,28 +462,32 @@ class TelemetryFile:
         return len(self.columns["t_s"])
 
 
-def _read_records(raw: bytes) -> McapScan:
-    """All channels, messages (by topic, file order) and metadata; CRCs validated.
+def _read_records(
+    path: str | os.PathLike[str], raw: bytes
+) -> tuple[McapStream, dict[str, list[dict[str, Any]]]]:
+    """The file's channels and metadata, and the JSON objects of our topics (file
+    order); CRCs validated, each chunk's payloads decoded in one call.
 
-    Chunks are expanded by :func:`bbw.sessions.io.mcap_scan.chunk_records`, which checks the
-    size a chunk declares before allocating it (the mcap reader would allocate whatever
-    a damaged size field says). No limit on the whole file: long stints are big.
+    No limit on the whole file: long stints are big (each chunk is bounded by
+    :data:`bbw.sessions.io.mcap_scan.MAX_CHUNK_BYTES`).
     """
-    out = McapScan()
-    reader = StreamReader(
-        io.BytesIO(raw), emit_chunks=True, validate_crcs=True, record_size_limit=len(raw)
-    )
-    for record in reader.records:
-        if isinstance(record, Chunk):
-            for inner in chunk_records(record, budget_bytes=sys.maxsize):
-                out.add(inner)
-        else:
-            out.add(record)
-    return out
+    stream = McapStream(raw, max_messages=sys.maxsize, budget_bytes=sys.maxsize)
+    rows: dict[str, list[dict[str, Any]]] = {topic: [] for topic in _TOPICS}
+    for batch in stream.batches():
+        topic = batch.channel.topic
+        if topic in rows:
+            _check_encodings(path, stream)
+            rows[topic].extend(_decode_objects(path, topic, len(rows[topic]), batch))
+    if stream.broken:
+        raise TelemetryFileError(
+            path, "file ends before its footer (truncated)" if "truncated" in stream.break_reason
+            else f"is corrupt ({stream.break_reason})"
+        )
+    return stream, rows
 
 
-def _check_encodings(path: str | os.PathLike[str], records: McapScan) -> None:
-    for channel in records.channels.values():
+def _check_encodings(path: str | os.PathLike[str], stream: McapStream) -> None:
+    for channel in stream.channels.values():
         if channel.topic in _TOPICS and channel.message_encoding != "json":
             raise TelemetryFileError(
                 path,
@@ -454,17 +497,29 @@ def _check_encodings(path: str | os.PathLike[str], records: McapScan) -> None:
 
 
 def _decode_objects(
-    path: str | os.PathLike[str], topic: str, messages: list[Message]
+    path: str | os.PathLike[str], topic: str, first: int, batch: MessageBatch
 ) -> list[dict[str, Any]]:
-    rows = []
-    for k, message in enumerate(messages):
-        try:
-            row = json.loads(message.data)
-        except ValueError as exc:
-            raise TelemetryFileError(path, f"{topic} message {k} is not JSON: {exc}") from exc
-        if not isinstance(row, dict):
-            raise TelemetryFileError(path, f"{topic} message {k} is not a JSON object")
-        rows.append(row)
+    """The messages of ``batch`` as flat JSON objects (``first`` numbers the first)."""
+    _, _, status = parse_flat_objects(batch.data, batch.start, batch.end, ())
+    bad = np.flatnonzero((status == PAYLOAD_NOT_OBJECT) | (status == PAYLOAD_NESTED))
+    if bad.size:
+        raise TelemetryFileError(path, f"{topic} message {first + int(bad[0])} is not a flat"
+                                       " JSON object")
+    payloads = batch.payloads()
+    try:
+        rows: list[Any] = json.loads(b"[" + b",".join(payloads) + b"]")
+    except (ValueError, RecursionError):
+        for k, payload in enumerate(payloads):
+            try:
+                json.loads(payload)
+            except ValueError as exc:
+                raise TelemetryFileError(
+                    path, f"{topic} message {first + k} is not JSON: {exc}"
+                ) from exc
+        raise TelemetryFileError(path, f"{topic} messages are not JSON") from None
+    for k, row in enumerate(rows):
+        if not isinstance(row, dict) or len(rows) != len(payloads):
+            raise TelemetryFileError(path, f"{topic} message {first + k} is not a JSON object")
     return rows
 
 
@@ -504,8 +559,8 @@ def _telemetry_columns(
     return columns
 
 
-def _session(path: str | os.PathLike[str], records: McapScan) -> dict[str, Any]:
-    record = records.metadata.get(SESSION_METADATA_NAME)
+def _session(path: str | os.PathLike[str], stream: McapStream) -> dict[str, Any]:
+    record = stream.metadata.get(SESSION_METADATA_NAME)
     if record is None:
         raise TelemetryFileError(path, f"has no {SESSION_METADATA_NAME!r} metadata record")
     missing = [key for key in ("scenario", "params", "version") if key not in record]
@@ -556,22 +611,17 @@ def read_telemetry_mcap(path: str | os.PathLike[str]) -> TelemetryFile:
     if not raw.startswith(MCAP_MAGIC):
         raise TelemetryFileError(path, "is not an MCAP file (bad magic bytes)")
     try:
-        records = _read_records(raw)
-    except (EndOfFile, struct.error, RecordLengthLimitExceeded) as exc:  # runs past the end
-        raise TelemetryFileError(path, "file ends before its footer (truncated)") from exc
+        stream, rows = _read_records(path, raw)
     except MCAP_READ_ERRORS as exc:
         reason = str(exc) or type(exc).__name__
         raise TelemetryFileError(path, f"is corrupt ({reason})") from exc
-    _check_encodings(path, records)
-    if not any(c.topic == TELEMETRY_TOPIC for c in records.channels.values()):
+    _check_encodings(path, stream)
+    if not any(c.topic == TELEMETRY_TOPIC for c in stream.channels.values()):
         raise TelemetryFileError(path, f"has no {TELEMETRY_TOPIC} channel")
-    rows = _decode_objects(path, TELEMETRY_TOPIC, records.messages.get(TELEMETRY_TOPIC, []))
-    events = _decode_objects(path, EVENTS_TOPIC, records.messages.get(EVENTS_TOPIC, []))
-    changes = records.messages.get(PARAMETER_CHANGES_TOPIC, [])
     return TelemetryFile(
-        columns=_telemetry_columns(path, rows),
-        events=[_none_to_nan(row) for row in events],
-        faults=_decode_objects(path, FAULTS_TOPIC, records.messages.get(FAULTS_TOPIC, [])),
-        session=_session(path, records),
-        parameter_changes=_decode_objects(path, PARAMETER_CHANGES_TOPIC, changes),
+        columns=_telemetry_columns(path, rows[TELEMETRY_TOPIC]),
+        events=[_none_to_nan(row) for row in rows[EVENTS_TOPIC]],
+        faults=rows[FAULTS_TOPIC],
+        session=_session(path, stream),
+        parameter_changes=rows[PARAMETER_CHANGES_TOPIC],
     )

@@ -10,10 +10,12 @@ from __future__ import annotations
 import contextlib
 import json
 from pathlib import Path
+from typing import BinaryIO
 
 import numpy as np
 import pytest
 from mcap.reader import NonSeekingReader, make_reader
+from mcap.writer import CompressionType, Writer
 
 import bbw.sessions.io.telemetry_mcap as telemetry_module
 from bbw.core.supervisor import FAULT_MAP, FAULT_PRESSURE, fault_mask
@@ -26,7 +28,6 @@ from bbw.core.telemetry import (
     Telemetry,
 )
 from bbw.sessions.errors import TelemetryFileError
-from bbw.sessions.io.mcap_scan import scan_mcap
 from bbw.sessions.io.message_schemas import OPTIONAL_TELEMETRY_FIELDS
 from bbw.sessions.io.telemetry_mcap import (
     EVENTS_TOPIC,
@@ -35,11 +36,17 @@ from bbw.sessions.io.telemetry_mcap import (
     TELEMETRY_FIELDS,
     TELEMETRY_TOPIC,
     encode_json_rows,
-    open_mcap_writer,
     read_telemetry_mcap,
     telemetry_csv,
     write_telemetry_mcap,
 )
+
+def _mcap_writer(stream: BinaryIO) -> Writer:
+    """The mcap package's own writer (files as other tools write them)."""
+    writer = Writer(stream, compression=CompressionType.ZSTD, enable_data_crcs=True)
+    writer.start()
+    return writer
+
 
 RTOL_FORMAT = 1e-11  # %.12g keeps 12 significant digits: error <= 5e-12
 FLOAT_FIELDS = [
@@ -158,12 +165,13 @@ def test_files_from_before_the_fault_fields_stay_readable(tmp_path: Path) -> Non
     telemetry = _telemetry()
     path = tmp_path / "old.mcap"
     write_telemetry_mcap(path, telemetry, EVENTS, scenario="s", params=PARAMS, version="0")
-    records = scan_mcap(path.read_bytes())
-    rows = [json.loads(m.data) for m in records.messages[TELEMETRY_TOPIC]]
+    with open(path, "rb") as stream:
+        messages = make_reader(stream, validate_crcs=True).iter_messages([TELEMETRY_TOPIC])
+        rows = [json.loads(message.data) for _, _, message in messages]
     old = [{k: v for k, v in row.items() if k not in OPTIONAL_TELEMETRY_FIELDS} for row in rows]
     old_path = tmp_path / "written-before.mcap"
     with open(old_path, "wb") as stream:
-        writer = open_mcap_writer(stream)
+        writer = _mcap_writer(stream)
         writer.add_metadata("bbw.session", {"scenario": "s", "params": "{}", "version": "0"})
         schema_id = writer.register_schema(
             name="bbw.Telemetry", encoding="jsonschema", data=b"{}"
@@ -394,7 +402,7 @@ def test_lever_file_is_not_a_session(tmp_path: Path) -> None:
     from bbw.sessions.io.lever import write_lever_mcap
 
     path = tmp_path / "lap.mcap"
-    write_lever_mcap(path, np.arange(100) / 100.0, np.ones(100))
+    write_lever_mcap(path, np.arange(101) / 100.0, np.ones(101))
     with pytest.raises(TelemetryFileError, match="has no /bbw/telemetry channel"):
         read_telemetry_mcap(path)
 
@@ -491,7 +499,7 @@ def test_every_topic_of_ours_must_be_json(tmp_path: Path, topic: str) -> None:
     topic it is (the faults topic was once left unchecked)."""
     path = tmp_path / "cbor.mcap"
     with open(path, "wb") as stream:
-        writer = open_mcap_writer(stream)
+        writer = _mcap_writer(stream)
         writer.add_metadata("bbw.session", {"scenario": "s", "params": "{}", "version": "0"})
         schema_id = writer.register_schema(name="x", encoding="jsonschema", data=b"{}")
         channels = {

@@ -1,0 +1,280 @@
+"""An MCAP writer that builds each chunk's bytes in bulk: zstd chunks with their CRC,
+message indexes, chunk indexes, a summary (schemas, channels, statistics, chunk and
+metadata indexes, summary offsets) and the data-section and summary CRCs, laid out as
+the MCAP specification says. The Message records of a chunk are assembled with numpy
+from the encoded payloads and their times (one call per chunk, not per message); the
+few other records are serialised with the ``mcap`` package's record classes. Chunks go
+to the file as soon as they are full, so a long run is written in constant memory.
+"""
+
+from __future__ import annotations
+
+import json
+import struct
+import zlib
+from collections import defaultdict
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import IO, Any
+
+import numpy as np
+import zstandard
+from mcap.data_stream import RecordBuilder
+from mcap.opcode import Opcode
+from mcap.records import (
+    Channel,
+    Chunk,
+    ChunkIndex,
+    DataEnd,
+    Footer,
+    Header,
+    McapRecord,
+    Metadata,
+    MetadataIndex,
+    Schema,
+    Statistics,
+    SummaryOffset,
+)
+
+from bbw.sessions.io.mcap_scan import MCAP_MAGIC
+from bbw.sessions.version import package_version
+
+__all__ = ["CHUNK_BYTES", "ChunkedMcapWriter"]
+
+#: Uncompressed size at which a chunk is closed [bytes] (the mcap writer's default).
+CHUNK_BYTES = 1024 * 1024
+_MESSAGE_HEADER = np.dtype(
+    [("opcode", "u1"), ("length", "<u8"), ("channel", "<u2"), ("sequence", "<u4"),
+     ("log_time", "<u8"), ("publish_time", "<u8")]
+)
+_INDEX_ENTRY = np.dtype([("log_time", "<u8"), ("offset", "<u8")])
+
+
+def _record_bytes(record: McapRecord) -> bytes:
+    builder = RecordBuilder()
+    record.write(builder)
+    data: bytes = builder.end()
+    return data
+
+
+@dataclass(frozen=True)
+class _Pending:
+    """Encoded messages waiting for their chunk, in file order."""
+
+    channel: np.ndarray
+    sequence: np.ndarray
+    payloads: list[bytes]
+    t_ns: np.ndarray
+
+
+class ChunkedMcapWriter:
+    """Write an MCAP file chunk by chunk (JSON messages, jsonschema schemas).
+
+    Parameters
+    ----------
+    stream : binary file
+        Where the file goes, from its first byte.
+    chunk_size_bytes : int
+        Uncompressed size at which a chunk is closed.
+
+    Notes
+    -----
+    Schemas and channels are written in the data section before the first chunk that
+    needs them, and again in the summary; every chunk carries a CRC of its
+    uncompressed bytes and a message index per channel.
+    """
+
+    def __init__(self, stream: IO[bytes], *, chunk_size_bytes: int = CHUNK_BYTES) -> None:
+        self._stream = stream
+        self._chunk_size = chunk_size_bytes
+        self._offset = 0
+        self._crc = 0
+        self._schemas: list[Schema] = []
+        self._channels: list[Channel] = []
+        self._chunk_indexes: list[ChunkIndex] = []
+        self._metadata_indexes: list[MetadataIndex] = []
+        self._counts: dict[int, int] = defaultdict(int)
+        self._first_ns: int | None = None
+        self._last_ns = 0
+        self._pending: list[_Pending] = []
+        self._pending_bytes = 0
+        self._write(MCAP_MAGIC)
+        self._write(_record_bytes(Header(profile="", library=f"bbw {package_version()}")))
+
+    def _write(self, data: bytes) -> None:
+        self._stream.write(data)
+        self._crc = zlib.crc32(data, self._crc)
+        self._offset += len(data)
+
+    def add_channel(self, topic: str, schema: dict[str, Any]) -> int:
+        """Register a JSON channel on ``topic`` whose schema (jsonschema) is ``schema``
+        (its ``title`` names it); returns the channel id."""
+        schema_record = Schema(
+            id=len(self._schemas) + 1, name=schema["title"], encoding="jsonschema",
+            data=json.dumps(schema).encode(),
+        )
+        channel = Channel(
+            id=len(self._channels) + 1, topic=topic, message_encoding="json",
+            schema_id=schema_record.id, metadata={},
+        )
+        self._schemas.append(schema_record)
+        self._channels.append(channel)
+        self._write(_record_bytes(schema_record) + _record_bytes(channel))
+        return channel.id
+
+    def add_metadata(self, name: str, values: dict[str, str]) -> None:
+        """A Metadata record (written at once, between chunks)."""
+        self.flush()
+        data = _record_bytes(Metadata(name=name, metadata=values))
+        self._metadata_indexes.append(MetadataIndex(offset=self._offset, length=len(data),
+                                                    name=name))
+        self._write(data)
+
+    def add_messages(self, channel_id: int, payloads: list[bytes], t_ns: np.ndarray) -> None:
+        """Queue messages of one channel (log time = publish time = ``t_ns``; sequence
+        numbers continue the channel's); full chunks are written."""
+        self._queue(np.full(len(payloads), channel_id), payloads, np.asarray(t_ns))
+
+    def add_merged(self, streams: Sequence[tuple[int, list[bytes], np.ndarray]]) -> None:
+        """Messages of several channels ``(channel_id, payloads, t_ns)``, written merged
+        by log time (ties keep the order of ``streams``)."""
+        channel = np.concatenate([np.full(len(p), c) for c, p, _ in streams])
+        t_ns = np.concatenate([np.asarray(t, dtype=np.int64) for _, _, t in streams])
+        payloads = [p for _, rows, _ in streams for p in rows]
+        order = np.lexsort((np.arange(len(t_ns)), t_ns))
+        self._queue(channel[order], [payloads[k] for k in order.tolist()], t_ns[order])
+
+    def _queue(self, channel: np.ndarray, payloads: list[bytes], t_ns: np.ndarray) -> None:
+        n = len(payloads)
+        if n == 0:
+            return
+        t_ns = t_ns.astype(np.int64)
+        sizes = np.fromiter(map(len, payloads), dtype=np.int64, count=n) + _MESSAGE_HEADER.itemsize
+        sequence = np.empty(n, dtype=np.int64)
+        for c in np.unique(channel).tolist():
+            mine = channel == c
+            sequence[mine] = self._counts[c] + np.arange(int(mine.sum()))
+            self._counts[c] += int(mine.sum())
+        first, last = int(t_ns.min()), int(t_ns.max())
+        self._first_ns = first if self._first_ns is None else min(first, self._first_ns)
+        self._last_ns = max(last, self._last_ns)
+        # cut where the chunk in progress reaches the chunk size
+        filled = self._pending_bytes + np.cumsum(sizes)
+        cuts = np.searchsorted(filled, np.arange(1, int(filled[-1] // self._chunk_size) + 1)
+                               * self._chunk_size, side="left") + 1
+        begin = 0
+        for cut in [*np.unique(cuts[cuts < n]).tolist(), n]:
+            part = slice(begin, cut)
+            self._pending.append(_Pending(channel[part], sequence[part], payloads[begin:cut],
+                                          t_ns[part]))
+            self._pending_bytes += int(sizes[part].sum())
+            if self._pending_bytes >= self._chunk_size:
+                self.flush()
+            begin = cut
+
+    def flush(self) -> None:
+        """Close the chunk in progress (if it has messages) and write it."""
+        if not self._pending:
+            return
+        pending, self._pending, self._pending_bytes = self._pending, [], 0
+        data, starts = _message_block(
+            np.concatenate([p.channel for p in pending]),
+            np.concatenate([p.sequence for p in pending]),
+            [row for p in pending for row in p.payloads],
+            times := np.concatenate([p.t_ns for p in pending]),
+        )
+        ids = np.concatenate([p.channel for p in pending])
+        compressed = zstandard.ZstdCompressor().compress(data)
+        chunk = Chunk(
+            message_start_time=int(times.min()), message_end_time=int(times.max()),
+            uncompressed_size=len(data), uncompressed_crc=zlib.crc32(data),
+            compression="zstd", data=compressed,
+        )
+        chunk_bytes = _record_bytes(chunk)
+        chunk_start = self._offset
+        self._write(chunk_bytes)
+        index_start = self._offset
+        offsets, index_bytes = {}, []
+        for c in sorted(set(ids.tolist())):
+            mine = ids == c
+            offsets[c] = index_start + sum(map(len, index_bytes))
+            index_bytes.append(_message_index(c, times[mine], starts[mine]))
+        self._write(b"".join(index_bytes))
+        self._chunk_indexes.append(ChunkIndex(
+            message_start_time=chunk.message_start_time,
+            message_end_time=chunk.message_end_time, chunk_start_offset=chunk_start,
+            chunk_length=len(chunk_bytes), message_index_offsets=offsets,
+            message_index_length=sum(map(len, index_bytes)), compression="zstd",
+            compressed_size=len(compressed), uncompressed_size=len(data),
+        ))
+
+    def finish(self) -> None:
+        """Write the last chunk, the summary and the footer (the stream stays open)."""
+        self.flush()
+        self._write(_record_bytes(DataEnd(data_section_crc=self._crc)))
+        summary_start = self._offset
+        groups: list[tuple[Opcode, list[McapRecord]]] = [
+            (Opcode.SCHEMA, list(self._schemas)),
+            (Opcode.CHANNEL, list(self._channels)),
+            (Opcode.STATISTICS, [self._statistics()]),
+            (Opcode.CHUNK_INDEX, list(self._chunk_indexes)),
+            (Opcode.METADATA_INDEX, list(self._metadata_indexes)),
+        ]
+        summary, summary_offsets = b"", []
+        for opcode, records in groups:
+            if not records:
+                continue
+            data = b"".join(map(_record_bytes, records))
+            summary_offsets.append(SummaryOffset(group_opcode=opcode,
+                                                 group_start=summary_start + len(summary),
+                                                 group_length=len(data)))
+            summary += data
+        offset_start = summary_start + len(summary)
+        summary += b"".join(map(_record_bytes, summary_offsets))
+        crc = zlib.crc32(struct.pack("<BQQQ", Opcode.FOOTER, 20, summary_start, offset_start),
+                         zlib.crc32(summary))
+        footer = Footer(summary_start=summary_start, summary_offset_start=offset_start,
+                        summary_crc=crc)
+        self._stream.write(summary + _record_bytes(footer) + MCAP_MAGIC)
+
+    def _statistics(self) -> Statistics:
+        first, last = (self._first_ns or 0), self._last_ns
+        return Statistics(
+            message_count=sum(self._counts.values()), schema_count=len(self._schemas),
+            channel_count=len(self._channels), attachment_count=0,
+            metadata_count=len(self._metadata_indexes), chunk_count=len(self._chunk_indexes),
+            message_start_time=first, message_end_time=last,
+            channel_message_counts=dict(self._counts),
+        )
+
+
+def _message_block(
+    channel: np.ndarray, sequence: np.ndarray, payloads: list[bytes], t_ns: np.ndarray
+) -> tuple[bytes, np.ndarray]:
+    """Message records as one bytes object, and the offset where each starts."""
+    n = len(payloads)
+    lengths = np.fromiter(map(len, payloads), dtype=np.int64, count=n)
+    header = np.zeros(n, dtype=_MESSAGE_HEADER)
+    header["opcode"] = Opcode.MESSAGE
+    header["length"] = lengths + (_MESSAGE_HEADER.itemsize - 9)
+    header["channel"] = channel
+    header["sequence"] = sequence
+    header["log_time"] = t_ns
+    header["publish_time"] = t_ns
+    sizes = lengths + _MESSAGE_HEADER.itemsize
+    starts = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
+    out = np.empty(int(sizes.sum()), dtype=np.uint8)
+    is_payload = np.ones(len(out), dtype=bool)
+    header_at = (starts[:, None] + np.arange(_MESSAGE_HEADER.itemsize)).ravel()
+    is_payload[header_at] = False
+    out[header_at] = header.view(np.uint8)
+    out[is_payload] = np.frombuffer(b"".join(payloads), dtype=np.uint8)
+    return out.tobytes(), starts
+
+
+def _message_index(channel_id: int, t_ns: np.ndarray, offsets: np.ndarray) -> bytes:
+    entries = np.empty(len(t_ns), dtype=_INDEX_ENTRY)
+    entries["log_time"] = t_ns
+    entries["offset"] = offsets
+    body = struct.pack("<HI", channel_id, entries.nbytes) + entries.tobytes()
+    return struct.pack("<BQ", Opcode.MESSAGE_INDEX, len(body)) + body
