@@ -63,6 +63,8 @@ def _python_rows(topic: str, first: int, batch: MessageBatch, rows: np.ndarray) 
     after the check that none is nested (``first`` numbers the batch's first message)."""
     payloads = [batch.payload(int(k)) for k in rows]
     for k, payload in zip(rows.tolist(), payloads, strict=True):
+        if not payload.lstrip().startswith(b"{"):
+            raise PayloadError(f"{topic} message {first + k} is not a JSON object")
         if b"[" in payload or payload.count(b"{") > 1:
             raise PayloadError(f"{topic} message {first + k} is not a flat JSON object")
     try:

@@ -72,8 +72,9 @@ MIN_DURATION_S = 1.0
 MIN_SAMPLES = int(MIN_DURATION_S * MIN_RATE_HZ)
 #: Longest lap read by default [s] (the service's ``BBW_MAX_LAP_S`` passes its own).
 MAX_LAP_S = 3600.0
-#: Most samples a lap file may hold: an hour at 1.1 kHz (~100 MB of columns).
-MAX_SAMPLES = 4_000_000
+#: Most samples a lap file may hold (and most rows of its measured telemetry): an hour
+#: at 555 Hz, half an hour at 1 kHz (~50 MB of columns).
+MAX_SAMPLES = 2_000_000
 #: Highest lever request a lap may hold [bar]: the top of the range of the supervisor's
 #: ``max_reference_bar`` (a request above it is a glitch at any setting).
 P_REF_MAX_BAR: float = {
@@ -415,7 +416,10 @@ def _truncated_error(
 def _lever_from_mcap(
     path: PathLike, raw: bytes, *, salvage: bool, limits: LapLimits
 ) -> LeverReference:
-    stream = McapStream(raw, max_messages=2 * limits.max_samples + 2)
+    # lever samples and measured rows; and never more messages than the file has bytes
+    # (a message record is >= 31 bytes; real files hold one per >= 6 bytes compressed)
+    by_size = len(raw) < 2 * limits.max_samples
+    stream = McapStream(raw, max_messages=min(2 * limits.max_samples, len(raw)))
     read = _LeverRead(path, limits)
     try:
         for batch in stream.batches():
@@ -423,9 +427,13 @@ def _lever_from_mcap(
             if problem is not None:
                 raise LeverFileError(path, problem)
             read.add(batch)
+            del batch  # the chunk's bytes go before the next chunk is decompressed
     except McapLimitError as exc:
-        raise LeverFileError(path, f"{exc} (a lap has at most {limits.max_samples}"
-                                   " samples)") from exc
+        why = (
+            f"more messages than the file has bytes ({len(raw)}): a decompression bomb"
+            if by_size else f"a lap has at most {limits.max_samples} samples"
+        )
+        raise LeverFileError(path, f"{exc} ({why})") from exc
     except PayloadError as exc:
         raise LeverFileError(path, str(exc)) from exc
     if stream.broken and not salvage:

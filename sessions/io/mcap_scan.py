@@ -30,7 +30,7 @@ import zstandard
 from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
 from mcap.opcode import Opcode
-from mcap.records import Channel, Chunk, Message, Metadata
+from mcap.records import Channel, Chunk, McapRecord, Message, Metadata
 from mcap.stream_reader import StreamReader
 
 from bbw.sessions.io.mcap_chunk import WALK_CUT, WALK_OK, WALK_TOO_MANY, walk_records
@@ -135,21 +135,25 @@ def _break_reason(raw: bytes, offset: int, exc: Exception) -> tuple[str, bool]:
     return f"corrupt {name} ({detail})", False
 
 
-def _decompressed(compression: str, body: bytes, limit: int) -> bytes:
+def _decompressed(compression: str, body: bytes, limit: int) -> bytes | bytearray:
     """``body`` decompressed, at most ``limit`` bytes of it; a cut-short body gives the
     part before the cut. :class:`ChunkError` if it cannot be decompressed."""
     if compression == "":
         return body[:limit]
     if compression == "zstd":
-        parts = []
+        out = bytearray(limit)  # one buffer of the size the caller allows, filled in steps
+        view = memoryview(out)
         reader = zstandard.ZstdDecompressor().stream_reader(body)
+        filled = 0
         try:
-            while limit > 0 and (part := reader.read(min(_STEP_BYTES, limit))):
-                parts.append(part)
-                limit -= len(part)
+            while filled < limit and (n := reader.readinto(view[filled : filled + _STEP_BYTES])):
+                filled += n
         except zstandard.ZstdError as exc:
             raise ChunkError(f"zstd data cannot be decompressed ({exc})") from exc
-        return b"".join(parts)
+        finally:
+            view.release()
+        del out[filled:]
+        return out
     if compression == "lz4":
         try:
             data: bytes = lz4.frame.LZ4FrameDecompressor().decompress(body, max_length=limit)
@@ -159,7 +163,7 @@ def _decompressed(compression: str, body: bytes, limit: int) -> bytes:
     raise ChunkError(f"unknown compression {compression[:40]!r}")
 
 
-def _checked_chunk_data(chunk: Chunk, budget_bytes: int) -> bytes:
+def _checked_chunk_data(chunk: Chunk, budget_bytes: int, total_bytes: int) -> bytes | bytearray:
     """The decompressed content of ``chunk``, its sizes and CRC checked."""
     size = chunk.uncompressed_size
     if size > MAX_CHUNK_BYTES:
@@ -169,8 +173,7 @@ def _checked_chunk_data(chunk: Chunk, budget_bytes: int) -> bytes:
         )
     if size > budget_bytes:
         raise ChunkError(
-            f"with the chunks before it, the file decompresses to over its budget"
-            f" ({size} bytes here, {max(budget_bytes, 0)} left)"
+            f"with the chunks before it, the file decompresses to over {total_bytes} bytes"
         )
     data = _decompressed(chunk.compression, chunk.data, size + 1)
     if len(data) != size:
@@ -199,14 +202,15 @@ class McapStream:
     max_messages : int
         Most messages (of all channels) to decode; the next raises
         :class:`McapLimitError` while its chunk is walked, before it is decoded.
-    budget_bytes : int
-        Most bytes the file's chunks may decompress to; a chunk declaring more is
-        corrupt (:class:`ChunkError`, a break).
+    budget_bytes : int, optional
+        Most bytes the file's chunks may decompress to (default
+        :data:`MAX_DECOMPRESSED_BYTES`); a chunk declaring more is corrupt
+        (:class:`ChunkError`, a break).
     """
 
     raw: bytes
     max_messages: int
-    budget_bytes: int = MAX_DECOMPRESSED_BYTES
+    budget_bytes: int | None = None
     channels: dict[int, Channel] = field(default_factory=dict)
     metadata: dict[str, dict[str, str]] = field(default_factory=dict)
     messages_read: int = 0
@@ -217,13 +221,14 @@ class McapStream:
     def broken(self) -> bool:
         return self.break_offset >= 0
 
-    def _chunk_batches(self, data: bytes, *, whole: bool) -> list[MessageBatch]:
+    def _chunk_batches(self, data: bytes | bytearray, *, whole: bool) -> list[MessageBatch]:
         """The messages of decompressed chunk ``data`` by channel, in file order.
 
         With ``whole``, every record must fit and parse (:class:`ChunkError`); without
         (a chunk cut by the end of the file), the records before the cut are used.
         """
         array = np.frombuffer(data, dtype=np.uint8)
+        array.setflags(write=False)
         left = self.max_messages - self.messages_read
         status, stop, rec = walk_records(array, max(left, 0))
         if status == WALK_TOO_MANY:
@@ -279,7 +284,7 @@ class McapStream:
             (name_length,) = struct.unpack_from("<I", raw, pos)
             compression = raw[pos + 4 : pos + 4 + name_length].decode("ascii")
             body = raw[pos + 4 + name_length + 8 :]
-            limit = min(MAX_CHUNK_BYTES, self.budget_bytes)
+            limit = MAX_CHUNK_BYTES
             return self._chunk_batches(_decompressed(compression, body, limit), whole=False)
         except MCAP_READ_ERRORS:
             return []
@@ -291,8 +296,25 @@ class McapStream:
             return self._cut_chunk(offset)
         return []
 
+    def _record_batches(
+        self, record: McapRecord, left_bytes: int, total_bytes: int
+    ) -> tuple[list[MessageBatch], int]:
+        """The messages of one record of the file (and the bytes its chunk decompressed to)."""
+        if isinstance(record, Chunk):
+            data = _checked_chunk_data(record, left_bytes, total_bytes)
+            return self._chunk_batches(data, whole=True), len(data)
+        if isinstance(record, Channel):
+            self.channels[record.id] = record
+        elif isinstance(record, Message):
+            return [self._loose_message(record)], 0
+        elif isinstance(record, Metadata):
+            self.metadata[record.name] = dict(record.metadata)
+        return [], 0
+
     def batches(self) -> Iterator[MessageBatch]:
         """The messages of the file, one batch per channel and chunk, in file order."""
+        total_bytes = MAX_DECOMPRESSED_BYTES if self.budget_bytes is None else self.budget_bytes
+        left_bytes = total_bytes
         buffer = io.BytesIO(self.raw)
         reader = StreamReader(
             buffer, emit_chunks=True, validate_crcs=True, record_size_limit=len(self.raw)
@@ -308,18 +330,10 @@ class McapStream:
                 yield from self._stop(offset, exc, in_chunk=False)
                 return
             try:
-                batches = []
-                if isinstance(record, Chunk):
-                    data = _checked_chunk_data(record, self.budget_bytes)
-                    self.budget_bytes -= len(data)
-                    batches = self._chunk_batches(data, whole=True)
-                elif isinstance(record, Channel):
-                    self.channels[record.id] = record
-                elif isinstance(record, Message):
-                    batches = [self._loose_message(record)]
-                elif isinstance(record, Metadata):
-                    self.metadata[record.name] = dict(record.metadata)
+                batches, used_bytes = self._record_batches(record, left_bytes, total_bytes)
+                left_bytes -= used_bytes
             except MCAP_READ_ERRORS as exc:
                 yield from self._stop(offset, exc, in_chunk=True)
                 return
-            yield from batches
+            while batches:  # handed over one by one, none kept here once yielded
+                yield batches.pop(0)

@@ -27,6 +27,7 @@ from bbw.sessions.errors import (
 )
 from bbw.sessions.io import mcap_scan
 from bbw.sessions.io.lever import (
+    P_REF_MAX_BAR,
     LeverReference,
     read_lever,
     resample,
@@ -147,7 +148,9 @@ def test_mcap_file_contract_with_real_reader(tmp_path: Path) -> None:
     assert schema.encoding == "jsonschema"
     document = json.loads(schema.data)
     assert document["type"] == "object"
-    assert set(document["properties"]) == {"t_s", "p_ref_bar"}
+    # distance_m is the optional field added with issue 13 (a compatible extension)
+    assert set(document["properties"]) == {"t_s", "p_ref_bar", "distance_m"}
+    assert document["required"] == ["t_s", "p_ref_bar"]
     for prop in document["properties"].values():
         assert prop["type"] == "number"
         assert "[" in prop["description"]  # the unit
@@ -175,18 +178,18 @@ def test_csv_round_trip_and_extra_columns(tmp_path: Path) -> None:
     assert ref.measured is None
 
     extra = tmp_path / "extra.csv"
-    extra.write_text("t_s,p_ref_bar,gear\n0.0,0.0,3\n0.01,1.5,3\n0.02,2.5,2\n")
-    np.testing.assert_array_equal(read_lever(extra).p_ref_bar, [0.0, 1.5, 2.5])
+    extra.write_text("t_s,p_ref_bar,gear\n" + "".join(f"{k / 100},{k / 4},3\n" for k in range(101)))
+    np.testing.assert_array_equal(read_lever(extra).p_ref_bar, np.arange(101) / 4)
 
 
 def test_format_is_told_by_content_not_extension(tmp_path: Path) -> None:
-    t_s, p_ref_bar = _samples(200)
+    t_s, p_ref_bar = _samples(400)
     mcap_named_csv = tmp_path / "lap.csv"
     write_lever_mcap(mcap_named_csv, t_s, p_ref_bar)
-    assert len(read_lever(mcap_named_csv)) == 200
+    assert len(read_lever(mcap_named_csv)) == 400
     csv_named_txt = tmp_path / "lap.txt"
     write_lever_csv(csv_named_txt, t_s, p_ref_bar)
-    assert len(read_lever(csv_named_txt)) == 200
+    assert len(read_lever(csv_named_txt)) == 400
 
 
 def test_reference_arrays_are_read_only(lap_mcap: tuple[Path, np.ndarray, np.ndarray]) -> None:
@@ -429,7 +432,9 @@ def test_time_going_backwards(tmp_path: Path) -> None:
 
 def test_repeated_time_is_not_increasing(tmp_path: Path) -> None:
     path = tmp_path / "repeat.csv"
-    path.write_text("t_s,p_ref_bar\n0.0,0\n0.01,1\n0.01,2\n0.02,3\n")
+    t_s = np.arange(200) / 100.0
+    t_s[2] = t_s[1]
+    path.write_text(_csv_text(t_s, np.ones(200)))
     with pytest.raises(LeverFileError, match="time does not increase at sample 2"):
         read_lever(path)
 
@@ -468,22 +473,86 @@ def test_csv_with_wrong_header(tmp_path: Path, header: str) -> None:
 
 
 @pytest.mark.parametrize("suffix", [".mcap", ".csv"])
-def test_negative_pressure(tmp_path: Path, suffix: str) -> None:
-    t_s, p_ref_bar = _samples(200)
-    p_ref_bar[120] = -0.25
-    path = tmp_path / f"negative{suffix}"
+@pytest.mark.parametrize("p_bad_bar", [-0.25, 500.0])
+def test_pressure_outside_the_physical_range(
+    tmp_path: Path, suffix: str, p_bad_bar: float
+) -> None:
+    """A lever request below 0 bar or above the highest the supervisor can be set to
+    accept (``supervisor.max_reference_bar`` <= 200 bar) is refused, naming the sample,
+    its time and the range (issue 13: a 500 bar sample was accepted)."""
+    t_s, p_ref_bar = _samples(400)
+    p_ref_bar[120] = p_bad_bar
+    path = tmp_path / f"bad{suffix}"
     if suffix == ".mcap":
         _raw_mcap(path, _rows(t_s, p_ref_bar))
     else:
         path.write_text(_csv_text(t_s, p_ref_bar))
-    with pytest.raises(LeverFileError, match=r"p_ref_bar\[120\]=-0.25 bar is negative"):
+    expected = (
+        rf"p_ref_bar\[120\]={p_bad_bar!r} bar at t_s=0.6 s is outside the physical range"
+        rf" \[0, {P_REF_MAX_BAR:g}\] bar"
+    )
+    with pytest.raises(LeverFileError, match=expected):
         read_lever(path)
+
+
+def test_a_lap_longer_than_the_limit_is_refused_while_read(tmp_path: Path) -> None:
+    """Issue 14 finding 4: a 4.7 MB CSV of 8000 s at 50 Hz was accepted. The default
+    limit is an hour (``BBW_MAX_LAP_S``); the caller may pass its own, and the refusal
+    names the first sample past it and its time."""
+    t_s = np.arange(8000 * 50) / 50.0
+    csv = tmp_path / "long.csv"
+    write_lever_csv(csv, t_s, np.ones_like(t_s))
+    assert csv.stat().st_size > 3_000_000  # megabytes, as in the finding
+    with pytest.raises(LeverFileError, match=r"lap lasts over 3600 s .*sample 180001 is at"
+                                             r" t_s=3600.02 s"):
+        read_lever(csv)
+    mcap = tmp_path / "long.mcap"
+    write_lever_mcap(mcap, t_s[:6000], np.ones(6000))  # 120 s
+    assert read_lever(mcap, max_lap_s=120.0).duration_s == pytest.approx(119.98)
+    with pytest.raises(LeverFileError, match=r"lap lasts over 100 s .*sample 5001 is at"
+                                             r" t_s=100.02 s"):
+        read_lever(mcap, max_lap_s=100.0)
+
+
+def test_a_lap_shorter_than_a_second_is_refused(tmp_path: Path) -> None:
+    """Issue 13: a 3-sample, 0.02 s CSV was accepted as a lap."""
+    path = tmp_path / "short.csv"
+    path.write_text(_csv_text(np.arange(60) / 100.0, np.ones(60)))
+    with pytest.raises(LeverFileError, match="lasts 0.59 s; a lap needs at least 1 s"):
+        read_lever(path)
+    path.write_text("t_s,p_ref_bar\n0,1\n0.01,1\n0.02,1\n")
+    with pytest.raises(LeverFileError, match="has 3 samples; a lap needs at least 50"):
+        read_lever(path)
+
+
+def test_distance_is_read_from_mcap_and_csv(tmp_path: Path) -> None:
+    """The optional ``distance_m`` of issue 13: written and read back in both formats,
+    and checked (non-decreasing, in every sample or none)."""
+    t_s, p_ref_bar = _samples(4000)
+    distance_m = 42.0 * t_s + 3.0
+    for path in (tmp_path / "d.mcap", tmp_path / "d.csv"):
+        writer = write_lever_mcap if path.suffix == ".mcap" else write_lever_csv
+        writer(path, t_s, p_ref_bar, distance_m=distance_m)
+        ref = read_lever(path)
+        assert ref.distance_m is not None
+        np.testing.assert_allclose(ref.distance_m, distance_m, rtol=RTOL_FORMAT, atol=0)
+    write_lever_mcap(tmp_path / "none.mcap", t_s, p_ref_bar)
+    assert read_lever(tmp_path / "none.mcap").distance_m is None
+    rows = [json.dumps({"t_s": t, "p_ref_bar": 1.0, "distance_m": 5.0 - t}).encode()
+            for t in t_s[:400].tolist()]
+    with pytest.raises(LeverFileError, match="distance_m decreases at sample 1"):
+        read_lever(_raw_mcap(tmp_path / "back.mcap", rows))
+    rows = [json.dumps({"t_s": t, "p_ref_bar": 1.0, "distance_m": t}).encode()
+            for t in t_s[:400].tolist()]
+    rows[300] = json.dumps({"t_s": float(t_s[300]), "p_ref_bar": 1.0}).encode()
+    with pytest.raises(LeverFileError, match="message 300: distance_m is missing"):
+        read_lever(_raw_mcap(tmp_path / "gap.mcap", rows))
 
 
 def test_single_sample(tmp_path: Path) -> None:
     path = tmp_path / "one.csv"
     path.write_text("t_s,p_ref_bar\n0.0,1.0\n")
-    with pytest.raises(LeverFileError, match="has 1 samples; at least 2 are needed"):
+    with pytest.raises(LeverFileError, match="has 1 samples; a lap needs at least 50"):
         read_lever(path)
 
 
@@ -492,15 +561,20 @@ def test_single_sample(tmp_path: Path) -> None:
     [
         (b"{not json", "message 3 is not JSON"),
         (b'{"t_s": 0.015}', "message 3: p_ref_bar is missing, not a number"),
-        (b'{"t_s": 0.015, "p_ref_bar": "high"}', "message 3: p_ref_bar is 'high', not a number"),
-        (b'{"t_s": true, "p_ref_bar": 1.0}', "message 3: t_s is True, not a number"),
+        (b'{"t_s": 0.015, "p_ref_bar": "high"}',
+         "message 3: p_ref_bar is a string or a boolean, not a number"),
+        (b'{"t_s": true, "p_ref_bar": 1.0}', "message 3: t_s is a string or a boolean"),
+        (b'{"t_s": null, "p_ref_bar": 1.0}', "message 3: t_s is null, not a number"),
         (b"[0.015, 1.0]", "message 3 is not a JSON object"),
         (b'{"t_s": 0.015, "p_ref_bar": 1.0, "bad": "\xff"}', "message 3 is not JSON"),
-        (b"[" * 100_000 + b"]" * 100_000, "message 3 is JSON nested too deeply"),
+        # refused before decoding: nested values never become Python objects
+        (b"[" * 100_000 + b"]" * 100_000, "message 3 is not a JSON object"),
+        (b'{"t_s": 0.015, "p_ref_bar": {"a": 1}}', "message 3 is not a flat JSON object"),
+        (b'{"t\\u005fs": 0.015, "p_ref_bar": [1]}', "message 3 is not a flat JSON object"),
     ],
 )
 def test_malformed_lever_message(tmp_path: Path, data: bytes, expected: str) -> None:
-    t_s, p_ref_bar = _samples(200)
+    t_s, p_ref_bar = _samples(400)
     rows = _rows(t_s, p_ref_bar)
     rows[3] = data
     path = _raw_mcap(tmp_path / "malformed.mcap", rows)
@@ -532,12 +606,13 @@ def test_missing_file(tmp_path: Path) -> None:
 
 def test_csv_with_a_bad_line_and_salvage(tmp_path: Path) -> None:
     path = tmp_path / "cut.csv"
-    path.write_text("t_s,p_ref_bar\n0.00,0.0\n0.01,1.0\n0.02,2.0\n0.03")
-    with pytest.raises(LeverFileError, match=r"line 5 \('0.03'\) is not t_s,p_ref_bar numbers"):
+    t_s = np.arange(150) / 100.0
+    path.write_text(_csv_text(t_s, t_s) + "1.5")
+    with pytest.raises(LeverFileError, match=r"line 152 \('1.5'\) is not t_s,p_ref_bar numbers"):
         read_lever(path)
     ref = read_lever(path, salvage=True)
     assert ref.salvaged
-    np.testing.assert_array_equal(ref.p_ref_bar, [0.0, 1.0, 2.0])
+    np.testing.assert_array_equal(ref.p_ref_bar, t_s)
 
 
 def test_salvage_of_an_intact_file_is_not_salvaged(
@@ -553,9 +628,10 @@ def test_salvage_of_an_intact_file_is_not_salvaged(
     ("t_s", "p_ref_bar", "expected"),
     [
         (np.arange(100) / 10.0, np.ones(100), "below 50 Hz"),
-        (np.arange(100) / 100.0, -np.ones(100), "is negative"),
-        (np.arange(100) / 100.0, np.ones(99), "same length"),
-        (np.arange(100) / 100.0 - 0.5, np.ones(100), "cannot be an MCAP time"),
+        (np.arange(200) / 100.0, -np.ones(200), "outside the physical range"),
+        (np.arange(200) / 100.0, np.ones(199), "same length"),
+        (np.arange(200) / 100.0 - 0.5, np.ones(200), "cannot be an MCAP time"),
+        (np.arange(60) / 100.0, np.ones(60), "a lap needs at least 1 s"),
     ],
 )
 def test_writers_refuse_invalid_samples(
@@ -571,7 +647,7 @@ def test_writers_refuse_invalid_samples(
 
 
 def test_measured_needs_time(tmp_path: Path) -> None:
-    t_s, p_ref_bar = _samples(200)
+    t_s, p_ref_bar = _samples(400)
     with pytest.raises(LeverFileError, match="measured telemetry needs a t_s column"):
         write_lever_mcap(tmp_path / "m.mcap", t_s, p_ref_bar, measured={"p_bar": p_ref_bar})
 
@@ -591,17 +667,17 @@ def test_resample_to_the_controller_rate(tmp_path: Path) -> None:
 
 
 def test_resample_holds_the_first_value_before_the_first_sample() -> None:
-    t_s = np.array([0.5, 0.51, 0.52])
-    ref = LeverReference(t_s=t_s, p_ref_bar=np.array([3.0, 4.0, 5.0]))
+    t_s = 0.5 + np.arange(101) / 100.0
+    ref = LeverReference(t_s=t_s, p_ref_bar=3.0 + t_s - 0.5)
     grid_s, p_bar = resample(ref, 100.0)
-    np.testing.assert_allclose(grid_s, np.arange(53) / 100.0)
+    np.testing.assert_allclose(grid_s, np.arange(151) / 100.0)
     assert p_bar[0] == 3.0
-    assert p_bar[-1] == pytest.approx(5.0)
+    assert p_bar[-1] == pytest.approx(4.0)
 
 
 @pytest.mark.parametrize("rate_hz", [0.0, -200.0, float("nan"), float("inf")])
 def test_resample_rejects_bad_rates(rate_hz: float) -> None:
-    ref = LeverReference(t_s=np.array([0.0, 0.01]), p_ref_bar=np.array([0.0, 1.0]))
+    ref = LeverReference(t_s=np.arange(101) / 100.0, p_ref_bar=np.ones(101))
     with pytest.raises(ValueError, match="rate_hz"):
         resample(ref, rate_hz)
 
@@ -627,9 +703,11 @@ def test_exported_members() -> None:
 
 
 def test_direct_construction_is_validated_and_copies() -> None:
-    t_s = np.array([0.0, 0.01, 0.02])
-    ref = LeverReference(t_s=t_s, p_ref_bar=[0.0, 1.0, 2.0])
+    t_s = np.arange(101) / 100.0
+    ref = LeverReference(t_s=t_s, p_ref_bar=np.ones(101))
     t_s[0] = 5.0  # the caller's array stays theirs, and writable
     assert ref.t_s[0] == 0.0
-    with pytest.raises(ValueError, match=r"lever reference: p_ref_bar\[1\]=-1.0 bar is negative"):
-        LeverReference(t_s=np.array([0.0, 0.01]), p_ref_bar=np.array([0.0, -1.0]))
+    p_ref_bar = np.ones(101)
+    p_ref_bar[1] = -1.0
+    with pytest.raises(ValueError, match=r"lever reference: p_ref_bar\[1\]=-1.0 bar at t_s=0.01 s"):
+        LeverReference(t_s=np.arange(101) / 100.0, p_ref_bar=p_ref_bar)

@@ -411,7 +411,7 @@ def test_missing_session_metadata(tmp_path: Path) -> None:
     from bbw.sessions.io.lever import write_lever_mcap
 
     path = tmp_path / "measured.mcap"
-    telemetry = _telemetry(100)
+    telemetry = _telemetry(400)
     measured = {name: np.asarray(values) for name, values in telemetry.columns().items()}
     measured = {name: measured[name] for name in FLOAT_FIELDS} | {
         "zone": np.array(telemetry.zone_names),
