@@ -272,7 +272,9 @@ class Engine:
             If the worker dies while reading the file, twice.
         """
         try:
-            return await asyncio.wrap_future(self._workers().submit(inspect_lap, path))
+            return await asyncio.wrap_future(
+                self._workers().submit(inspect_lap, path, self.settings.max_lap_s)
+            )
         except BrokenProcessPool:
             raise UnavailableError(
                 "the worker process died while checking the file, twice"

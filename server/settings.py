@@ -53,6 +53,9 @@ class Settings(BaseSettings):
         Largest ``scenario.laps`` a session submitted to the API may run (a ``stint`` of
         20 laps is ~2000 s simulated and ~340 MB at its peak); more is a 422. The
         command line keeps the full range of the parameter.
+    max_lap_s
+        Longest lap file accepted (``POST /laps``, lap sessions) [s]; a longer one is
+        refused while it is read (:func:`bbw.sessions.io.lever.read_lever`).
     """
 
     model_config = SettingsConfigDict(env_prefix="BBW_", extra="ignore")
@@ -79,6 +82,7 @@ class Settings(BaseSettings):
     live_pace: float = Field(1.0, gt=0, le=1000, description="simulated s per wall-clock s")
     max_live_sessions: int = Field(8, ge=1, le=64, description="live sessions at once")
     max_session_laps: int = Field(20, ge=1, le=500, description="most scenario.laps per session")
+    max_lap_s: float = Field(3600.0, gt=0, le=86400, description="longest uploaded lap [s]")
 
     @field_validator("cors_origins", mode="before")
     @classmethod

@@ -32,7 +32,7 @@ from bbw.sessions.batch import LapJob, LapOutcome, run_job
 from bbw.sessions.errors import SessionsError, TruncatedFileError, one_line
 from bbw.sessions.io.atomic import write_atomically
 from bbw.sessions.io.json_safe import json_safe
-from bbw.sessions.io.lever import read_lever, resample
+from bbw.sessions.io.lever import MAX_LAP_S, read_lever, resample
 from bbw.sessions.io.mcap_scan import MCAP_MAGIC
 from bbw.sessions.runner import ChunkedRun, SessionResult
 from bbw.sessions.scenarios import UnknownScenarioError
@@ -307,11 +307,11 @@ def run_session_job(spec: SessionSpec) -> SessionOutcome | JobFailure:
     return outcome_of(result, viewer=viewer)
 
 
-def inspect_lap(path: str) -> LapInfo | LapRejected:
-    """Read and validate an uploaded lever reference."""
+def inspect_lap(path: str, max_lap_s: float = MAX_LAP_S) -> LapInfo | LapRejected:
+    """Read and validate an uploaded lever reference (at most ``max_lap_s`` long)."""
     init_worker()
     try:
-        ref = read_lever(path)
+        ref = read_lever(path, max_lap_s=max_lap_s)
     except TruncatedFileError as exc:
         return LapRejected(exc.reason, truncated=True)
     except SessionsError as exc:

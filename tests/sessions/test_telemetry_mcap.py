@@ -41,6 +41,7 @@ from bbw.sessions.io.telemetry_mcap import (
     write_telemetry_mcap,
 )
 
+
 def _mcap_writer(stream: BinaryIO) -> Writer:
     """The mcap package's own writer (files as other tools write them)."""
     writer = Writer(stream, compression=CompressionType.ZSTD, enable_data_crcs=True)
