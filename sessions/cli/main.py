@@ -27,7 +27,7 @@ from bbw.sessions.cli.common import (
 )
 from bbw.sessions.errors import SessionsError
 from bbw.sessions.io.json_safe import dumps
-from bbw.sessions.runner import SessionResult, run_scenario
+from bbw.sessions.runner import SessionResult, StreamedResult, run_scenario, stream_to_mcap
 from bbw.sessions.scenarios import SCENARIOS, UnknownScenarioError
 from bbw.sessions.version import package_version
 
@@ -41,7 +41,7 @@ def _fmt(value: Any) -> str:
     return str(value)
 
 
-def kpi_table(result: SessionResult) -> str:
+def kpi_table(result: SessionResult | StreamedResult) -> str:
     """A readable table of the run's KPIs and braking events."""
     lines = [f"scenario: {result.scenario}"]
     flat: list[tuple[str, Any]] = []
@@ -128,10 +128,15 @@ def _cmd_run(args: argparse.Namespace) -> int:
     import uuid
 
     overrides = {**read_params_file(args.params), **parse_overrides(args.set)}
-    result = run_scenario(args.scenario, overrides)
-    write_outputs(
-        result, mcap=args.mcap, rrd=args.rrd, connect=args.connect, session_id=str(uuid.uuid4())
-    )
+    result: SessionResult | StreamedResult
+    if args.mcap is not None and args.rrd is None and args.connect is None:
+        result = stream_to_mcap(args.scenario, overrides, args.mcap)  # constant memory
+    else:
+        result = run_scenario(args.scenario, overrides)
+        write_outputs(
+            result, mcap=args.mcap, rrd=args.rrd, connect=args.connect,
+            session_id=str(uuid.uuid4()),
+        )
     if args.json:
         print(dumps(result.as_json()))
     else:
