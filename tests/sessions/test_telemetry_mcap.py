@@ -9,11 +9,13 @@ from __future__ import annotations
 
 import contextlib
 import json
+import struct
 from pathlib import Path
 from typing import BinaryIO
 
 import numpy as np
 import pytest
+import zstandard
 from mcap.reader import NonSeekingReader, make_reader
 from mcap.writer import CompressionType, Writer
 
@@ -513,3 +515,39 @@ def test_every_topic_of_ours_must_be_json(tmp_path: Path, topic: str) -> None:
         writer.finish()
     with pytest.raises(TelemetryFileError, match=f"{topic} has message encoding 'cbor'"):
         read_telemetry_mcap(path)
+
+
+def test_chunk_writer_indexes_point_at_their_messages(tmp_path: Path) -> None:
+    """The chunks are built without the mcap writer: every message index entry must
+    point at a Message record of its channel with its log time, sequences count up per
+    channel, and two merged channels come out in time order (the lever-file contract)."""
+    from mcap.records import Chunk, MessageIndex
+    from mcap.stream_reader import StreamReader
+
+    from bbw.sessions.io.lever import write_lever_mcap
+
+    t_s = np.arange(20_000) / 1000.0  # 1 kHz lever, several 64 KiB chunks
+    t_meas_s = np.arange(4000) / 200.0
+    path = tmp_path / "merged.mcap"
+    write_lever_mcap(path, t_s, np.ones_like(t_s), measured={"t_s": t_meas_s,
+                                                            "p_bar": np.zeros(4000)})
+    chunk_data = b""
+    checked = 0
+    with open(path, "rb") as stream:
+        for record in StreamReader(stream, emit_chunks=True, validate_crcs=True).records:
+            if isinstance(record, Chunk):
+                chunk_data = zstandard.ZstdDecompressor().decompress(
+                    record.data, max_output_size=record.uncompressed_size)
+            elif isinstance(record, MessageIndex):
+                for log_time, offset in record.records:
+                    opcode, _, channel, _, stamp = struct.unpack_from("<BQHIQ", chunk_data, offset)
+                    assert (opcode, channel, stamp) == (0x05, record.channel_id, log_time)
+                    checked += 1
+    assert checked == len(t_s) + len(t_meas_s)
+    with open(path, "rb") as stream:
+        messages = list(NonSeekingReader(stream, validate_crcs=True).iter_messages())
+    times = [m.log_time for _, _, m in messages]
+    assert times == sorted(times)
+    for topic in ("/bbw/lever", "/bbw/telemetry"):
+        sequence = [m.sequence for _, c, m in messages if c.topic == topic]
+        assert sequence == list(range(len(sequence)))
