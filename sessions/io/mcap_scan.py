@@ -28,10 +28,10 @@ import lz4.frame
 import numpy as np
 import zstandard
 from mcap.data_stream import ReadDataStream
-from mcap.exceptions import McapError
+from mcap.exceptions import EndOfFile, McapError
 from mcap.opcode import Opcode
-from mcap.records import Channel, Chunk, McapRecord, Message, Metadata
-from mcap.stream_reader import StreamReader
+from mcap.records import Channel, Chunk, DataEnd, Footer, McapRecord, Message, Metadata
+from mcap.stream_reader import CRCValidationError
 
 from bbw.sessions.io.mcap_chunk import WALK_CUT, WALK_OK, WALK_TOO_MANY, walk_records
 
@@ -297,7 +297,7 @@ class McapStream:
         return []
 
     def _record_batches(
-        self, record: McapRecord, left_bytes: int, total_bytes: int
+        self, record: McapRecord | None, left_bytes: int, total_bytes: int
     ) -> tuple[list[MessageBatch], int]:
         """The messages of one record of the file (and the bytes its chunk decompressed to)."""
         if isinstance(record, Chunk):
@@ -311,25 +311,55 @@ class McapStream:
             self.metadata[record.name] = dict(record.metadata)
         return [], 0
 
+    def _outer_record(self, opcode: int, start: int, end: int) -> McapRecord | None:
+        """The record at ``start`` of the data section if it is one this reader uses
+        (indexes and the summary are skipped unparsed); checks the data-section CRC."""
+        raw = self.raw
+        content = ReadDataStream(io.BytesIO(raw[start + 9 : end]))
+        if opcode == Opcode.CHUNK:
+            return Chunk.read(content)
+        if opcode == Opcode.CHANNEL:
+            return Channel.read(content)
+        if opcode == Opcode.MESSAGE:
+            return Message.read(content, end - start - 9)
+        if opcode == Opcode.METADATA:
+            return Metadata.read(content)
+        if opcode == Opcode.DATA_END:
+            record = DataEnd.read(content)
+            crc = zlib.crc32(raw[:start])
+            if record.data_section_crc not in (0, crc):
+                raise CRCValidationError(record.data_section_crc, crc, record)
+            return record
+        if opcode == Opcode.FOOTER:
+            Footer.read(content)
+            if raw[end : end + len(MCAP_MAGIC)] != MCAP_MAGIC:
+                raise McapError("the footer is not followed by the closing magic")
+            return Footer(0, 0, 0)
+        return None
+
     def batches(self) -> Iterator[MessageBatch]:
-        """The messages of the file, one batch per channel and chunk, in file order."""
+        """The messages of the file, one batch per channel and chunk, in file order.
+
+        The records outside chunks are walked here, not by the mcap stream reader: it
+        parses every message index (two Python calls per message of the file)."""
         total_bytes = MAX_DECOMPRESSED_BYTES if self.budget_bytes is None else self.budget_bytes
         left_bytes = total_bytes
-        buffer = io.BytesIO(self.raw)
-        reader = StreamReader(
-            buffer, emit_chunks=True, validate_crcs=True, record_size_limit=len(self.raw)
-        )
-        records = reader.records
+        raw, offset = self.raw, len(MCAP_MAGIC)  # the magic was checked by the caller
         while True:
-            offset = max(buffer.tell(), len(MCAP_MAGIC))  # the magic was checked by the caller
             try:
-                record = next(records)
-            except StopIteration:
-                return
+                if offset + 9 > len(raw):
+                    raise EndOfFile()
+                opcode, length = struct.unpack_from("<BQ", raw, offset)
+                end = offset + 9 + length
+                if end > len(raw):
+                    raise EndOfFile()
             except MCAP_READ_ERRORS as exc:
                 yield from self._stop(offset, exc, in_chunk=False)
                 return
             try:
+                record = self._outer_record(opcode, offset, end)
+                if isinstance(record, Footer):
+                    return
                 batches, used_bytes = self._record_batches(record, left_bytes, total_bytes)
                 left_bytes -= used_bytes
             except MCAP_READ_ERRORS as exc:
@@ -337,3 +367,4 @@ class McapStream:
                 return
             while batches:  # handed over one by one, none kept here once yielded
                 yield batches.pop(0)
+            offset = end
