@@ -5,6 +5,7 @@ Run from the repository root::
     .venv/bin/python bench/memory.py                 # table
     .venv/bin/python bench/memory.py --json
     .venv/bin/python bench/memory.py --laps 50 --tracemalloc --cold
+    .venv/bin/python bench/memory.py --cli-mcap      # bbw run stint --mcap, 10 and 100 laps
 
 The child process imports the packages, records its RSS, then calls
 ``bbw.sessions.runner.run_scenario("stint", {"scenario.laps": LAPS})`` once and reports
@@ -32,6 +33,44 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 TARGET_MB = 400.0
+#: bbw run stint --mcap (issue 12): peak for 100 laps, and its growth from 10 laps [MB].
+CLI_TARGET_MB = 500.0
+CLI_GROWTH_MB = 50.0
+_CLI_CHILD = """
+import resource, runpy, sys, time
+sys.argv = ["bbw", *sys.argv[1:]]
+start = time.perf_counter()
+try:
+    runpy.run_module("bbw.sessions.cli.main", run_name="__main__")
+except SystemExit as exc:
+    if exc.code:
+        raise
+print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, time.perf_counter() - start,
+      file=sys.stderr)
+"""
+
+
+def measure_cli_mcap(laps: int) -> dict:
+    """Peak RSS and wall time of ``bbw run stint --mcap`` of ``laps`` laps, fresh process."""
+    with tempfile.TemporaryDirectory(prefix="bbw-bench-memory-") as tmp:
+        out = Path(tmp) / "stint.mcap"
+        cmd = [sys.executable, "-c", _CLI_CHILD, "run", "stint", "--set",
+               f"scenario.laps={laps}", "--mcap", str(out)]
+        proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
+        if proc.returncode != 0:
+            raise SystemExit(f"bbw run failed ({proc.returncode}):\n{proc.stderr}")
+        maxrss_kib, wall_s = proc.stderr.strip().splitlines()[-1].split()
+        return {"laps": laps, "peak_rss_mb": int(maxrss_kib) / 1024, "wall_s": float(wall_s),
+                "mcap_mb": out.stat().st_size / 2**20}
+
+
+def cli_mcap_report() -> dict:
+    small, large = measure_cli_mcap(10), measure_cli_mcap(100)
+    growth = large["peak_rss_mb"] - small["peak_rss_mb"]
+    return {"10_laps": small, "100_laps": large, "growth_mb": growth,
+            "load_average": os.getloadavg(),
+            "peak_target_met": large["peak_rss_mb"] <= CLI_TARGET_MB,
+            "growth_target_met": growth <= CLI_GROWTH_MB}
 
 
 def _rss_mb() -> float:
@@ -124,10 +163,28 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--cold", action="store_true", help="also a child with an empty numba cache (compiles)"
     )
+    ap.add_argument("--cli-mcap", action="store_true",
+                    help="bbw run stint --mcap of 10 and 100 laps instead")
     ap.add_argument("--_child", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args._child:
         _child(args.laps, args.tracemalloc)
+        return 0
+    if args.cli_mcap:
+        cli = cli_mcap_report()
+        if args.json:
+            print(json.dumps(cli, indent=2))
+            return 0
+        print(f"bbw run stint --set scenario.laps=N --mcap FILE, fresh process"
+              f" (load average {cli['load_average'][0]:.1f})")
+        for key in ("10_laps", "100_laps"):
+            r = cli[key]
+            print(f"  {r['laps']:>3} laps: peak RSS {r['peak_rss_mb']:6.1f} MB,"
+                  f" {r['wall_s']:6.1f} s, MCAP {r['mcap_mb']:.0f} MB")
+        peak_ok = "met" if cli["peak_target_met"] else "NOT met"
+        print(f"  100 laps <= {CLI_TARGET_MB:.0f} MB: {peak_ok};"
+              f" growth {cli['growth_mb']:.1f} MB <= {CLI_GROWTH_MB:.0f} MB:"
+              f" {'met' if cli['growth_target_met'] else 'NOT met'}")
         return 0
 
     rep = measure(args.laps)

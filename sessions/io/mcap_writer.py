@@ -48,6 +48,8 @@ _MESSAGE_HEADER = np.dtype(
      ("log_time", "<u8"), ("publish_time", "<u8")]
 )
 _INDEX_ENTRY = np.dtype([("log_time", "<u8"), ("offset", "<u8")])
+#: zstd level 1: twice as fast as the default 3 on telemetry JSON, files ~10 % larger
+_ZSTD = zstandard.ZstdCompressor(level=1)
 
 
 def _record_bytes(record: McapRecord) -> bytes:
@@ -184,7 +186,7 @@ class ChunkedMcapWriter:
             times := np.concatenate([p.t_ns for p in pending]),
         )
         ids = np.concatenate([p.channel for p in pending])
-        compressed = zstandard.ZstdCompressor().compress(data)
+        compressed = _ZSTD.compress(data)
         chunk = Chunk(
             message_start_time=int(times.min()), message_end_time=int(times.max()),
             uncompressed_size=len(data), uncompressed_crc=zlib.crc32(data),

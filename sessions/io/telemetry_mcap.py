@@ -93,6 +93,10 @@ class _Field:
 def _float_field(values: np.ndarray, null: str) -> _Field:
     finite = np.isfinite(values)
     if finite.all():
+        unique, inverse = np.unique(values, return_inverse=True)
+        if 8 * len(unique) < len(values):  # a piecewise-constant column: format each once
+            text = np.array([FLOAT_FORMAT % v for v in unique.tolist()], dtype=object)
+            return _Field("%s", text[inverse].tolist())
         return _Field(FLOAT_FORMAT, values.tolist())
     if not finite.any():
         return _Field(null.replace("%", "%%"), None)
