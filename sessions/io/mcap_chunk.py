@@ -64,7 +64,7 @@ _NULL = np.frombuffer(b"null", dtype=np.uint8)
 def _u64(data: np.ndarray, pos: int) -> int:
     value = 0
     for k in range(7, -1, -1):
-        value = (value << 8) | np.int64(data[pos + k])
+        value = (value << 8) | int(data[pos + k])
     return value  # a length >= 2**63 reads negative: the caller treats it as too long
 
 

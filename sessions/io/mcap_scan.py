@@ -316,26 +316,25 @@ class McapStream:
         (indexes and the summary are skipped unparsed); checks the data-section CRC."""
         raw = self.raw
         content = ReadDataStream(io.BytesIO(raw[start + 9 : end]))
+        record: McapRecord | None = None
         if opcode == Opcode.CHUNK:
-            return Chunk.read(content)
-        if opcode == Opcode.CHANNEL:
-            return Channel.read(content)
-        if opcode == Opcode.MESSAGE:
-            return Message.read(content, end - start - 9)
-        if opcode == Opcode.METADATA:
-            return Metadata.read(content)
-        if opcode == Opcode.DATA_END:
-            record = DataEnd.read(content)
+            record = Chunk.read(content)
+        elif opcode == Opcode.CHANNEL:
+            record = Channel.read(content)
+        elif opcode == Opcode.MESSAGE:
+            record = Message.read(content, end - start - 9)
+        elif opcode == Opcode.METADATA:
+            record = Metadata.read(content)
+        elif opcode == Opcode.DATA_END:
+            data_end: DataEnd = DataEnd.read(content)
             crc = zlib.crc32(raw[:start])
-            if record.data_section_crc not in (0, crc):
-                raise CRCValidationError(record.data_section_crc, crc, record)
-            return record
-        if opcode == Opcode.FOOTER:
-            Footer.read(content)
+            if data_end.data_section_crc not in (0, crc):
+                raise CRCValidationError(data_end.data_section_crc, crc, data_end)
+        elif opcode == Opcode.FOOTER:
+            record = Footer.read(content)
             if raw[end : end + len(MCAP_MAGIC)] != MCAP_MAGIC:
                 raise McapError("the footer is not followed by the closing magic")
-            return Footer(0, 0, 0)
-        return None
+        return record
 
     def batches(self) -> Iterator[MessageBatch]:
         """The messages of the file, one batch per channel and chunk, in file order.

@@ -13,9 +13,9 @@ import json
 import struct
 import zlib
 from collections import defaultdict
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import IO, Any
+from typing import IO, Any, cast
 
 import numpy as np
 import zstandard
@@ -55,8 +55,8 @@ _ZSTD = zstandard.ZstdCompressor(level=1)
 def _record_bytes(record: McapRecord) -> bytes:
     builder = RecordBuilder()
     record.write(builder)
-    data: bytes = builder.end()
-    return data
+    end = cast("Callable[[], bytes]", builder.end)  # the mcap package has no annotations
+    return end()
 
 
 @dataclass(frozen=True)
@@ -196,7 +196,8 @@ class ChunkedMcapWriter:
         chunk_start = self._offset
         self._write(chunk_bytes)
         index_start = self._offset
-        offsets, index_bytes = {}, []
+        offsets: dict[int, int] = {}
+        index_bytes: list[bytes] = []
         for c in sorted(set(ids.tolist())):
             mine = ids == c
             offsets[c] = index_start + sum(map(len, index_bytes))

@@ -95,8 +95,8 @@ def _float_field(values: np.ndarray, null: str) -> _Field:
     if finite.all():
         unique, inverse = np.unique(values, return_inverse=True)
         if 8 * len(unique) < len(values):  # a piecewise-constant column: format each once
-            text = np.array([FLOAT_FORMAT % v for v in unique.tolist()], dtype=object)
-            return _Field("%s", text[inverse].tolist())
+            once = np.array([FLOAT_FORMAT % v for v in unique.tolist()], dtype=object)
+            return _Field("%s", once[inverse].tolist())
         return _Field(FLOAT_FORMAT, values.tolist())
     if not finite.any():
         return _Field(null.replace("%", "%%"), None)
