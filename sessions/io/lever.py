@@ -21,7 +21,6 @@ checked: their chunk's CRC covers the lost part too).
 
 from __future__ import annotations
 
-import dataclasses
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,9 +28,23 @@ from typing import Any
 
 import numpy as np
 
-from bbw.core.params import SupervisorParams
 from bbw.sessions.errors import LeverFileError, TruncatedFileError
+from bbw.sessions.io.lap_checks import (
+    MAX_LAP_S,
+    MAX_SAMPLES,
+    MIN_DURATION_S,
+    MIN_RATE_HZ,
+    MIN_SAMPLES,
+    P_REF_MAX_BAR,
+    LapLimits,
+    distance_problem,
+    first_index,
+    pressure_problem,
+    sample_problem,
+    time_problem,
+)
 from bbw.sessions.io.lap_columns import FlatColumns, PayloadError
+from bbw.sessions.io.lever_csv import CSV_HEADER, DISTANCE, csv_samples
 from bbw.sessions.io.mcap_chunk import KIND_MISSING, KIND_NULL, KIND_NUMBER, KIND_OTHER
 from bbw.sessions.io.mcap_scan import MCAP_MAGIC, McapLimitError, McapStream, MessageBatch
 from bbw.sessions.io.mcap_writer import ChunkedMcapWriter
@@ -64,29 +77,11 @@ __all__ = [
 LEVER_TOPIC = "/bbw/lever"
 LEVER_SCHEMA_NAME = "bbw.LeverReference"
 LAP_METADATA_NAME = "bbw.lap"
-#: Lowest accepted median sample rate of a lever reference [Hz].
-MIN_RATE_HZ = 50.0
-#: Shortest lap [s]: less is not a lap (a 0.02 s file of 3 samples was once accepted).
-MIN_DURATION_S = 1.0
-#: Fewest samples a lever reference can have: a second at the lowest rate.
-MIN_SAMPLES = int(MIN_DURATION_S * MIN_RATE_HZ)
-#: Longest lap read by default [s] (the service's ``BBW_MAX_LAP_S`` passes its own).
-MAX_LAP_S = 3600.0
-#: Most samples a lap file may hold (and most rows of its measured telemetry): an hour
-#: at 555 Hz, half an hour at 1 kHz (~50 MB of columns).
-MAX_SAMPLES = 2_000_000
-#: Highest lever request a lap may hold [bar]: the top of the range of the supervisor's
-#: ``max_reference_bar`` (a request above it is a glitch at any setting).
-P_REF_MAX_BAR: float = {
-    f.name: f for f in dataclasses.fields(SupervisorParams)
-}["max_reference_bar"].metadata["hi"]
-
-_CSV_HEADER = ("t_s", "p_ref_bar")
-_DISTANCE = "distance_m"
+_CSV_HEADER = CSV_HEADER
+_DISTANCE = DISTANCE
 _KIND_WORDS = {KIND_MISSING: "missing", KIND_NULL: "null", KIND_OTHER: "a string or a boolean"}
 #: Small chunks keep what a cut-short lever file loses small (~1500 samples at most).
 _CHUNK_SIZE_BYTES = 64 * 1024
-_RATE_TOLERANCE = 1e-6  # relative: 50 Hz sampled with float jitter is still 50 Hz
 
 _LEVER_SCHEMA: dict[str, Any] = {
     "$schema": "https://json-schema.org/draft/2020-12/schema",
@@ -157,7 +152,7 @@ class LeverReference:
             values = np.array(getattr(self, name), dtype=np.float64)  # a copy we own
             values.setflags(write=False)
             object.__setattr__(self, name, values)
-        problem = _sample_problem(self.t_s, self.p_ref_bar, self.distance_m)
+        problem = sample_problem(self.t_s, self.p_ref_bar, self.distance_m)
         if problem is not None:
             raise ValueError(f"lever reference: {problem}")
 
@@ -176,113 +171,6 @@ class LeverReference:
         return float(1.0 / np.median(np.diff(self.t_s)))
 
 
-# --- validation -----------------------------------------------------------------------
-
-
-def _first(mask: np.ndarray) -> int | None:
-    hits = np.flatnonzero(mask)
-    return int(hits[0]) if hits.size else None
-
-
-def _time_problem(t_s: np.ndarray, first: int = 0, t_before_s: float | None = None) -> str | None:
-    """Non-finite or non-increasing times among samples ``first...`` (after ``t_before_s``)."""
-    k = _first(~np.isfinite(t_s))
-    if k is not None:
-        return f"t_s[{first + k}]={float(t_s[k])!r} is not finite"
-    t = t_s if t_before_s is None else np.concatenate([[t_before_s], t_s])
-    k = _first(np.diff(t) <= 0.0)
-    if k is not None:
-        k_here = k if t_before_s is None else k - 1
-        after_s, before_s = float(t[k + 1]), float(t[k])
-        return (
-            f"time does not increase at sample {first + k_here + 1}: t_s={after_s!r} after"
-            f" {before_s!r}"
-        )
-    return None
-
-
-def _pressure_problem(t_s: np.ndarray, p_ref_bar: np.ndarray, first: int = 0) -> str | None:
-    k = _first(~np.isfinite(p_ref_bar))
-    if k is not None:
-        return f"p_ref_bar[{first + k}]={float(p_ref_bar[k])!r} is not finite"
-    k = _first((p_ref_bar < 0.0) | (p_ref_bar > P_REF_MAX_BAR))
-    if k is not None:
-        return (
-            f"p_ref_bar[{first + k}]={float(p_ref_bar[k])!r} bar at t_s={float(t_s[k])!r} s"
-            f" is outside the physical range [0, {P_REF_MAX_BAR:g}] bar"
-        )
-    return None
-
-
-def _distance_problem(distance_m: np.ndarray, first: int = 0,
-                      before_m: float | None = None) -> str | None:
-    k = _first(~np.isfinite(distance_m) | (distance_m < 0.0))
-    if k is not None:
-        return f"distance_m[{first + k}]={float(distance_m[k])!r} is not finite and >= 0"
-    d = distance_m if before_m is None else np.concatenate([[before_m], distance_m])
-    k = _first(np.diff(d) < 0.0)
-    if k is not None:
-        k_here = k + 1 if before_m is None else k
-        return (
-            f"distance_m decreases at sample {first + k_here}: {float(d[k + 1])!r} m after"
-            f" {float(d[k])!r} m"
-        )
-    return None
-
-
-def _sample_problem(
-    t_s: np.ndarray, p_ref_bar: np.ndarray, distance_m: np.ndarray | None = None
-) -> str | None:
-    """What makes these samples unusable as a lever reference, or None if nothing."""
-    if t_s.ndim != 1 or t_s.shape != p_ref_bar.shape:
-        return f"t_s {t_s.shape} and p_ref_bar {p_ref_bar.shape} must be 1-D of the same length"
-    if distance_m is not None and distance_m.shape != t_s.shape:
-        return f"distance_m {distance_m.shape} must have the shape of t_s {t_s.shape}"
-    if len(t_s) < MIN_SAMPLES:
-        return f"has {len(t_s)} samples; a lap needs at least {MIN_SAMPLES}"
-    problem = _time_problem(t_s) or _pressure_problem(t_s, p_ref_bar)
-    if problem is None and distance_m is not None:
-        problem = _distance_problem(distance_m)
-    if problem is not None:
-        return problem
-    duration_s = float(t_s[-1] - t_s[0])
-    if duration_s < MIN_DURATION_S:
-        return f"lasts {duration_s:g} s; a lap needs at least {MIN_DURATION_S:g} s"
-    rate_hz = 1.0 / float(np.median(np.diff(t_s)))
-    if rate_hz < MIN_RATE_HZ * (1.0 - _RATE_TOLERANCE):
-        return f"median sample rate {rate_hz:.4g} Hz is below {MIN_RATE_HZ:g} Hz"
-    return None
-
-
-@dataclass(frozen=True)
-class LapLimits:
-    """How long a lap file may be, checked while it is read (before anything is kept).
-
-    Attributes
-    ----------
-    max_lap_s : float
-        Longest lap [s] (the service's ``BBW_MAX_LAP_S``).
-    max_samples : int
-        Most lever samples (and most measured-telemetry rows).
-    """
-
-    max_lap_s: float = MAX_LAP_S
-    max_samples: int = MAX_SAMPLES
-
-    def problem(self, t_s: np.ndarray, first: int, t_first_s: float) -> str | None:
-        """What in samples ``first...`` at ``t_s`` crosses a limit (lap started at
-        ``t_first_s``), or None."""
-        if first + len(t_s) > self.max_samples:
-            return f"holds over {self.max_samples} samples, the most a lap may have"
-        k = _first(t_s - t_first_s > self.max_lap_s)
-        if k is not None:
-            return (
-                f"lap lasts over {self.max_lap_s:g} s (the longest accepted): sample"
-                f" {first + k} is at t_s={float(t_s[k])!r} s"
-            )
-        return None
-
-
 def _reference(
     path: PathLike,
     t_s: np.ndarray,
@@ -291,7 +179,7 @@ def _reference(
     distance_m: np.ndarray | None = None,
     **extra: Any,
 ) -> LeverReference:
-    problem = _sample_problem(t_s, p_ref_bar, distance_m)
+    problem = sample_problem(t_s, p_ref_bar, distance_m)
     if problem is None and len(t_s):
         problem = limits.problem(t_s, 0, float(t_s[0]))
     if problem is not None:
@@ -322,7 +210,7 @@ class _LeverRead:
         self, columns: dict[str, np.ndarray], kinds: dict[str, np.ndarray], first: int
     ) -> None:
         for name in _CSV_HEADER:
-            k = _first(kinds[name] != KIND_NUMBER)
+            k = first_index(kinds[name] != KIND_NUMBER)
             if k is not None:
                 got = _KIND_WORDS[int(kinds[name][k])]
                 raise LeverFileError(
@@ -333,19 +221,19 @@ class _LeverRead:
             self._t_first_s = float(t_s[0])
         problem = (
             self.limits.problem(t_s, first, self._t_first_s)
-            or _time_problem(t_s, first, self._t_last_s)
-            or _pressure_problem(t_s, columns["p_ref_bar"], first)
+            or time_problem(t_s, first, self._t_last_s)
+            or pressure_problem(t_s, columns["p_ref_bar"], first)
         )
         d_kinds = kinds[_DISTANCE]
         if problem is None and (d_kinds != KIND_MISSING).any():
             if (d_kinds != KIND_NUMBER).any() or (first and self._d_last_m is None):
-                k = _first(d_kinds != KIND_NUMBER)
+                k = first_index(d_kinds != KIND_NUMBER)
                 problem = (
                     f"{LEVER_TOPIC} message {first + (k or 0)}: {_DISTANCE} is missing or not a"
                     " number (it is optional, but then in every message)"
                 )
             else:
-                problem = _distance_problem(columns[_DISTANCE], first, self._d_last_m)
+                problem = distance_problem(columns[_DISTANCE], first, self._d_last_m)
                 self._d_last_m = float(columns[_DISTANCE][-1])
         elif problem is None and self._d_last_m is not None:
             problem = (
@@ -463,56 +351,6 @@ def _lever_from_mcap(
     )
 
 
-# --- reading CSV ----------------------------------------------------------------------
-
-
-def _csv_lines(path: PathLike, raw: bytes, limits: LapLimits) -> tuple[list[str], int | None]:
-    """The data lines of a CSV lever file and the column of ``distance_m`` (or None)."""
-    if raw.count(b"\n") > limits.max_samples + 1:
-        raise LeverFileError(
-            path, f"has over {limits.max_samples} lines; a lap has at most"
-            f" {limits.max_samples} samples"
-        )
-    try:
-        text = raw.decode("utf-8-sig")
-    except UnicodeDecodeError as exc:
-        raise LeverFileError(
-            path, f"is neither MCAP (no magic bytes) nor UTF-8 CSV text ({exc.reason})"
-        ) from exc
-    lines = text.splitlines()
-    header = [name.strip() for name in lines[0].split(",")] if lines else []
-    if tuple(header[:2]) != _CSV_HEADER:
-        first = lines[0][:60] if lines else ""
-        raise LeverFileError(path, f"CSV header {first!r} must start with 't_s,p_ref_bar'")
-    return lines[1:], header.index(_DISTANCE) if _DISTANCE in header else None
-
-
-def _lever_from_csv(
-    path: PathLike, raw: bytes, *, salvage: bool, limits: LapLimits
-) -> LeverReference:
-    lines, distance_at = _csv_lines(path, raw, limits)
-    columns = [0, 1] if distance_at is None else [0, 1, distance_at]
-    names = ",".join([*_CSV_HEADER, *([_DISTANCE] if distance_at is not None else [])])
-    rows: list[tuple[float, ...]] = []
-    broken = False
-    for line_number, line in enumerate(lines, start=2):
-        if not line.strip():
-            continue
-        try:
-            fields = line.split(",")
-            rows.append(tuple(float(fields[j]) for j in columns))
-        except (IndexError, ValueError) as exc:
-            if salvage and len(rows) >= MIN_SAMPLES:
-                broken = True
-                break
-            raise LeverFileError(
-                path, f"line {line_number} ({line[:60]!r}) is not {names} numbers"
-            ) from exc
-    samples = np.array(rows, dtype=np.float64).reshape(-1, len(columns))
-    distance = samples[:, 2] if distance_at is not None else None
-    return _reference(path, samples[:, 0], samples[:, 1], limits, distance, salvaged=broken)
-
-
 # --- public API -----------------------------------------------------------------------
 
 
@@ -578,7 +416,8 @@ def read_lever(
         return _lever_from_mcap(path, raw, salvage=salvage, limits=limits)
     if Path(path).suffix.lower() == ".mcap":
         raise LeverFileError(path, "is not an MCAP file (it does not start with the magic)")
-    return _lever_from_csv(path, raw, salvage=salvage, limits=limits)
+    t_s, p_ref_bar, distance_m, broken = csv_samples(path, raw, salvage=salvage, limits=limits)
+    return _reference(path, t_s, p_ref_bar, limits, distance_m, salvaged=broken)
 
 
 def _checked_samples(
@@ -587,7 +426,7 @@ def _checked_samples(
     t = np.asarray(t_s, dtype=np.float64)
     p = np.asarray(p_ref_bar, dtype=np.float64)
     d = None if distance_m is None else np.asarray(distance_m, dtype=np.float64)
-    problem = _sample_problem(t, p, d)
+    problem = sample_problem(t, p, d)
     if problem is not None:
         raise LeverFileError(path, f"refusing to write: {problem}")
     return t, p, d

@@ -35,6 +35,13 @@ import numpy as np
 from bbw.core.supervisor import FaultInterval, fault_intervals, fault_label
 from bbw.core.telemetry import ZONE_NAMES, BrakingEvent, FieldKind, Telemetry
 from bbw.sessions.errors import TelemetryFileError
+from bbw.sessions.io.json_rows import (
+    FLOAT_FORMAT,
+    as_fields,
+    encode_json_rows,
+    fill_rows,
+    log_time_ns,
+)
 from bbw.sessions.io.mcap_chunk import PAYLOAD_NESTED, PAYLOAD_NOT_OBJECT, parse_flat_objects
 from bbw.sessions.io.mcap_scan import MCAP_MAGIC, MCAP_READ_ERRORS, McapStream, MessageBatch
 from bbw.sessions.io.mcap_writer import ChunkedMcapWriter
@@ -73,115 +80,6 @@ PARAMETER_CHANGES_TOPIC = "/bbw/parameter_changes"
 SESSION_METADATA_NAME = "bbw.session"
 #: The topics of a session file, all JSON-encoded.
 _TOPICS = (TELEMETRY_TOPIC, EVENTS_TOPIC, FAULTS_TOPIC, PARAMETER_CHANGES_TOPIC)
-
-#: printf format of floats in files: 12 significant digits (relative error <= 5e-12,
-#: far below any sensor or model resolution; twice as fast to write as ``repr``).
-FLOAT_FORMAT = "%.12g"
-
-
-@dataclass(frozen=True)
-class _Field:
-    """How one column goes into a row template: a printf spec and its values.
-
-    ``values`` is None when ``spec`` is a literal (a column that is entirely null).
-    """
-
-    spec: str
-    values: list[Any] | None
-
-
-def _float_field(values: np.ndarray, null: str) -> _Field:
-    finite = np.isfinite(values)
-    if finite.all():
-        unique, inverse = np.unique(values, return_inverse=True)
-        if 8 * len(unique) < len(values):  # a piecewise-constant column: format each once
-            once = np.array([FLOAT_FORMAT % v for v in unique.tolist()], dtype=object)
-            return _Field("%s", once[inverse].tolist())
-        return _Field(FLOAT_FORMAT, values.tolist())
-    if not finite.any():
-        return _Field(null.replace("%", "%%"), None)
-    pairs = zip(values.tolist(), finite.tolist(), strict=True)
-    text = [FLOAT_FORMAT % v if ok else null for v, ok in pairs]
-    return _Field("%s", text)
-
-
-def _field(values: np.ndarray, *, null: str, quote: bool) -> _Field:
-    """Template field of a column: floats by :data:`FLOAT_FORMAT`, NaN/inf as ``null``."""
-    kind = values.dtype.kind
-    if kind == "f":
-        return _float_field(values.astype(np.float64, copy=False), null)
-    if kind in "iu":
-        return _Field("%d", values.tolist())
-    if kind == "b":
-        return _Field("%s", ["true" if v else "false" for v in values.tolist()])
-    if kind in "UO":
-        items = values.tolist()
-        lookup = {v: (json.dumps(v) if quote else str(v)) for v in set(items)}
-        return _Field("%s", [lookup[v] for v in items])
-    raise ValueError(f"cannot encode a column of dtype {values.dtype}")
-
-
-def _fill(template: str, fields: list[_Field], n_rows: int) -> list[str]:
-    value_lists = [f.values for f in fields if f.values is not None]
-    if not value_lists:
-        return [template % ()] * n_rows
-    return [template % row for row in zip(*value_lists, strict=True)]
-
-
-def _as_fields(
-    columns: Mapping[str, np.ndarray], *, null: str, quote: bool
-) -> tuple[list[_Field], int]:
-    arrays = {name: np.asarray(values) for name, values in columns.items()}
-    if not arrays:
-        raise ValueError("no columns to encode")
-    lengths = {name: len(values) for name, values in arrays.items()}
-    if len(set(lengths.values())) > 1:
-        raise ValueError(f"columns have different lengths: {lengths}")
-    fields = [_field(a, null=null, quote=quote) for a in arrays.values()]
-    return fields, next(iter(lengths.values()))
-
-
-def encode_json_rows(columns: Mapping[str, np.ndarray]) -> list[bytes]:
-    """One compact JSON object per row of ``columns`` (one printf per row, no dicts).
-
-    Parameters
-    ----------
-    columns : mapping of str to 1-D ndarray
-        Equal-length columns. Floats are written with :data:`FLOAT_FORMAT`, NaN and
-        infinities as ``null``; integers as integers; booleans as ``true``/``false``;
-        strings quoted.
-
-    Returns
-    -------
-    list of bytes
-        UTF-8 JSON objects with the keys in the order of ``columns``.
-
-    Raises
-    ------
-    ValueError
-        If there are no columns, their lengths differ, or a dtype cannot be encoded.
-    """
-    fields, n_rows = _as_fields(columns, null="null", quote=True)
-    keys = [json.dumps(name).replace("%", "%%") for name in columns]
-    template = "{" + ",".join(f"{k}:{f.spec}" for k, f in zip(keys, fields, strict=True)) + "}"
-    return [row.encode() for row in _fill(template, fields, n_rows)]
-
-
-def log_time_ns(t_s: np.ndarray) -> np.ndarray:
-    """MCAP log times: integer nanoseconds of ``t_s``.
-
-    Raises
-    ------
-    ValueError
-        If a time is not finite or negative (MCAP times are unsigned).
-    """
-    t = np.asarray(t_s, dtype=np.float64)
-    bad = np.flatnonzero(~(np.isfinite(t) & (t >= 0.0)))
-    if bad.size:
-        k = int(bad[0])
-        raise ValueError(f"t_s[{k}]={float(t[k])!r} s cannot be an MCAP time (finite, >= 0)")
-    return np.round(t * 1e9).astype(np.int64)
-
 
 def _zone_strings(codes: np.ndarray) -> np.ndarray:
     keys = np.array(sorted(ZONE_NAMES), dtype=np.float64)
@@ -421,9 +319,9 @@ def telemetry_csv(telemetry: Telemetry) -> str:
         If a zone code is not one of :data:`bbw.core.telemetry.ZONE_NAMES`.
     """
     columns = _file_columns(telemetry)
-    fields, n_rows = _as_fields(columns, null="", quote=False)
+    fields, n_rows = as_fields(columns, null="", quote=False)
     template = ",".join(f.spec for f in fields)
-    return "\n".join([",".join(TELEMETRY_FIELDS), *_fill(template, fields, n_rows)]) + "\n"
+    return "\n".join([",".join(TELEMETRY_FIELDS), *fill_rows(template, fields, n_rows)]) + "\n"
 
 
 # --- reading --------------------------------------------------------------------------

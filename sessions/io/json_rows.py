@@ -1,0 +1,128 @@
+"""Rows of JSON (or CSV) text from numpy columns: one printf per row, no dicts.
+
+The writers of lever and session files (docs/files.md) encode their messages here;
+floats are written with :data:`FLOAT_FORMAT` (12 significant digits), NaN and
+infinities as ``null`` (or an empty CSV field).
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+__all__ = [
+    "FLOAT_FORMAT", "ColumnField", "as_fields", "encode_json_rows", "fill_rows", "log_time_ns",
+]
+
+#: printf format of floats in files: 12 significant digits (relative error <= 5e-12,
+#: far below any sensor or model resolution; twice as fast to write as ``repr``).
+FLOAT_FORMAT = "%.12g"
+
+
+@dataclass(frozen=True)
+class ColumnField:
+    """How one column goes into a row template: a printf spec and its values.
+
+    ``values`` is None when ``spec`` is a literal (a column that is entirely null).
+    """
+
+    spec: str
+    values: list[Any] | None
+
+
+def _float_field(values: np.ndarray, null: str) -> ColumnField:
+    finite = np.isfinite(values)
+    if finite.all():
+        unique, inverse = np.unique(values, return_inverse=True)
+        if 8 * len(unique) < len(values):  # a piecewise-constant column: format each once
+            once = np.array([FLOAT_FORMAT % v for v in unique.tolist()], dtype=object)
+            return ColumnField("%s", once[inverse].tolist())
+        return ColumnField(FLOAT_FORMAT, values.tolist())
+    if not finite.any():
+        return ColumnField(null.replace("%", "%%"), None)
+    pairs = zip(values.tolist(), finite.tolist(), strict=True)
+    text = [FLOAT_FORMAT % v if ok else null for v, ok in pairs]
+    return ColumnField("%s", text)
+
+
+def _field(values: np.ndarray, *, null: str, quote: bool) -> ColumnField:
+    """Template field of a column: floats by :data:`FLOAT_FORMAT`, NaN/inf as ``null``."""
+    kind = values.dtype.kind
+    if kind == "f":
+        return _float_field(values.astype(np.float64, copy=False), null)
+    if kind in "iu":
+        return ColumnField("%d", values.tolist())
+    if kind == "b":
+        return ColumnField("%s", ["true" if v else "false" for v in values.tolist()])
+    if kind in "UO":
+        items = values.tolist()
+        lookup = {v: (json.dumps(v) if quote else str(v)) for v in set(items)}
+        return ColumnField("%s", [lookup[v] for v in items])
+    raise ValueError(f"cannot encode a column of dtype {values.dtype}")
+
+
+def fill_rows(template: str, fields: list[ColumnField], n_rows: int) -> list[str]:
+    """``template`` filled with each row of ``fields`` (``n_rows`` rows)."""
+    value_lists = [f.values for f in fields if f.values is not None]
+    if not value_lists:
+        return [template % ()] * n_rows
+    return [template % row for row in zip(*value_lists, strict=True)]
+
+
+def as_fields(  # the columns as template fields, and their common length
+    columns: Mapping[str, np.ndarray], *, null: str, quote: bool
+) -> tuple[list[ColumnField], int]:
+    arrays = {name: np.asarray(values) for name, values in columns.items()}
+    if not arrays:
+        raise ValueError("no columns to encode")
+    lengths = {name: len(values) for name, values in arrays.items()}
+    if len(set(lengths.values())) > 1:
+        raise ValueError(f"columns have different lengths: {lengths}")
+    fields = [_field(a, null=null, quote=quote) for a in arrays.values()]
+    return fields, next(iter(lengths.values()))
+
+
+def encode_json_rows(columns: Mapping[str, np.ndarray]) -> list[bytes]:
+    """One compact JSON object per row of ``columns`` (one printf per row, no dicts).
+
+    Parameters
+    ----------
+    columns : mapping of str to 1-D ndarray
+        Equal-length columns. Floats are written with :data:`FLOAT_FORMAT`, NaN and
+        infinities as ``null``; integers as integers; booleans as ``true``/``false``;
+        strings quoted.
+
+    Returns
+    -------
+    list of bytes
+        UTF-8 JSON objects with the keys in the order of ``columns``.
+
+    Raises
+    ------
+    ValueError
+        If there are no columns, their lengths differ, or a dtype cannot be encoded.
+    """
+    fields, n_rows = as_fields(columns, null="null", quote=True)
+    keys = [json.dumps(name).replace("%", "%%") for name in columns]
+    template = "{" + ",".join(f"{k}:{f.spec}" for k, f in zip(keys, fields, strict=True)) + "}"
+    return [row.encode() for row in fill_rows(template, fields, n_rows)]
+
+
+def log_time_ns(t_s: np.ndarray) -> np.ndarray:
+    """MCAP log times: integer nanoseconds of ``t_s``.
+
+    Raises
+    ------
+    ValueError
+        If a time is not finite or negative (MCAP times are unsigned).
+    """
+    t = np.asarray(t_s, dtype=np.float64)
+    bad = np.flatnonzero(~(np.isfinite(t) & (t >= 0.0)))
+    if bad.size:
+        k = int(bad[0])
+        raise ValueError(f"t_s[{k}]={float(t[k])!r} s cannot be an MCAP time (finite, >= 0)")
+    return np.round(t * 1e9).astype(np.int64)
