@@ -17,8 +17,8 @@ contract (``read_lever``'s docstring):
   :class:`~bbw.sessions.errors.TruncatedFileError`) whose message is one line naming the
   file; nothing else (``struct.error``, ``KeyError``, ``UnicodeDecodeError``, zstd or
   lz4 errors, ``RecursionError``, ``MemoryError``...) may escape;
-- a read gives at least two finite samples, time strictly increasing, at least 50 Hz,
-  ``p_ref_bar >= 0``; ``salvaged`` only with ``salvage=True``, and a salvage of a file
+- a read gives at least ``MIN_SAMPLES`` finite samples over at least a second, time
+  strictly increasing, at least 50 Hz, ``0 <= p_ref_bar <= P_REF_MAX_BAR``; ``salvaged`` only with ``salvage=True``, and a salvage of a file
   that reads whole gives the same samples;
 - no hang: every example has a 2 s deadline (a 10 s alarm stops a real hang);
 - bounded memory: the address space is limited to 1 GiB above what the process uses, so
@@ -53,8 +53,10 @@ from bbw.sessions.io.lever import (
     LAP_METADATA_NAME,
     LEVER_SCHEMA_NAME,
     LEVER_TOPIC,
+    MIN_DURATION_S,
     MIN_RATE_HZ,
     MIN_SAMPLES,
+    P_REF_MAX_BAR,
     LeverReference,
     read_lever,
     write_lever_csv,
@@ -291,7 +293,8 @@ def _check_reference(ref: LeverReference, *, salvage: bool) -> None:
     assert np.all(np.isfinite(ref.t_s)) and np.all(np.isfinite(ref.p_ref_bar))
     assert np.all(np.diff(ref.t_s) > 0), "time must increase strictly"
     assert ref.rate_hz >= MIN_RATE_HZ * (1 - 1e-6)
-    assert np.all(ref.p_ref_bar >= 0)
+    assert np.all(ref.p_ref_bar >= 0) and np.all(ref.p_ref_bar <= P_REF_MAX_BAR)
+    assert ref.duration_s >= MIN_DURATION_S
     assert salvage or not ref.salvaged, "only a salvage is salvaged"
 
 
