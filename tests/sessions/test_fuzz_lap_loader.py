@@ -18,8 +18,9 @@ contract (``read_lever``'s docstring):
   file; nothing else (``struct.error``, ``KeyError``, ``UnicodeDecodeError``, zstd or
   lz4 errors, ``RecursionError``, ``MemoryError``...) may escape;
 - a read gives at least ``MIN_SAMPLES`` finite samples over at least a second, time
-  strictly increasing, at least 50 Hz, ``0 <= p_ref_bar <= P_REF_MAX_BAR``; ``salvaged`` only with ``salvage=True``, and a salvage of a file
-  that reads whole gives the same samples;
+  strictly increasing, at least 50 Hz, ``0 <= p_ref_bar <= P_REF_MAX_BAR``; ``salvaged``
+  only with ``salvage=True``, and a salvage of a file that reads whole gives the same
+  samples;
 - no hang: every example has a 2 s deadline (a 10 s alarm stops a real hang);
 - bounded memory: the address space is limited to 1 GiB above what the process uses, so
   a length field that makes the loader allocate gigabytes fails as a ``MemoryError``.
