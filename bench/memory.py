@@ -37,7 +37,7 @@ TARGET_MB = 400.0
 CLI_TARGET_MB = 500.0
 CLI_GROWTH_MB = 50.0
 _CLI_CHILD = """
-import resource, runpy, sys, time
+import runpy, sys, time
 sys.argv = ["bbw", *sys.argv[1:]]
 start = time.perf_counter()
 try:
@@ -45,8 +45,9 @@ try:
 except SystemExit as exc:
     if exc.code:
         raise
-print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, time.perf_counter() - start,
-      file=sys.stderr)
+with open("/proc/self/status") as f:  # VmHWM: this process's peak (ru_maxrss keeps the
+    peak_kib = next(int(l.split()[1]) for l in f if l.startswith("VmHWM"))  # parent's)
+print(peak_kib, time.perf_counter() - start, file=sys.stderr)
 """
 
 

@@ -111,19 +111,22 @@ def sample_problem(
         return f"t_s {t_s.shape} and p_ref_bar {p_ref_bar.shape} must be 1-D of the same length"
     if distance_m is not None and distance_m.shape != t_s.shape:
         return f"distance_m {distance_m.shape} must have the shape of t_s {t_s.shape}"
-    if len(t_s) < MIN_SAMPLES:
-        return f"has {len(t_s)} samples; a lap needs at least {MIN_SAMPLES}"
+    too_few = f"has {len(t_s)} samples; a lap needs at least {MIN_SAMPLES}"
+    if len(t_s) < 2:
+        return too_few
     problem = time_problem(t_s) or pressure_problem(t_s, p_ref_bar)
     if problem is None and distance_m is not None:
         problem = distance_problem(distance_m)
     if problem is not None:
         return problem
-    duration_s = float(t_s[-1] - t_s[0])
-    if duration_s < MIN_DURATION_S:
-        return f"lasts {duration_s:g} s; a lap needs at least {MIN_DURATION_S:g} s"
     rate_hz = 1.0 / float(np.median(np.diff(t_s)))
     if rate_hz < MIN_RATE_HZ * (1.0 - _RATE_TOLERANCE):
         return f"median sample rate {rate_hz:.4g} Hz is below {MIN_RATE_HZ:g} Hz"
+    if len(t_s) < MIN_SAMPLES:
+        return too_few
+    duration_s = float(t_s[-1] - t_s[0])
+    if duration_s < MIN_DURATION_S:
+        return f"lasts {duration_s:g} s; a lap needs at least {MIN_DURATION_S:g} s"
     return None
 
 

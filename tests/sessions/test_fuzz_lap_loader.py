@@ -112,17 +112,17 @@ def _valid_files(folder: Path) -> dict[str, bytes]:
     write_lever_mcap(ours, t_s, p_ref_bar, metadata={"track": "porto", "rider": "R"},
                      measured=measured)
     csv = folder / "ours.csv"
-    write_lever_csv(csv, t_s[:200], p_ref_bar[:200])
+    write_lever_csv(csv, t_s[:201], p_ref_bar[:201])
     by_hand = "\ufefft_s,p_ref_bar,note\r\n" + "".join(
-        f"{t!r},{p!r},x\r\n" for t, p in zip(t_s[:100].tolist(), p_ref_bar[:100].tolist(),
+        f"{t!r},{p!r},x\r\n" for t, p in zip(t_s[:201].tolist(), p_ref_bar[:201].tolist(),
                                             strict=True))
     files = {
         "ours.mcap": ours.read_bytes(),
         "lz4.mcap": _plain_mcap(folder / "lz4.mcap", t_s[:300], p_ref_bar[:300],
                                 compression=CompressionType.LZ4, chunk_size=4096),
-        "plain.mcap": _plain_mcap(folder / "plain.mcap", t_s[:150], p_ref_bar[:150],
+        "plain.mcap": _plain_mcap(folder / "plain.mcap", t_s[:201], p_ref_bar[:201],
                                   use_chunking=False, enable_crcs=False),
-        "plain.bin": _plain_mcap(folder / "plain.bin", t_s[:150], p_ref_bar[:150],
+        "plain.bin": _plain_mcap(folder / "plain.bin", t_s[:201], p_ref_bar[:201],
                                  compression=CompressionType.NONE, enable_crcs=False,
                                  chunk_size=2048),
         "ours.csv": csv.read_bytes(),

@@ -1,6 +1,7 @@
 """Decompression bombs (issue 14, finding 1): small lap files that expand into millions of
 messages are refused within 2 s, with the reading process under 300 MB above its idle
-level, measured in a child process (its ``ru_maxrss`` against its RSS once warm).
+level, measured in a child process (its peak resident set, ``VmHWM``, against its RSS
+once warm).
 
 The family is built here, record by record as the MCAP specification lays them out:
 8 zstd chunks of 64 MiB each (the most a chunk may declare) of a repeated
@@ -89,7 +90,10 @@ try:
 except LeverFileError as exc:
     outcome = str(exc)
 elapsed_s = time.perf_counter() - t0
-peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+# the peak of this process's own memory (VmHWM; ru_maxrss would keep the parent's peak
+# across the exec of this interpreter)
+with open("/proc/self/status") as f:
+    peak_mb = next(int(l.split()[1]) for l in f if l.startswith("VmHWM")) / 1024
 print(json.dumps({"outcome": outcome, "elapsed_s": elapsed_s, "idle_mb": idle_mb,
                   "peak_mb": peak_mb}))
 """
