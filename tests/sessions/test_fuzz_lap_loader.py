@@ -17,9 +17,10 @@ contract (``read_lever``'s docstring):
   :class:`~bbw.sessions.errors.TruncatedFileError`) whose message is one line naming the
   file; nothing else (``struct.error``, ``KeyError``, ``UnicodeDecodeError``, zstd or
   lz4 errors, ``RecursionError``, ``MemoryError``...) may escape;
-- a read gives at least two finite samples, time strictly increasing, at least 50 Hz,
-  ``p_ref_bar >= 0``; ``salvaged`` only with ``salvage=True``, and a salvage of a file
-  that reads whole gives the same samples;
+- a read gives at least ``MIN_SAMPLES`` finite samples over at least a second, time
+  strictly increasing, at least 50 Hz, ``0 <= p_ref_bar <= P_REF_MAX_BAR``; ``salvaged``
+  only with ``salvage=True``, and a salvage of a file that reads whole gives the same
+  samples;
 - no hang: every example has a 2 s deadline (a 10 s alarm stops a real hang);
 - bounded memory: the address space is limited to 1 GiB above what the process uses, so
   a length field that makes the loader allocate gigabytes fails as a ``MemoryError``.
@@ -53,8 +54,10 @@ from bbw.sessions.io.lever import (
     LAP_METADATA_NAME,
     LEVER_SCHEMA_NAME,
     LEVER_TOPIC,
+    MIN_DURATION_S,
     MIN_RATE_HZ,
     MIN_SAMPLES,
+    P_REF_MAX_BAR,
     LeverReference,
     read_lever,
     write_lever_csv,
@@ -109,17 +112,17 @@ def _valid_files(folder: Path) -> dict[str, bytes]:
     write_lever_mcap(ours, t_s, p_ref_bar, metadata={"track": "porto", "rider": "R"},
                      measured=measured)
     csv = folder / "ours.csv"
-    write_lever_csv(csv, t_s[:200], p_ref_bar[:200])
+    write_lever_csv(csv, t_s[:201], p_ref_bar[:201])
     by_hand = "\ufefft_s,p_ref_bar,note\r\n" + "".join(
-        f"{t!r},{p!r},x\r\n" for t, p in zip(t_s[:100].tolist(), p_ref_bar[:100].tolist(),
+        f"{t!r},{p!r},x\r\n" for t, p in zip(t_s[:201].tolist(), p_ref_bar[:201].tolist(),
                                             strict=True))
     files = {
         "ours.mcap": ours.read_bytes(),
         "lz4.mcap": _plain_mcap(folder / "lz4.mcap", t_s[:300], p_ref_bar[:300],
                                 compression=CompressionType.LZ4, chunk_size=4096),
-        "plain.mcap": _plain_mcap(folder / "plain.mcap", t_s[:150], p_ref_bar[:150],
+        "plain.mcap": _plain_mcap(folder / "plain.mcap", t_s[:201], p_ref_bar[:201],
                                   use_chunking=False, enable_crcs=False),
-        "plain.bin": _plain_mcap(folder / "plain.bin", t_s[:150], p_ref_bar[:150],
+        "plain.bin": _plain_mcap(folder / "plain.bin", t_s[:201], p_ref_bar[:201],
                                  compression=CompressionType.NONE, enable_crcs=False,
                                  chunk_size=2048),
         "ours.csv": csv.read_bytes(),
@@ -291,7 +294,8 @@ def _check_reference(ref: LeverReference, *, salvage: bool) -> None:
     assert np.all(np.isfinite(ref.t_s)) and np.all(np.isfinite(ref.p_ref_bar))
     assert np.all(np.diff(ref.t_s) > 0), "time must increase strictly"
     assert ref.rate_hz >= MIN_RATE_HZ * (1 - 1e-6)
-    assert np.all(ref.p_ref_bar >= 0)
+    assert np.all(ref.p_ref_bar >= 0) and np.all(ref.p_ref_bar <= P_REF_MAX_BAR)
+    assert ref.duration_s >= MIN_DURATION_S
     assert salvage or not ref.salvaged, "only a salvage is salvaged"
 
 

@@ -9,11 +9,15 @@ from __future__ import annotations
 
 import contextlib
 import json
+import struct
 from pathlib import Path
+from typing import BinaryIO
 
 import numpy as np
 import pytest
+import zstandard
 from mcap.reader import NonSeekingReader, make_reader
+from mcap.writer import CompressionType, Writer
 
 import bbw.sessions.io.telemetry_mcap as telemetry_module
 from bbw.core.supervisor import FAULT_MAP, FAULT_PRESSURE, fault_mask
@@ -26,7 +30,6 @@ from bbw.core.telemetry import (
     Telemetry,
 )
 from bbw.sessions.errors import TelemetryFileError
-from bbw.sessions.io.mcap_scan import scan_mcap
 from bbw.sessions.io.message_schemas import OPTIONAL_TELEMETRY_FIELDS
 from bbw.sessions.io.telemetry_mcap import (
     EVENTS_TOPIC,
@@ -35,11 +38,18 @@ from bbw.sessions.io.telemetry_mcap import (
     TELEMETRY_FIELDS,
     TELEMETRY_TOPIC,
     encode_json_rows,
-    open_mcap_writer,
     read_telemetry_mcap,
     telemetry_csv,
     write_telemetry_mcap,
 )
+
+
+def _mcap_writer(stream: BinaryIO) -> Writer:
+    """The mcap package's own writer (files as other tools write them)."""
+    writer = Writer(stream, compression=CompressionType.ZSTD, enable_data_crcs=True)
+    writer.start()
+    return writer
+
 
 RTOL_FORMAT = 1e-11  # %.12g keeps 12 significant digits: error <= 5e-12
 FLOAT_FIELDS = [
@@ -158,12 +168,13 @@ def test_files_from_before_the_fault_fields_stay_readable(tmp_path: Path) -> Non
     telemetry = _telemetry()
     path = tmp_path / "old.mcap"
     write_telemetry_mcap(path, telemetry, EVENTS, scenario="s", params=PARAMS, version="0")
-    records = scan_mcap(path.read_bytes())
-    rows = [json.loads(m.data) for m in records.messages[TELEMETRY_TOPIC]]
+    with open(path, "rb") as stream:
+        messages = make_reader(stream, validate_crcs=True).iter_messages([TELEMETRY_TOPIC])
+        rows = [json.loads(message.data) for _, _, message in messages]
     old = [{k: v for k, v in row.items() if k not in OPTIONAL_TELEMETRY_FIELDS} for row in rows]
     old_path = tmp_path / "written-before.mcap"
     with open(old_path, "wb") as stream:
-        writer = open_mcap_writer(stream)
+        writer = _mcap_writer(stream)
         writer.add_metadata("bbw.session", {"scenario": "s", "params": "{}", "version": "0"})
         schema_id = writer.register_schema(
             name="bbw.Telemetry", encoding="jsonschema", data=b"{}"
@@ -394,7 +405,7 @@ def test_lever_file_is_not_a_session(tmp_path: Path) -> None:
     from bbw.sessions.io.lever import write_lever_mcap
 
     path = tmp_path / "lap.mcap"
-    write_lever_mcap(path, np.arange(100) / 100.0, np.ones(100))
+    write_lever_mcap(path, np.arange(101) / 100.0, np.ones(101))
     with pytest.raises(TelemetryFileError, match="has no /bbw/telemetry channel"):
         read_telemetry_mcap(path)
 
@@ -403,7 +414,7 @@ def test_missing_session_metadata(tmp_path: Path) -> None:
     from bbw.sessions.io.lever import write_lever_mcap
 
     path = tmp_path / "measured.mcap"
-    telemetry = _telemetry(100)
+    telemetry = _telemetry(400)
     measured = {name: np.asarray(values) for name, values in telemetry.columns().items()}
     measured = {name: measured[name] for name in FLOAT_FIELDS} | {
         "zone": np.array(telemetry.zone_names),
@@ -491,7 +502,7 @@ def test_every_topic_of_ours_must_be_json(tmp_path: Path, topic: str) -> None:
     topic it is (the faults topic was once left unchecked)."""
     path = tmp_path / "cbor.mcap"
     with open(path, "wb") as stream:
-        writer = open_mcap_writer(stream)
+        writer = _mcap_writer(stream)
         writer.add_metadata("bbw.session", {"scenario": "s", "params": "{}", "version": "0"})
         schema_id = writer.register_schema(name="x", encoding="jsonschema", data=b"{}")
         channels = {
@@ -504,3 +515,39 @@ def test_every_topic_of_ours_must_be_json(tmp_path: Path, topic: str) -> None:
         writer.finish()
     with pytest.raises(TelemetryFileError, match=f"{topic} has message encoding 'cbor'"):
         read_telemetry_mcap(path)
+
+
+def test_chunk_writer_indexes_point_at_their_messages(tmp_path: Path) -> None:
+    """The chunks are built without the mcap writer: every message index entry must
+    point at a Message record of its channel with its log time, sequences count up per
+    channel, and two merged channels come out in time order (the lever-file contract)."""
+    from mcap.records import Chunk, MessageIndex
+    from mcap.stream_reader import StreamReader
+
+    from bbw.sessions.io.lever import write_lever_mcap
+
+    t_s = np.arange(20_000) / 1000.0  # 1 kHz lever, several 64 KiB chunks
+    t_meas_s = np.arange(4000) / 200.0
+    path = tmp_path / "merged.mcap"
+    write_lever_mcap(path, t_s, np.ones_like(t_s), measured={"t_s": t_meas_s,
+                                                            "p_bar": np.zeros(4000)})
+    chunk_data = b""
+    checked = 0
+    with open(path, "rb") as stream:
+        for record in StreamReader(stream, emit_chunks=True, validate_crcs=True).records:
+            if isinstance(record, Chunk):
+                chunk_data = zstandard.ZstdDecompressor().decompress(
+                    record.data, max_output_size=record.uncompressed_size)
+            elif isinstance(record, MessageIndex):
+                for log_time, offset in record.records:
+                    opcode, _, channel, _, stamp = struct.unpack_from("<BQHIQ", chunk_data, offset)
+                    assert (opcode, channel, stamp) == (0x05, record.channel_id, log_time)
+                    checked += 1
+    assert checked == len(t_s) + len(t_meas_s)
+    with open(path, "rb") as stream:
+        messages = list(NonSeekingReader(stream, validate_crcs=True).iter_messages())
+    times = [m.log_time for _, _, m in messages]
+    assert times == sorted(times)
+    for topic in ("/bbw/lever", "/bbw/telemetry"):
+        sequence = [m.sequence for _, c, m in messages if c.topic == topic]
+        assert sequence == list(range(len(sequence)))
