@@ -49,6 +49,8 @@ from bbw.core.kernel_state import (
     S_PID,
     S_PLAN,
     S_PLAY,
+    S_PLAY_EST,
+    S_PLAY_M,
     S_RLS,
     S_SAT,
     S_SAT_FRAC,
@@ -67,6 +69,12 @@ from bbw.core.kernel_state import (
 )
 from bbw.core.lag_estimate import LAG_STATE_SIZE, lag_bank_step, lag_estimate_step, lag_new_event
 from bbw.core.planner import plan_step
+from bbw.core.play_estimate import (
+    PLAY_STATE_SIZE,
+    play_bank_step,
+    play_estimate_step,
+    play_new_event,
+)
 from bbw.core.position_loop import position_step
 from bbw.core.pressure_map import static_pressure_pa
 from bbw.core.rates import (
@@ -264,6 +272,7 @@ def supervisor_step(
     if operative and not was_operative:
         begin_event_caution(state, cfg, rls)
         lag_new_event(state[S_LAG : S_LAG + LAG_STATE_SIZE])
+        play_new_event(state[S_PLAY_EST : S_PLAY_EST + PLAY_STATE_SIZE])
     p_map = (rls[0] * state[S_PHI] + rls[1] * state[S_PHI + 1]) * 1e5
     check_consistency(sup, scfg, p_meas_pa, p_map, operative and x_meas_m > cfg.m_x_dz_m)
     new_faults = update_faults(sup, scfg)
@@ -345,12 +354,14 @@ def estimator_step(
 def _track_regressors(
     state: np.ndarray, cfg: KernelConfig, x_meas_m: float, lag_alpha: float
 ) -> float:
-    """The estimator's regressors d, d^2 through the model's play and the hydraulic lag
-    (``lag_alpha = 1 - exp(-dt_position / T_i)``); returns d, mm."""
-    if x_meas_m > state[S_XH_MODEL] + cfg.m_hysteresis_m:
-        state[S_XH_MODEL] = x_meas_m - cfg.m_hysteresis_m
-    elif x_meas_m < state[S_XH_MODEL] - cfg.m_hysteresis_m:
-        state[S_XH_MODEL] = x_meas_m + cfg.m_hysteresis_m
+    """The estimator's regressors d, d^2 through the play (the model's, or its on-line
+    estimate ``S_PLAY_M``) and the hydraulic lag (``lag_alpha = 1 - exp(-dt_position /
+    T_i)``); returns d, mm."""
+    h = state[S_PLAY_M]
+    if x_meas_m > state[S_XH_MODEL] + h:
+        state[S_XH_MODEL] = x_meas_m - h
+    elif x_meas_m < state[S_XH_MODEL] - h:
+        state[S_XH_MODEL] = x_meas_m + h
     d_mm = max(state[S_XH_MODEL] - cfg.m_x_dz_m, 0.0) * 1e3
     state[S_PHI] += (d_mm - state[S_PHI]) * lag_alpha
     state[S_PHI + 1] += (d_mm * d_mm - state[S_PHI + 1]) * lag_alpha
@@ -447,6 +458,7 @@ def advance(
     rls = state[S_RLS : S_RLS + RLS_STATE_SIZE]
     sup = state[S_SUP : S_SUP + SUP_STATE_SIZE]
     lag = state[S_LAG : S_LAG + LAG_STATE_SIZE]
+    play_est = state[S_PLAY_EST : S_PLAY_EST + PLAY_STATE_SIZE]
     for k in range(n):
         p_true0 = state[S_P]
         i_meas = state[S_I]
@@ -465,6 +477,8 @@ def advance(
         track_good_estimates(sup, rls[0], rls[1])
         if cfg.lag_estimation > 0.0:
             lag_estimate_step(lag)
+        if cfg.play_estimation > 0.0:
+            play_estimate_step(play_est)
         lag_alpha = 1.0 - np.exp(-POSITION_DT_S / state[S_LAG_S])
         caution = caution_factor(state, cfg)
         b_si = rls[0] * 1e8 * caution
@@ -495,10 +509,13 @@ def advance(
                 POSITION_DT_S,
             )
             d_mm = _track_regressors(state, cfg, x_meas, lag_alpha)
+            fitting = operative and sensors_ok and x_meas > cfg.m_x_dz_m
             if cfg.lag_estimation > 0.0:
-                lag_bank_step(
-                    lag, d_mm, rls[0], rls[1], p_sample * 1e-5,
-                    operative and sensors_ok and x_meas > cfg.m_x_dz_m,
+                lag_bank_step(lag, d_mm, rls[0], rls[1], p_sample * 1e-5, fitting)
+            if cfg.play_estimation > 0.0:
+                play_bank_step(
+                    play_est, x_meas * 1e3, cfg.m_x_dz_m * 1e3, lag_alpha, p_sample * 1e-5,
+                    fitting,
                 )
             if direct:
                 x_ref, i_ref = direct_position_step(state, plan, pid_mem, x_meas, p_meas)
@@ -514,10 +531,11 @@ def advance(
                     state[S_XREF + 1] = state[S_XREF]
                     state[S_XREF] = plan[0]
                     p_model = static_pressure_pa(x_ref - cfg.m_x_dz_m, a_si, b_si)
-                    # inverse of the play: lead the piston by the model's half-play in the
-                    # direction of motion, taken up at play_rate times the plan's speed
+                    # inverse of the play: lead the piston by the half-play (the model's or
+                    # its on-line estimate) in the direction of motion, taken up at
+                    # play_rate times the plan's speed
                     play = state[S_PLAY] + cfg.play_rate * step_m
-                    play = min(max(play, -cfg.m_hysteresis_m), cfg.m_hysteresis_m)
+                    play = min(max(play, -state[S_PLAY_M]), state[S_PLAY_M])
                     state[S_PLAY] = play
                     state[S_PEXP] += (p_model - state[S_PEXP]) * lag_alpha
                     load = cfg.m_spring_n_per_m * plan[0] + cfg.m_area_m2 * state[S_PEXP]

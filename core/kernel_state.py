@@ -13,6 +13,7 @@ from typing import NamedTuple
 
 from bbw.core.estimator import RLS_STATE_SIZE
 from bbw.core.lag_estimate import LAG_S, LAG_STATE_SIZE
+from bbw.core.play_estimate import PLAY_H, PLAY_STATE_SIZE
 from bbw.core.supervisor import SUP_STATE_SIZE
 
 __all__ = ["STATE_SIZE", "KernelConfig"]
@@ -75,6 +76,8 @@ S_CONFIDENCE = _state.slot()  # estimator's confidence in [0, 1] (0: plan on the
 S_P_EVENT_START = _state.slot()  # estimated pressure at COMPARE_TRAVEL_MM as the event began, bar
 S_LAG = _state.slot(LAG_STATE_SIZE)  # on-line lag estimate (bbw.core.lag_estimate)
 S_LAG_S = S_LAG + LAG_S  # the lag estimate T_i the controller uses in place of T_i*, s
+S_PLAY_EST = _state.slot(PLAY_STATE_SIZE)  # on-line play estimate (bbw.core.play_estimate)
+S_PLAY_M = S_PLAY_EST + PLAY_H  # the play the controller uses in place of the model's, m
 #: Length of the state vector.
 STATE_SIZE = _state.size
 
@@ -107,8 +110,9 @@ class KernelConfig(NamedTuple):
     m_x_dz_m: float
     m_lag_s: float  # T_i*, the model's hydraulic lag (the lag estimate starts from it)
     lag_estimation: float  # 1.0: estimate T_i on line (tuned preset)
+    play_estimation: float  # 1.0: estimate the play on line (tuned preset)
     m_current_limit_a: float
-    m_hysteresis_m: float
+    m_hysteresis_m: float  # the model's play (the play estimate starts from it)
     play_rate: float  # how fast the play compensation follows the plan (1)
     tuned: float  # 1.0 for the tuned preset, 0.0 for the paper's
     caution_stiffness: float  # map the controller plans against at zero confidence, x estimate

@@ -10,8 +10,9 @@ The controller then uses it in place of the model's ``T_i*``.
 
 The estimate's state is a block of :data:`LAG_STATE_SIZE` slots of the kernel state
 (``S_LAG`` in :mod:`bbw.core.kernel_state`), laid out here: the filtered regressors
-(``LAG_F``, two per candidate), the statistics of each fit (``LAG_M``, ``_LAG_SUMS``
-per candidate), the weight seen (``LAG_W``) and the estimate, s (``LAG_S``).
+(``LAG_F``, two per candidate), the statistics of each fit (``LAG_M``,
+:data:`bbw.core.candidate_fit.FIT_SUMS` per candidate), the weight seen (``LAG_W``)
+and the estimate, s (``LAG_S``).
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from bbw.core.candidate_fit import FIT_SUMS, accumulate_fit, best_candidate
 from bbw.core.rates import POSITION_DT_S
 
 __all__ = [
@@ -41,13 +43,11 @@ _LAG_FORGETTING = 0.998
 # Counted ticks before the estimate moves, and the fraction it moves per pressure tick.
 _LAG_MIN_WEIGHT = 20.0
 _LAG_RATE = 0.1
-# Statistics of each candidate's fit: [phi1^2, phi1 phi2, phi2^2, phi1 p, phi2 p].
-_LAG_SUMS = 5
 
 # Layout of the block.
 LAG_F = 0  # 2 slots per candidate: d (mm), d^2 (mm^2) through its lag
-LAG_M = LAG_F + 2 * len(LAG_CANDIDATES_S)  # _LAG_SUMS slots per candidate
-LAG_W = LAG_M + _LAG_SUMS * len(LAG_CANDIDATES_S)  # weight of the statistics
+LAG_M = LAG_F + 2 * len(LAG_CANDIDATES_S)  # FIT_SUMS slots per candidate
+LAG_W = LAG_M + FIT_SUMS * len(LAG_CANDIDATES_S)  # weight of the statistics
 #: Slot of the estimate T_i (s) in the block.
 LAG_S = LAG_W + 1
 #: Length of the lag estimate's block of the kernel state.
@@ -80,13 +80,10 @@ def lag_bank_step(
     if not use or abs(spread) < _LAG_TRANSIENT_BAR:
         return
     for k in range(n):
-        f1, f2 = lag[LAG_F + 2 * k], lag[LAG_F + 2 * k + 1]
-        m = LAG_M + _LAG_SUMS * k
-        lag[m] = _LAG_FORGETTING * lag[m] + f1 * f1
-        lag[m + 1] = _LAG_FORGETTING * lag[m + 1] + f1 * f2
-        lag[m + 2] = _LAG_FORGETTING * lag[m + 2] + f2 * f2
-        lag[m + 3] = _LAG_FORGETTING * lag[m + 3] + f1 * p_meas_bar
-        lag[m + 4] = _LAG_FORGETTING * lag[m + 4] + f2 * p_meas_bar
+        accumulate_fit(
+            lag, LAG_M + FIT_SUMS * k, lag[LAG_F + 2 * k], lag[LAG_F + 2 * k + 1], p_meas_bar,
+            _LAG_FORGETTING,
+        )
     lag[LAG_W] = _LAG_FORGETTING * lag[LAG_W] + 1.0
 
 
@@ -96,25 +93,7 @@ def lag_estimate_step(lag: np.ndarray) -> None:
     interpolation of the residuals on the geometric grid)."""
     if lag[LAG_W] < _LAG_MIN_WEIGHT:
         return
-    n = len(LAG_CANDIDATES_S)
-    # residual up to the common sum of p^2: -c^T M^-1 c, M = Phi^T Phi, c = Phi^T p
-    best = 0
-    r = np.empty(n)
-    for k in range(n):
-        m = LAG_M + _LAG_SUMS * k
-        m00, m01, m11, c0, c1 = lag[m], lag[m + 1], lag[m + 2], lag[m + 3], lag[m + 4]
-        det = m00 * m11 - m01 * m01
-        if det > 1e-9 * max(m00 * m11, 1e-300):
-            r[k] = -(m11 * c0 * c0 - 2.0 * m01 * c0 * c1 + m00 * c1 * c1) / det
-        else:  # d and d^2 not told apart yet: the slope alone
-            r[k] = -c0 * c0 / max(m00, 1e-12)
-        if r[k] < r[best]:
-            best = k
-    shift = 0.0
-    if 0 < best < n - 1:
-        curv = r[best - 1] - 2.0 * r[best] + r[best + 1]
-        if curv > 0.0:
-            shift = 0.5 * (r[best - 1] - r[best + 1]) / curv
+    best, shift = best_candidate(lag, LAG_M, len(LAG_CANDIDATES_S))
     ratio = LAG_CANDIDATES_S[1] / LAG_CANDIDATES_S[0]
     estimate = LAG_CANDIDATES_S[best] * ratio**shift
     lag[LAG_S] += (estimate - lag[LAG_S]) * _LAG_RATE

@@ -134,6 +134,7 @@ class ControllerParams:
         1.5, 0.0, 20.0, "1", "tuned: play inverse speed, times the plan's (0 = off)"
     )
     lag_estimation: bool = _flag(True, "tuned: estimate the hydraulic lag T_i on line")
+    play_estimation: bool = _flag(True, "tuned: estimate the play on line")
     caution_stiffness: float = _num(
         2.0, 1.0, 8.0, "1",
         "tuned: map the first contact is planned against, times the estimate (1 = off)",

@@ -18,7 +18,15 @@ from bbw.core.errors import ParameterError, SimulationError
 from bbw.core.estimator import rls_init
 from bbw.core.fault_injection import inject
 from bbw.core.kernel import advance
-from bbw.core.kernel_state import S_EVENT, S_LAG_S, S_RLS, S_SUP, STATE_SIZE, KernelConfig
+from bbw.core.kernel_state import (
+    S_EVENT,
+    S_LAG_S,
+    S_PLAY_M,
+    S_RLS,
+    S_SUP,
+    STATE_SIZE,
+    KernelConfig,
+)
 from bbw.core.params import Params
 from bbw.core.position_loop import design_position_controller
 from bbw.core.rates import (
@@ -157,6 +165,7 @@ def kernel_config(params: Params) -> tuple[KernelConfig, np.ndarray]:
         m_x_dz_m=model.x_dz_mm * 1e-3,
         m_lag_s=model.pressure_lag_s,
         lag_estimation=1.0 if ctrl.preset == "tuned" and ctrl.lag_estimation else 0.0,
+        play_estimation=1.0 if ctrl.preset == "tuned" and ctrl.play_estimation else 0.0,
         m_current_limit_a=model.current_limit_a,
         m_hysteresis_m=model.hysteresis_mm * 1e-3,
         play_rate=ctrl.play_compensation_rate if ctrl.preset == "tuned" else 0.0,
@@ -253,6 +262,7 @@ def initial_state(params: Params) -> np.ndarray:
     state = np.zeros(STATE_SIZE)
     state[S_EVENT] = -1.0
     state[S_LAG_S] = params.controller.model.pressure_lag_s
+    state[S_PLAY_M] = params.controller.model.hysteresis_mm * 1e-3
     model = params.controller.model
     state[S_RLS : S_RLS + 5] = rls_init(model.b_bar_per_mm, model.a_bar_per_mm2, _RLS_INFORMATION0)
     state[S_SUP : S_SUP + SUP_STATE_SIZE] = initial_supervisor_state(

@@ -1,0 +1,59 @@
+"""Least-squares fits of a banked candidate parameter (the on-line lag and play
+estimates, :mod:`bbw.core.lag_estimate` and :mod:`bbw.core.play_estimate`).
+
+Each candidate of a bank filters the map's regressors ``d, d^2`` its own way and keeps
+the statistics of a least-squares fit of the measured pressure on that pair, with its
+own map: :data:`FIT_SUMS` slots, ``[phi1^2, phi1 phi2, phi2^2, phi1 p, phi2 p]``, forgotten
+by a factor per counted tick. :func:`accumulate_fit` adds a sample, :func:`best_candidate`
+finds the candidate whose fit leaves the least residual, interpolated between the grid's
+points.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+__all__ = ["FIT_SUMS", "accumulate_fit", "best_candidate"]
+
+#: Slots of one candidate's fit statistics.
+FIT_SUMS = 5
+
+
+@njit(cache=True, inline="always")
+def accumulate_fit(
+    block: np.ndarray, m: int, f1: float, f2: float, p_bar: float, forgetting: float
+) -> None:
+    """Add the sample ``(f1, f2) -> p_bar`` to the statistics at ``block[m : m + 5]``."""
+    block[m] = forgetting * block[m] + f1 * f1
+    block[m + 1] = forgetting * block[m + 1] + f1 * f2
+    block[m + 2] = forgetting * block[m + 2] + f2 * f2
+    block[m + 3] = forgetting * block[m + 3] + f1 * p_bar
+    block[m + 4] = forgetting * block[m + 4] + f2 * p_bar
+
+
+@njit(cache=True)
+def best_candidate(block: np.ndarray, m0: int, n: int) -> tuple[int, float]:
+    """The candidate whose fit (statistics from ``block[m0]``, :data:`FIT_SUMS` per
+    candidate) leaves the least residual: ``(index, shift)``, the best grid point and
+    the move, in grid steps within ``[-1, 1]``, of the vertex of a parabola through it and
+    its neighbours."""
+    # residual up to the common sum of p^2: -c^T M^-1 c, M = Phi^T Phi, c = Phi^T p
+    best = 0
+    r = np.empty(n)
+    for k in range(n):
+        m = m0 + FIT_SUMS * k
+        m00, m01, m11, c0, c1 = block[m], block[m + 1], block[m + 2], block[m + 3], block[m + 4]
+        det = m00 * m11 - m01 * m01
+        if det > 1e-9 * max(m00 * m11, 1e-300):
+            r[k] = -(m11 * c0 * c0 - 2.0 * m01 * c0 * c1 + m00 * c1 * c1) / det
+        else:  # d and d^2 not told apart yet: the slope alone
+            r[k] = -c0 * c0 / max(m00, 1e-12)
+        if r[k] < r[best]:
+            best = k
+    shift = 0.0
+    if 0 < best < n - 1:
+        curv = r[best - 1] - 2.0 * r[best] + r[best + 1]
+        if curv > 0.0:
+            shift = 0.5 * (r[best - 1] - r[best + 1]) / curv
+    return best, shift

@@ -1,0 +1,107 @@
+"""On-line estimate of the play (half-width of the map's hysteresis) of the tuned preset.
+
+The play inverse leads the piston by the play in the direction of motion, and the
+estimator's regressors follow the map side of the play; both used the model's play,
+so a plant with more play than the model swept inside its play and one with less was
+over-compensated. A bank of candidate plays (:data:`PLAY_CANDIDATES_MM`) follows the
+measured position, each through its own play, and filters the regressors ``d, d^2``
+through the lag estimate; while the piston is past the dead zone each candidate's pair
+is fitted to the measured pressure by least squares with its own map
+(:mod:`bbw.core.candidate_fit`), and at 200 Hz the estimate moves towards the candidate
+that fits best. A play shows in the pressure at every reversal of the piston: the
+pressure holds while the piston crosses the play.
+
+The estimate's state is a block of :data:`PLAY_STATE_SIZE` slots of the kernel state
+(``S_PLAY_EST`` in :mod:`bbw.core.kernel_state`), laid out here: the map side of each
+candidate's play (``PLAY_XH``, mm), the filtered regressors (``PLAY_F``, two per
+candidate), the fit statistics (``PLAY_M``), the weight seen (``PLAY_W``) and the
+estimate, m (``PLAY_H``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from bbw.core.candidate_fit import FIT_SUMS, accumulate_fit, best_candidate
+
+__all__ = [
+    "PLAY_CANDIDATES_MM",
+    "PLAY_H",
+    "PLAY_STATE_SIZE",
+    "play_bank_step",
+    "play_estimate_step",
+    "play_new_event",
+]
+
+#: Plays the on-line play estimate compares (the uncertainty set's 0-0.05 mm with
+#: margin, on an even grid), mm.
+PLAY_CANDIDATES_MM = tuple(0.01 * k for k in range(7))  # 0 ... 0.06 mm
+# Forgetting of the fit statistics per counted position tick (memory ~ 0.5 s).
+_PLAY_FORGETTING = 0.998
+# Counted ticks before the estimate moves, and the fraction it moves per pressure tick.
+_PLAY_MIN_WEIGHT = 50.0
+_PLAY_RATE = 0.05
+
+# Layout of the block.
+PLAY_XH = 0  # 1 slot per candidate: map side of its play, mm
+PLAY_F = PLAY_XH + len(PLAY_CANDIDATES_MM)  # 2 slots per candidate: d, d^2 through the lag
+PLAY_M = PLAY_F + 2 * len(PLAY_CANDIDATES_MM)  # FIT_SUMS slots per candidate
+PLAY_W = PLAY_M + FIT_SUMS * len(PLAY_CANDIDATES_MM)  # weight of the statistics
+#: Slot of the estimate (half-width, m) in the block.
+PLAY_H = PLAY_W + 1
+#: Length of the play estimate's block of the kernel state.
+PLAY_STATE_SIZE = PLAY_H + 1
+
+
+@njit(cache=True)
+def play_new_event(play: np.ndarray) -> None:
+    """At the start of a braking event: each event's fit is its own (one map per fit),
+    the candidates' play sides, their regressors and the estimate carry on."""
+    play[PLAY_M : PLAY_W + 1] = 0.0
+
+
+@njit(cache=True)
+def play_bank_step(
+    play: np.ndarray, x_meas_mm: float, x_dz_mm: float, lag_alpha: float, p_meas_bar: float,
+    use: bool,
+) -> None:
+    """One 1 kHz step of the play estimate: each candidate's map side of its play from
+    the measured position, its regressors ``d, d^2`` through the lag (``lag_alpha``, of
+    the position tick) and, when ``use``, the statistics of its fit to the measurement."""
+    n = len(PLAY_CANDIDATES_MM)
+    # a tick tells plays apart once the piston has reversed: the widest candidate is
+    # then inside its play (in a travel one way each candidate is only shifted, which
+    # a lag the estimate has not found yet reads as play)
+    widest = PLAY_CANDIDATES_MM[n - 1]
+    use = use and abs(x_meas_mm - play[PLAY_XH + n - 1]) < widest
+    for k in range(n):
+        h = PLAY_CANDIDATES_MM[k]
+        xh = play[PLAY_XH + k]
+        if x_meas_mm > xh + h:
+            xh = x_meas_mm - h
+        elif x_meas_mm < xh - h:
+            xh = x_meas_mm + h
+        play[PLAY_XH + k] = xh
+        d = max(xh - x_dz_mm, 0.0)
+        f = PLAY_F + 2 * k
+        play[f] += (d - play[f]) * lag_alpha
+        play[f + 1] += (d * d - play[f + 1]) * lag_alpha
+        if use:
+            accumulate_fit(
+                play, PLAY_M + FIT_SUMS * k, play[f], play[f + 1], p_meas_bar, _PLAY_FORGETTING
+            )
+    if use:
+        play[PLAY_W] = _PLAY_FORGETTING * play[PLAY_W] + 1.0
+
+
+@njit(cache=True)
+def play_estimate_step(play: np.ndarray) -> None:
+    """At 200 Hz: move the play estimate towards the candidate that fits best (parabolic
+    interpolation of the residuals on the even grid)."""
+    if play[PLAY_W] < _PLAY_MIN_WEIGHT:
+        return
+    best, shift = best_candidate(play, PLAY_M, len(PLAY_CANDIDATES_MM))
+    step_mm = PLAY_CANDIDATES_MM[1] - PLAY_CANDIDATES_MM[0]
+    estimate_m = (PLAY_CANDIDATES_MM[best] + step_mm * shift) * 1e-3
+    play[PLAY_H] += (estimate_m - play[PLAY_H]) * _PLAY_RATE
