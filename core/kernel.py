@@ -49,8 +49,11 @@ from bbw.core.kernel_state import (
     S_PID,
     S_PLAN,
     S_PLAY,
+    S_PLAN_DIR,
     S_PLAY_EST,
+    S_PLAY_H,
     S_PLAY_M,
+    S_PREF_PREV,
     S_RLS,
     S_SAT,
     S_SAT_FRAC,
@@ -70,6 +73,7 @@ from bbw.core.kernel_state import (
 from bbw.core.lag_estimate import LAG_STATE_SIZE, lag_bank_step, lag_estimate_step, lag_new_event
 from bbw.core.planner import plan_step
 from bbw.core.play_estimate import (
+    PLAY_REQUEST_STEP_PA,
     PLAY_STATE_SIZE,
     play_bank_step,
     play_estimate_step,
@@ -483,6 +487,9 @@ def advance(
         caution = caution_factor(state, cfg)
         b_si = rls[0] * 1e8 * caution
         a_si = rls[1] * 1e11 * caution
+        # the play is fitted while the request moves (in a hold the widest candidate
+        # fits best: its play filters the encoder's noise away)
+        request_moving = abs(p_ref - state[S_PREF_PREV]) > PLAY_REQUEST_STEP_PA
         direct = pressure_step(
             state, cfg, operative, (faults & FAULT_PRESSURE) != 0, p_ref, p_meas, x_meas0,
             a_si, b_si,
@@ -515,7 +522,7 @@ def advance(
             if cfg.play_estimation > 0.0:
                 play_bank_step(
                     play_est, x_meas * 1e3, cfg.m_x_dz_m * 1e3, lag_alpha, p_sample * 1e-5,
-                    fitting,
+                    fitting and request_moving,
                 )
             if direct:
                 x_ref, i_ref = direct_position_step(state, plan, pid_mem, x_meas, p_meas)
@@ -534,6 +541,12 @@ def advance(
                     # inverse of the play: lead the piston by the half-play (the model's or
                     # its on-line estimate) in the direction of motion, taken up at
                     # play_rate times the plan's speed
+                    if step_m * state[S_PLAN_DIR] < 0.0:
+                        # the plan reverses: the play estimate becomes the one used (within
+                        # a travel one way a growing play would push the piston on)
+                        state[S_PLAY_M] = state[S_PLAY_H]
+                    if step_m != 0.0:
+                        state[S_PLAN_DIR] = 1.0 if step_m > 0.0 else -1.0
                     play = state[S_PLAY] + cfg.play_rate * step_m
                     play = min(max(play, -state[S_PLAY_M]), state[S_PLAY_M])
                     state[S_PLAY] = play

@@ -77,7 +77,9 @@ S_P_EVENT_START = _state.slot()  # estimated pressure at COMPARE_TRAVEL_MM as th
 S_LAG = _state.slot(LAG_STATE_SIZE)  # on-line lag estimate (bbw.core.lag_estimate)
 S_LAG_S = S_LAG + LAG_S  # the lag estimate T_i the controller uses in place of T_i*, s
 S_PLAY_EST = _state.slot(PLAY_STATE_SIZE)  # on-line play estimate (bbw.core.play_estimate)
-S_PLAY_M = S_PLAY_EST + PLAY_H  # the play the controller uses in place of the model's, m
+S_PLAY_H = S_PLAY_EST + PLAY_H  # the play estimate, m
+S_PLAY_M = _state.slot()  # the play the controller uses (the estimate, adopted at reversals), m
+S_PLAN_DIR = _state.slot()  # direction of the plan's last move: +1, -1 (0 before any)
 #: Length of the state vector.
 STATE_SIZE = _state.size
 

@@ -7,7 +7,7 @@ over-compensated. A bank of candidate plays (:data:`PLAY_CANDIDATES_MM`) follows
 measured position, each through its own play, and filters the regressors ``d, d^2``
 through the lag estimate; while the piston is past the dead zone each candidate's pair
 is fitted to the measured pressure by least squares with its own map
-(:mod:`bbw.core.candidate_fit`), and at 200 Hz the estimate moves towards the candidate
+(:mod:`bbw.core.candidate_fit`) while the request moves, and at 200 Hz the estimate moves towards the candidate
 that fits best. A play shows in the pressure at every reversal of the piston: the
 pressure holds while the piston crosses the play.
 
@@ -28,6 +28,7 @@ from bbw.core.candidate_fit import FIT_SUMS, accumulate_fit, best_candidate
 __all__ = [
     "PLAY_CANDIDATES_MM",
     "PLAY_H",
+    "PLAY_REQUEST_STEP_PA",
     "PLAY_STATE_SIZE",
     "play_bank_step",
     "play_estimate_step",
@@ -37,6 +38,10 @@ __all__ = [
 #: Plays the on-line play estimate compares (the uncertainty set's 0-0.05 mm with
 #: margin, on an even grid), mm.
 PLAY_CANDIDATES_MM = tuple(0.01 * k for k in range(7))  # 0 ... 0.06 mm
+#: Change of the request per pressure tick (Pa, 2 bar/s) above which the kernel lets the
+#: bank fit: in a hold the widest candidate fits best, its play filtering the encoder's
+#: noise away, so only a moving request tells plays apart.
+PLAY_REQUEST_STEP_PA = 0.01e5
 # Forgetting of the fit statistics per counted position tick (memory ~ 0.5 s).
 _PLAY_FORGETTING = 0.998
 # Counted ticks before the estimate moves, and the fraction it moves per pressure tick.

@@ -21,6 +21,7 @@ from bbw.core.kernel import advance
 from bbw.core.kernel_state import (
     S_EVENT,
     S_LAG_S,
+    S_PLAY_H,
     S_PLAY_M,
     S_RLS,
     S_SUP,
@@ -262,7 +263,7 @@ def initial_state(params: Params) -> np.ndarray:
     state = np.zeros(STATE_SIZE)
     state[S_EVENT] = -1.0
     state[S_LAG_S] = params.controller.model.pressure_lag_s
-    state[S_PLAY_M] = params.controller.model.hysteresis_mm * 1e-3
+    state[S_PLAY_M] = state[S_PLAY_H] = params.controller.model.hysteresis_mm * 1e-3
     model = params.controller.model
     state[S_RLS : S_RLS + 5] = rls_init(model.b_bar_per_mm, model.a_bar_per_mm2, _RLS_INFORMATION0)
     state[S_SUP : S_SUP + SUP_STATE_SIZE] = initial_supervisor_state(
