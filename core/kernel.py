@@ -48,8 +48,8 @@ from bbw.core.kernel_state import (
     S_PHI,
     S_PID,
     S_PLAN,
-    S_PLAY,
     S_PLAN_DIR,
+    S_PLAY,
     S_PLAY_EST,
     S_PLAY_H,
     S_PLAY_M,
@@ -73,10 +73,12 @@ from bbw.core.kernel_state import (
 from bbw.core.lag_estimate import LAG_STATE_SIZE, lag_bank_step, lag_estimate_step, lag_new_event
 from bbw.core.planner import plan_step
 from bbw.core.play_estimate import (
+    PLAY_MARGIN_M,
     PLAY_REQUEST_STEP_PA,
     PLAY_STATE_SIZE,
     play_bank_step,
     play_estimate_step,
+    play_fitted,
     play_new_event,
 )
 from bbw.core.position_loop import position_step
@@ -541,10 +543,15 @@ def advance(
                     # inverse of the play: lead the piston by the half-play (the model's or
                     # its on-line estimate) in the direction of motion, taken up at
                     # play_rate times the plan's speed
-                    if step_m * state[S_PLAN_DIR] < 0.0:
-                        # the plan reverses: the play estimate becomes the one used (within
-                        # a travel one way a growing play would push the piston on)
-                        state[S_PLAY_M] = state[S_PLAY_H]
+                    if (
+                        cfg.play_estimation > 0.0
+                        and step_m * state[S_PLAN_DIR] < 0.0
+                        and play_fitted(play_est)
+                    ):
+                        # the plan reverses: the play estimate fitted in this event, less
+                        # its accuracy, becomes the one used (within a travel one way a
+                        # growing play would push the piston on)
+                        state[S_PLAY_M] = max(state[S_PLAY_H] - PLAY_MARGIN_M, 0.0)
                     if step_m != 0.0:
                         state[S_PLAN_DIR] = 1.0 if step_m > 0.0 else -1.0
                     play = state[S_PLAY] + cfg.play_rate * step_m

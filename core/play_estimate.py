@@ -7,9 +7,10 @@ over-compensated. A bank of candidate plays (:data:`PLAY_CANDIDATES_MM`) follows
 measured position, each through its own play, and filters the regressors ``d, d^2``
 through the lag estimate; while the piston is past the dead zone each candidate's pair
 is fitted to the measured pressure by least squares with its own map
-(:mod:`bbw.core.candidate_fit`) while the request moves, and at 200 Hz the estimate moves towards the candidate
-that fits best. A play shows in the pressure at every reversal of the piston: the
-pressure holds while the piston crosses the play.
+(:mod:`bbw.core.candidate_fit`) while the request moves, and at 200 Hz the estimate
+moves towards the candidate that fits best. The controller takes the estimate, less
+its accuracy, when the plan reverses. A play shows in the pressure at every reversal of
+the piston: the pressure holds while the piston crosses the play.
 
 The estimate's state is a block of :data:`PLAY_STATE_SIZE` slots of the kernel state
 (``S_PLAY_EST`` in :mod:`bbw.core.kernel_state`), laid out here: the map side of each
@@ -28,16 +29,23 @@ from bbw.core.candidate_fit import FIT_SUMS, accumulate_fit, best_candidate
 __all__ = [
     "PLAY_CANDIDATES_MM",
     "PLAY_H",
+    "PLAY_MARGIN_M",
     "PLAY_REQUEST_STEP_PA",
     "PLAY_STATE_SIZE",
     "play_bank_step",
     "play_estimate_step",
+    "play_fitted",
     "play_new_event",
 ]
 
 #: Plays the on-line play estimate compares (the uncertainty set's 0-0.05 mm with
 #: margin, on an even grid), mm.
 PLAY_CANDIDATES_MM = tuple(0.01 * k for k in range(7))  # 0 ... 0.06 mm
+#: The estimate's accuracy (half the grid's step), m: the controller compensates the
+#: play the estimate is sure of, ``max(estimate - PLAY_MARGIN_M, 0)``. A play inverse
+#: that leads by more than the plant's play rings (+2 to +3.4 dB in the sweep for plays
+#: of 0.012-0.02 mm compensated in full); one that leads by less costs bandwidth.
+PLAY_MARGIN_M = 0.005e-3
 #: Change of the request per pressure tick (Pa, 2 bar/s) above which the kernel lets the
 #: bank fit: in a hold the widest candidate fits best, its play filtering the encoder's
 #: noise away, so only a moving request tells plays apart.
@@ -100,11 +108,17 @@ def play_bank_step(
         play[PLAY_W] = _PLAY_FORGETTING * play[PLAY_W] + 1.0
 
 
+@njit(cache=True, inline="always")
+def play_fitted(play: np.ndarray) -> bool:
+    """Has the estimate been fitted in this event (enough counted ticks to move)?"""
+    return bool(play[PLAY_W] >= _PLAY_MIN_WEIGHT)
+
+
 @njit(cache=True)
 def play_estimate_step(play: np.ndarray) -> None:
     """At 200 Hz: move the play estimate towards the candidate that fits best (parabolic
     interpolation of the residuals on the even grid)."""
-    if play[PLAY_W] < _PLAY_MIN_WEIGHT:
+    if not play_fitted(play):
         return
     best, shift = best_candidate(play, PLAY_M, len(PLAY_CANDIDATES_MM))
     step_mm = PLAY_CANDIDATES_MM[1] - PLAY_CANDIDATES_MM[0]

@@ -9,11 +9,13 @@ from __future__ import annotations
 
 import pytest
 
-from bbw.core.kernel_state import S_LAG_S
+from bbw.core.kernel_state import S_LAG_S, S_PLAY_H, S_PLAY_M
 from bbw.core.params import Params, with_overrides
+from bbw.core.play_estimate import PLAY_MARGIN_M
 from bbw.core.simulation import Simulation
 from bbw.sessions.runner import run_scenario
 from bbw.sessions.scenarios import get_scenario
+from bbw.sessions.worst_case import sweep_figures
 
 _ENCODER_2UM = {"plant.position_noise_mm": 0.002, "plant.position_quantum_mm": 0.001}
 
@@ -110,3 +112,44 @@ def test_an_encoder_too_noisy_for_the_spec_is_reported() -> None:
               "plant.a_bar_per_mm2": 4.0, "plant.b_bar_per_mm": 4.0}
     for scenario in ("step", "sweep"):
         assert run_scenario(scenario, corner).kpis["faults"] == "none"
+
+
+_QUANTA = {"plant.position_quantum_mm": 0.001, "plant.pressure_quantum_bar": 0.01}
+
+
+@pytest.mark.parametrize(("plant", "play_mm"), [
+    # U's corner T_i 3 ms, no play, 2 um encoder, map x2: the model's 0.01 mm play
+    # inverse kicked a play that is not there, +4.6 dB
+    ({"plant.pressure_lag_s": 0.003, "plant.hysteresis_mm": 0.0,
+      "plant.position_noise_mm": 0.002, "plant.a_bar_per_mm2": 4.0,
+      "plant.b_bar_per_mm": 4.0}, 0.0),
+    # T_i 10 ms, 0.03 mm of play, map x0.5: the inverse of the model's play left most
+    # of it, 9.3 Hz
+    ({"plant.pressure_lag_s": 0.010, "plant.hysteresis_mm": 0.03,
+      "plant.a_bar_per_mm2": 1.0, "plant.b_bar_per_mm": 1.0}, 0.03),
+])
+def test_the_sweep_holds_with_the_play_estimated(plant: dict[str, float],
+                                                 play_mm: float) -> None:
+    params, inputs = get_scenario("sweep").build(
+        with_overrides(Params(), {**_QUANTA, **plant}))
+    sim = Simulation(params, inputs)
+    figures = sweep_figures(sim.run(), params)
+    # 0.004 mm: 0.4 of the candidates' grid step (tests/core/test_play_estimate.py);
+    # the controller compensates the estimate less its accuracy
+    assert abs(sim.state[S_PLAY_H] * 1e3 - play_mm) <= 0.004
+    assert sim.state[S_PLAY_M] == max(sim.state[S_PLAY_H] - PLAY_MARGIN_M, 0.0)
+    # U's targets for the play (<= 0.02 mm: 15 Hz, 2 dB; up to 0.05 mm: 10 Hz, 6 dB),
+    # measured where the coherence is >= 0.8
+    bandwidth_hz, peak_db = (15.0, 2.0) if play_mm <= 0.02 else (10.0, 6.0)
+    assert figures["bandwidth_hz"] >= bandwidth_hz and figures["peak_db"] <= peak_db
+
+
+def test_a_hold_does_not_read_as_play() -> None:
+    # in the step's holds the piston only jitters with the encoder's noise, where the
+    # widest candidate fits best (its play filters the noise): no fit without a moving
+    # request, so the model's play stays
+    params, inputs = get_scenario("step").build(with_overrides(
+        Params(), {**_ENCODER_2UM, "plant.hysteresis_mm": 0.0}))
+    sim = Simulation(params, inputs)
+    sim.run()
+    assert sim.state[S_PLAY_M] == params.controller.model.hysteresis_mm * 1e-3
