@@ -73,9 +73,9 @@ from bbw.core.kernel_state import (
 from bbw.core.lag_estimate import LAG_STATE_SIZE, lag_bank_step, lag_estimate_step, lag_new_event
 from bbw.core.planner import plan_step
 from bbw.core.play_estimate import (
-    PLAY_MARGIN_M,
     PLAY_REQUEST_STEP_PA,
     PLAY_STATE_SIZE,
+    compensated_play_m,
     play_bank_step,
     play_estimate_step,
     play_fitted,
@@ -548,10 +548,10 @@ def advance(
                         and step_m * state[S_PLAN_DIR] < 0.0
                         and play_fitted(play_est)
                     ):
-                        # the plan reverses: the play estimate fitted in this event, less
-                        # its accuracy, becomes the one used (within a travel one way a
-                        # growing play would push the piston on)
-                        state[S_PLAY_M] = max(state[S_PLAY_H] - PLAY_MARGIN_M, 0.0)
+                        # the plan reverses: the play estimate fitted in this event becomes
+                        # the one used (within a travel one way a growing play would push
+                        # the piston on); beyond the model's play, less its accuracy
+                        state[S_PLAY_M] = compensated_play_m(state[S_PLAY_H], cfg.m_hysteresis_m)
                     if step_m != 0.0:
                         state[S_PLAN_DIR] = 1.0 if step_m > 0.0 else -1.0
                     play = state[S_PLAY] + cfg.play_rate * step_m

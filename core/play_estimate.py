@@ -32,6 +32,7 @@ __all__ = [
     "PLAY_MARGIN_M",
     "PLAY_REQUEST_STEP_PA",
     "PLAY_STATE_SIZE",
+    "compensated_play_m",
     "play_bank_step",
     "play_estimate_step",
     "play_fitted",
@@ -41,10 +42,7 @@ __all__ = [
 #: Plays the on-line play estimate compares (the uncertainty set's 0-0.05 mm with
 #: margin, on an even grid), mm.
 PLAY_CANDIDATES_MM = tuple(0.01 * k for k in range(7))  # 0 ... 0.06 mm
-#: The estimate's accuracy (half the grid's step), m: the controller compensates the
-#: play the estimate is sure of, ``max(estimate - PLAY_MARGIN_M, 0)``. A play inverse
-#: that leads by more than the plant's play rings (+2 to +3.4 dB in the sweep for plays
-#: of 0.012-0.02 mm compensated in full); one that leads by less costs bandwidth.
+#: The estimate's accuracy (half the grid's step), m (:func:`compensated_play_m`).
 PLAY_MARGIN_M = 0.005e-3
 #: Change of the request per pressure tick (Pa, 2 bar/s) above which the kernel lets the
 #: bank fit: in a hold the widest candidate fits best, its play filtering the encoder's
@@ -106,6 +104,19 @@ def play_bank_step(
             )
     if use:
         play[PLAY_W] = _PLAY_FORGETTING * play[PLAY_W] + 1.0
+
+
+@njit(cache=True, inline="always")
+def compensated_play_m(estimate_m: float, model_m: float) -> float:
+    """The play the inverse compensates, m: the estimate up to the model's play (a plant
+    with less play than the model is not kicked), beyond it the estimate less its
+    accuracy :data:`PLAY_MARGIN_M`, never below the model's. A play inverse that leads
+    by more than the plant's play rings (+2 to +3.4 dB in the sweep for plays of
+    0.012-0.02 mm compensated in full); one that leads by less costs bandwidth (the
+    nominal plant: 31.7 Hz with its 0.01 mm compensated, 21 Hz with 0.005 mm)."""
+    if estimate_m <= model_m:
+        return estimate_m
+    return max(estimate_m - PLAY_MARGIN_M, model_m)
 
 
 @njit(cache=True, inline="always")

@@ -11,7 +11,7 @@ import pytest
 
 from bbw.core.kernel_state import S_LAG_S, S_PLAY_H, S_PLAY_M
 from bbw.core.params import Params, with_overrides
-from bbw.core.play_estimate import PLAY_MARGIN_M
+from bbw.core.play_estimate import compensated_play_m
 from bbw.core.simulation import Simulation
 from bbw.sessions.runner import run_scenario
 from bbw.sessions.scenarios import get_scenario
@@ -135,9 +135,10 @@ def test_the_sweep_holds_with_the_play_estimated(plant: dict[str, float],
     sim = Simulation(params, inputs)
     figures = sweep_figures(sim.run(), params)
     # 0.004 mm: 0.4 of the candidates' grid step (tests/core/test_play_estimate.py);
-    # the controller compensates the estimate less its accuracy
+    # the controller compensates it (beyond the model's play, less its accuracy)
     assert abs(sim.state[S_PLAY_H] * 1e3 - play_mm) <= 0.004
-    assert sim.state[S_PLAY_M] == max(sim.state[S_PLAY_H] - PLAY_MARGIN_M, 0.0)
+    assert sim.state[S_PLAY_M] == compensated_play_m(
+        sim.state[S_PLAY_H], params.controller.model.hysteresis_mm * 1e-3)
     # U's targets for the play (<= 0.02 mm: 15 Hz, 2 dB; up to 0.05 mm: 10 Hz, 6 dB),
     # measured where the coherence is >= 0.8
     bandwidth_hz, peak_db = (15.0, 2.0) if play_mm <= 0.02 else (10.0, 6.0)
