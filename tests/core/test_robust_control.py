@@ -135,10 +135,12 @@ def test_the_sweep_holds_with_the_play_estimated(plant: dict[str, float],
     sim = Simulation(params, inputs)
     figures = sweep_figures(sim.run(), params)
     # 0.004 mm: 0.4 of the candidates' grid step (tests/core/test_play_estimate.py);
-    # the controller compensates it (beyond the model's play, less its accuracy)
+    # the controller compensates it (beyond the model's play, less its accuracy), as
+    # adopted at the plan's last reversal
     assert abs(sim.state[S_PLAY_H] * 1e3 - play_mm) <= 0.004
-    assert sim.state[S_PLAY_M] == compensated_play_m(
-        sim.state[S_PLAY_H], params.controller.model.hysteresis_mm * 1e-3)
+    compensated_m = compensated_play_m(
+        play_mm * 1e-3, params.controller.model.hysteresis_mm * 1e-3)
+    assert abs(sim.state[S_PLAY_M] - compensated_m) <= 0.004e-3
     # U's targets for the play (<= 0.02 mm: 15 Hz, 2 dB; up to 0.05 mm: 10 Hz, 6 dB),
     # measured where the coherence is >= 0.8
     bandwidth_hz, peak_db = (15.0, 2.0) if play_mm <= 0.02 else (10.0, 6.0)
