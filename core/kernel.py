@@ -278,7 +278,9 @@ def supervisor_step(
     if operative and not was_operative:
         begin_event_caution(state, cfg, rls)
         lag_new_event(state[S_LAG : S_LAG + LAG_STATE_SIZE])
-        play_new_event(state[S_PLAY_EST : S_PLAY_EST + PLAY_STATE_SIZE])
+        play_new_event(
+            state[S_PLAY_EST : S_PLAY_EST + PLAY_STATE_SIZE], x_meas_m * 1e3, cfg.m_x_dz_m * 1e3
+        )
     p_map = (rls[0] * state[S_PHI] + rls[1] * state[S_PHI + 1]) * 1e5
     check_consistency(sup, scfg, p_meas_pa, p_map, operative and x_meas_m > cfg.m_x_dz_m)
     new_faults = update_faults(sup, scfg)
@@ -521,7 +523,7 @@ def advance(
             fitting = operative and sensors_ok and x_meas > cfg.m_x_dz_m
             if cfg.lag_estimation > 0.0:
                 lag_bank_step(lag, d_mm, rls[0], rls[1], p_sample * 1e-5, fitting)
-            if cfg.play_estimation > 0.0:
+            if cfg.play_estimation > 0.0 and operative:
                 play_bank_step(
                     play_est, x_meas * 1e3, cfg.m_x_dz_m * 1e3, lag_alpha, p_sample * 1e-5,
                     fitting and request_moving,

@@ -66,9 +66,16 @@ PLAY_STATE_SIZE = PLAY_H + 1
 
 
 @njit(cache=True)
-def play_new_event(play: np.ndarray) -> None:
+def play_new_event(play: np.ndarray, x_meas_mm: float, x_dz_mm: float) -> None:
     """At the start of a braking event: each event's fit is its own (one map per fit),
-    the candidates' play sides, their regressors and the estimate carry on."""
+    the estimate carries on. The bank runs only in braking events (the kernel skips it
+    at rest), so each candidate starts at rest from the measured position ``x_meas_mm``:
+    its play side there, its regressors at their steady state."""
+    for k in range(len(PLAY_CANDIDATES_MM)):
+        play[PLAY_XH + k] = x_meas_mm
+        d = max(x_meas_mm - x_dz_mm, 0.0)
+        play[PLAY_F + 2 * k] = d
+        play[PLAY_F + 2 * k + 1] = d * d
     play[PLAY_M : PLAY_W + 1] = 0.0
 
 
