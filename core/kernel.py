@@ -51,7 +51,6 @@ from bbw.core.kernel_state import (
     S_PLAN_DIR,
     S_PLAY,
     S_PLAY_EST,
-    S_PLAY_H,
     S_PLAY_M,
     S_PREF_PREV,
     S_RLS,
@@ -75,10 +74,9 @@ from bbw.core.planner import plan_step
 from bbw.core.play_estimate import (
     PLAY_REQUEST_STEP_PA,
     PLAY_STATE_SIZE,
-    compensated_play_m,
     play_bank_step,
     play_estimate_step,
-    play_fitted,
+    play_in_use,
     play_new_event,
 )
 from bbw.core.position_loop import position_step
@@ -545,17 +543,11 @@ def advance(
                     # inverse of the play: lead the piston by the half-play (the model's or
                     # its on-line estimate) in the direction of motion, taken up at
                     # play_rate times the plan's speed
-                    if (
-                        cfg.play_estimation > 0.0
-                        and step_m * state[S_PLAN_DIR] < 0.0
-                        and play_fitted(play_est)
-                    ):
-                        # the plan reverses: the play estimate fitted in this event becomes
-                        # the one used (within a travel one way a growing play would push
-                        # the piston on); beyond the model's play, less its accuracy
-                        state[S_PLAY_M] = compensated_play_m(state[S_PLAY_H], cfg.m_hysteresis_m)
-                    if step_m != 0.0:
-                        state[S_PLAN_DIR] = 1.0 if step_m > 0.0 else -1.0
+                    if cfg.play_estimation > 0.0:
+                        state[S_PLAY_M], state[S_PLAN_DIR] = play_in_use(
+                            play_est, state[S_PLAY_M], state[S_PLAN_DIR], step_m,
+                            cfg.m_hysteresis_m,
+                        )
                     play = state[S_PLAY] + cfg.play_rate * step_m
                     play = min(max(play, -state[S_PLAY_M]), state[S_PLAY_M])
                     state[S_PLAY] = play

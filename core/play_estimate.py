@@ -36,6 +36,7 @@ __all__ = [
     "play_bank_step",
     "play_estimate_step",
     "play_fitted",
+    "play_in_use",
     "play_new_event",
 ]
 
@@ -130,6 +131,21 @@ def compensated_play_m(estimate_m: float, model_m: float) -> float:
 def play_fitted(play: np.ndarray) -> bool:
     """Has the estimate been fitted in this event (enough counted ticks to move)?"""
     return bool(play[PLAY_W] >= _PLAY_MIN_WEIGHT)
+
+
+@njit(cache=True, inline="always")
+def play_in_use(
+    play: np.ndarray, used_m: float, direction: float, step_m: float, model_m: float
+) -> tuple[float, float]:
+    """The play the controller uses and the direction of the plan after its move
+    ``step_m``: ``(used_m, direction)``. When the plan reverses and the estimate has been
+    fitted in this event, the estimate (:func:`compensated_play_m`) becomes the one used;
+    within a travel one way a growing play would push the piston on."""
+    if step_m * direction < 0.0 and play_fitted(play):
+        used_m = compensated_play_m(play[PLAY_H], model_m)
+    if step_m != 0.0:
+        direction = 1.0 if step_m > 0.0 else -1.0
+    return used_m, direction
 
 
 @njit(cache=True)
