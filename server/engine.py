@@ -8,7 +8,9 @@
 - **Batches** run one after the other, each in a process of its own that calls
   :func:`bbw.sessions.batch.run_batch` on the local pool or on ``settings.dask_scheduler``
   (:class:`bbw.server.batch_runner.BatchProcess`).
-- **Lap uploads** are checked in the session pool (:func:`bbw.server.worker.inspect_lap`).
+- **Lap uploads** are checked in a pool of their own (:func:`bbw.server.worker.inspect_lap`,
+  :data:`LAP_WORKERS` processes), so that no upload, however slow to read, delays a
+  session.
 
 A worker that dies (SIGKILL, the OOM killer, a crash in native code) fails only the job
 that killed it: the session pool is a :class:`bbw.sessions.pool.WorkerPool`, the one
@@ -42,6 +44,7 @@ from bbw.server.worker import (
     LapRejected,
     LiveSpec,
     SessionSpec,
+    init_worker,
     inspect_lap,
     run_session_job,
     warm_up,
@@ -51,7 +54,7 @@ from bbw.sessions.errors import one_line
 from bbw.sessions.pool import WorkerPool, pool_context
 from bbw.sessions.runner import ParameterChange
 
-__all__ = ["SHUTDOWN_REASON", "WORKER_DIED_REASON", "Engine", "EngineStats"]
+__all__ = ["LAP_WORKERS", "SHUTDOWN_REASON", "WORKER_DIED_REASON", "Engine", "EngineStats"]
 
 _log = logging.getLogger("bbw.engine")
 #: Reason recorded for work that a clean shutdown ended.
@@ -60,6 +63,8 @@ SHUTDOWN_REASON = "server stopped before it finished"
 WORKER_DIED_REASON = (
     "the worker process died while running this session, and again when it was rerun alone"
 )
+#: Processes of the pool that checks lap uploads.
+LAP_WORKERS = 1
 _PRELOAD = ["bbw.server.worker", "bbw.server.live", "bbw.server.batch_runner", "bbw.server.preload"]
 
 
@@ -92,6 +97,7 @@ class Engine:
         self.viewer = viewer
         self._ctx = pool_context(_PRELOAD)
         self._pool: WorkerPool | None = None
+        self._lap_pool: WorkerPool | None = None
         self._slots = asyncio.Semaphore(settings.workers)
         self._waiting: dict[str, asyncio.Task[None]] = {}
         self._running: dict[str, asyncio.Task[None]] = {}
@@ -104,10 +110,12 @@ class Engine:
     # --- lifecycle --------------------------------------------------------------------
 
     async def start(self) -> None:
-        """Start the pool (all its processes) and the batch queue."""
+        """Start the pools (all their processes) and the batch queue."""
         watch_me()  # every worker exits when this process does, even after a SIGKILL
-        pool = self._pool = WorkerPool(self.settings.workers, self._ctx)
-        warm = [asyncio.wrap_future(pool.submit(warm_up)) for _ in range(pool.workers)]
+        pool = self._pool = WorkerPool(self.settings.workers, self._ctx, initializer=init_worker)
+        laps = self._lap_pool = WorkerPool(LAP_WORKERS, self._ctx, initializer=init_worker)
+        warm = [asyncio.wrap_future(p.submit(warm_up)) for p in (pool, laps)
+                for _ in range(p.workers)]
         await asyncio.wait_for(asyncio.gather(*warm), 120.0)
         self._batch_loop = asyncio.create_task(self._run_batches(), name="bbw-batches")
 
@@ -134,9 +142,10 @@ class Engine:
         tasks = [*self._waiting.values(), *running]
         if tasks:
             await asyncio.gather(*tasks, return_exceptions=True)
-        if self._pool is not None:
-            await asyncio.to_thread(self._pool.shutdown, wait=True)
-            self._pool = None
+        for pool in (self._lap_pool, self._pool):
+            if pool is not None:
+                await asyncio.to_thread(pool.shutdown, wait=True)
+        self._pool = self._lap_pool = None
 
     def _interrupt_queued_batches(self) -> None:
         while not self._batches.empty():
@@ -231,6 +240,10 @@ class Engine:
         assert self._pool is not None, "engine not started"
         return self._pool
 
+    def _lap_workers(self) -> WorkerPool:
+        assert self._lap_pool is not None, "engine not started"
+        return self._lap_pool
+
     async def _execute(self, spec: SessionSpec) -> None:
         try:
             outcome = await asyncio.wrap_future(self._workers().submit(run_session_job, spec))
@@ -272,7 +285,7 @@ class Engine:
             If the worker dies while reading the file, twice.
         """
         try:
-            return await asyncio.wrap_future(self._workers().submit(inspect_lap, path))
+            return await asyncio.wrap_future(self._lap_workers().submit(inspect_lap, path))
         except BrokenProcessPool:
             raise UnavailableError(
                 "the worker process died while checking the file, twice"

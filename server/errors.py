@@ -16,7 +16,16 @@ a body that cannot be parsed (HTTP 400 of FastAPI)  422 (``loc`` = ``body``)
 :class:`PayloadTooLargeError`                       413
 :class:`CapacityError` (too many live sessions)     429
 :class:`UnavailableError`                           503
+the disk of the data folder full (``ENOSPC``,         507
+SQLite "database or disk is full")
+the data folder read-only or the database busy        503
+(``EROFS``, ``EACCES``, SQLite "locked"/"readonly")
 ==================================================  ======
+
+A 422 lists at most :data:`MAX_PROBLEMS` problems, then how many more there were. A storage
+failure answers one line naming the cause, with ``Retry-After`` on a 503; the
+transaction it interrupted is rolled back and the files of the request removed, so
+nothing half-written stays, and reads keep answering.
 
 A 422 body is FastAPI's shape, ``{"detail": [{"loc", "msg", "type", "input"}]}``, plus
 ``"message"``: the same as one readable line. Other errors are ``{"detail": "..."}``.
@@ -26,8 +35,10 @@ body stays strict JSON.
 
 from __future__ import annotations
 
+import errno
 import logging
 import math
+import sqlite3
 from collections.abc import Awaitable, Callable, Sequence
 from typing import Any, TypeVar
 
@@ -39,12 +50,13 @@ from fastapi.responses import JSONResponse, Response
 from starlette.exceptions import HTTPException
 
 from bbw.core.errors import ParameterError
-from bbw.sessions.errors import SessionsError
+from bbw.sessions.errors import SessionsError, one_line
 from bbw.sessions.scenarios import UnknownScenarioError
 
 __all__ = [
     "CapacityError",
     "ConflictError",
+    "MAX_PROBLEMS",
     "InvalidInputError",
     "NotFoundError",
     "PayloadTooLargeError",
@@ -52,11 +64,19 @@ __all__ = [
     "UnavailableError",
     "install_error_handlers",
     "parameter_error",
+    "storage_failure",
     "strict_json",
+    "unprocessable",
 ]
 
 _log = logging.getLogger("bbw.server")
 _E = TypeVar("_E", bound=Exception)
+#: The most problems a 422 lists; the rest are counted ("and 3 more").
+MAX_PROBLEMS = 20
+#: Seconds a client is told to wait after a 503 of a busy or read-only store.
+_RETRY_AFTER_S = 5
+_DISK_FULL = (errno.ENOSPC, errno.EDQUOT)
+_READ_ONLY = (errno.EROFS, errno.EACCES, errno.EPERM)
 
 
 class ServiceError(Exception):
@@ -166,49 +186,95 @@ def _line(item: dict[str, Any]) -> str:
     return text
 
 
-def _unprocessable(detail: list[dict[str, Any]]) -> JSONResponse:
-    detail = strict_json(jsonable_encoder(detail))
-    for item in detail:
+def unprocessable(detail: Sequence[dict[str, Any]]) -> JSONResponse:
+    """The 422 of ``detail``: its first :data:`MAX_PROBLEMS` items, then a count."""
+    more = max(0, len(detail) - MAX_PROBLEMS)
+    shown: list[dict[str, Any]] = strict_json(jsonable_encoder(list(detail[:MAX_PROBLEMS])))
+    for item in shown:
         loc = item.get("loc") or []
         if item.get("type") == "extra_forbidden" and len(loc) >= 2 and loc[-2] == "set":
             item["msg"] = "unknown parameter (GET /parameters lists them all)"
-    message = "; ".join(_line(item) for item in detail)
-    return JSONResponse(status_code=422, content={"detail": detail, "message": message})
+    message = "; ".join(_line(item) for item in shown)
+    if more:
+        message += f"; and {more} more"
+    content: dict[str, Any] = {"detail": shown, "message": message}
+    if more:
+        content["more"] = more
+    return JSONResponse(status_code=422, content=content)
+
 
 
 async def _on_validation(request: Request, exc: RequestValidationError) -> JSONResponse:
-    return _unprocessable(list(exc.errors()))
+    return unprocessable(exc.errors())
 
 
 async def _on_http(request: Request, exc: HTTPException) -> Response:
     if exc.status_code == 400:  # FastAPI and Starlette: a body that cannot be parsed
         detail = str(exc.detail).rstrip(".")
-        return _unprocessable(
+        return unprocessable(
             [{"loc": ["body"], "msg": f"cannot be parsed ({detail})", "type": "body_unparsable"}]
         )
     return await http_exception_handler(request, exc)
 
 
 async def _on_invalid(request: Request, exc: InvalidInputError) -> JSONResponse:
-    return _unprocessable(exc.detail())
+    return unprocessable(exc.detail())
 
 
 async def _on_parameter(request: Request, exc: ParameterError) -> JSONResponse:
-    return _unprocessable(parameter_error(exc).detail())
+    return unprocessable(parameter_error(exc).detail())
 
 
 async def _on_scenario(request: Request, exc: UnknownScenarioError) -> JSONResponse:
-    return _unprocessable(
+    return unprocessable(
         InvalidInputError(("body", "scenario"), str(exc), value=exc.name).detail()
     )
 
 
 async def _on_sessions(request: Request, exc: SessionsError) -> JSONResponse:
-    return _unprocessable([{"loc": ["body"], "msg": str(exc), "type": type(exc).__name__}])
+    return unprocessable([{"loc": ["body"], "msg": str(exc), "type": type(exc).__name__}])
 
 
 async def _on_service(request: Request, exc: ServiceError) -> JSONResponse:
     return JSONResponse(status_code=exc.status_code, content={"detail": str(exc)})
+
+
+def storage_failure(exc: BaseException) -> tuple[int, str] | None:
+    """``(status, one line)`` if ``exc`` is the disk or the database failing, else None.
+
+    507 for a full disk (``ENOSPC``, ``EDQUOT``, SQLite ``SQLITE_FULL``); 503 for a
+    read-only or unwritable data folder, or a database that another process holds.
+    """
+    if isinstance(exc, sqlite3.OperationalError):
+        text = str(exc).lower()
+        if "full" in text:
+            return 507, "the disk of the data folder is full (the database cannot grow)"
+        if "readonly" in text or "read-only" in text:
+            return 503, "the data folder is read-only: the database cannot be written"
+        if "locked" in text or "busy" in text:
+            return 503, "the database is busy (held by another process): try again"
+        if "disk i/o" in text or "unable to open" in text:
+            return 503, f"the database cannot be written ({one_line(exc)})"
+        return None
+    if isinstance(exc, OSError):
+        where = f" ({exc.strerror})" if exc.strerror else ""
+        if exc.errno in _DISK_FULL:
+            return 507, f"the disk of the data folder is full{where}"
+        if exc.errno in _READ_ONLY:
+            return 503, f"the data folder cannot be written{where}"
+        if exc.errno == errno.EIO:
+            return 503, f"the disk of the data folder failed{where}"
+    return None
+
+
+async def _on_storage(request: Request, exc: Exception) -> JSONResponse:
+    known = storage_failure(exc)
+    if known is None:
+        return await _on_unexpected(request, exc)
+    status, line = known
+    _log.warning("%s %s: %d, %s", request.method, request.url.path, status, line)
+    headers = {"Retry-After": str(_RETRY_AFTER_S)} if status == 503 else None
+    return JSONResponse(status_code=status, content={"detail": line}, headers=headers)
 
 
 async def _on_unexpected(request: Request, exc: Exception) -> JSONResponse:
@@ -237,4 +303,7 @@ def install_error_handlers(app: FastAPI) -> None:
     _on(app, UnknownScenarioError, _on_scenario)
     _on(app, SessionsError, _on_sessions)
     _on(app, ServiceError, _on_service)
+    # handled here, not by the catch-all: the connection stays open for the next request
+    _on(app, sqlite3.OperationalError, _on_storage)
+    _on(app, OSError, _on_storage)
     _on(app, Exception, _on_unexpected)

@@ -64,6 +64,7 @@ __all__ = [
     "SessionCreate",
     "SessionLinks",
     "SessionPublic",
+    "STRICT_BODY",
     "SessionSummary",
     "ValidationErrorPublic",
     "ValidationIssue",
@@ -75,6 +76,9 @@ __all__ = [
     "parameter_kind",
 ]
 
+#: The config of every request body: unknown fields refused, and strict types (``"3"`` is
+#: not a number, ``"yes"`` or ``1`` not a boolean, a grid value ``"2.0"`` not a float).
+STRICT_BODY = ConfigDict(extra="forbid", strict=True)
 Id = Annotated[str, Field(pattern=ID_REGEX, description="an id given by this service")]
 Scalar = bool | int | float | str
 #: Largest ``offset`` of a list (SQLite takes 64-bit integers only; no list is this long).
@@ -156,7 +160,7 @@ def _parameter_model(model_name: str, *, nullable: bool, doc: str) -> type[BaseM
         row["name"].replace(".", "__"): _leaf(row, nullable=nullable) for row in describe()
     }
     model: type[BaseModel] = create_model(
-        model_name, __config__=ConfigDict(extra="forbid", populate_by_name=False),
+        model_name, __config__=ConfigDict(**STRICT_BODY, populate_by_name=False),
         __doc__=doc, **fields,
     )
     return model
@@ -203,7 +207,7 @@ def check_grid(grid: dict[str, list[Any]]) -> None:
 class SessionCreate(BaseModel):
     """A session to run: a built-in scenario or an uploaded lap."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = STRICT_BODY
 
     scenario: Literal[tuple(SCENARIOS)] | None = Field(  # type: ignore[valid-type]  # names known at import, not to mypy
         None, description="built-in scenario (GET /scenarios); give this or lap_id"
@@ -228,7 +232,7 @@ class SessionCreate(BaseModel):
 class ParametersUpdate(BaseModel):
     """PUT /parameters: the complete set of stored defaults (replaces them)."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = STRICT_BODY
     set: ParameterSet = Field(
         default_factory=ParameterSet, description="overrides new sessions start from"
     )
@@ -237,7 +241,7 @@ class ParametersUpdate(BaseModel):
 class ParametersPatch(BaseModel):
     """PATCH /parameters: changes merged into the stored defaults."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = STRICT_BODY
     set: ParameterPatch = Field(
         default_factory=ParameterPatch, description="overrides to add, change or (null) remove"
     )
@@ -246,7 +250,7 @@ class ParametersPatch(BaseModel):
 class LiveParameterChange(BaseModel):
     """PATCH /sessions/{id}/parameters: applied at the live session's next tick."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = STRICT_BODY
     set: ParameterSet = Field(
         description="the parameters to change, at least one"
     )
@@ -261,7 +265,7 @@ class LiveParameterChange(BaseModel):
 class BatchCreate(BaseModel):
     """Laps × a parameter grid, replayed with the engine of ``bbw replay``."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = STRICT_BODY
 
     lap_ids: list[Id] = Field(min_length=1, max_length=1000, description="uploaded laps")
     set: ParameterSet = Field(

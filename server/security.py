@@ -1,46 +1,74 @@
-"""Middleware that guards the API: bearer token, body size, host names, CORS.
+"""Middleware that guards the API: bearer token, origin, body size, host names, CORS.
 
 - :class:`TokenAuthMiddleware`: with ``BBW_API_TOKEN`` set, every POST/PUT/PATCH/DELETE
   needs ``Authorization: Bearer <token>`` (compared in constant time), else 401 before
   the body is read. Reads stay open.
+- :class:`SameOriginMiddleware`: a POST/PUT/PATCH/DELETE that a browser sends from
+  another web page (``Origin`` not this service nor a ``cors_origins`` entry, or
+  ``Sec-Fetch-Site`` other than ``same-origin``/``none``) gets 403 before the body is
+  read, unless it carries the API token. A form or multipart upload needs no CORS
+  preflight, so without this any page the user opens could post to the local service.
 - :class:`BodyLimitMiddleware`: a request body over its limit gets 413, told by
   ``Content-Length`` or counted while streaming, before the route sees it. A body
   somewhat over the limit is read and dropped first, so that the client gets the 413
   rather than a connection reset.
-- :func:`install_security`: the above, trusted ``Host`` names (loopback names when bound
-  to a loopback address, against DNS rebinding), and CORS only for ``cors_origins``.
+- :class:`JsonShapeMiddleware`: a JSON body with more than :data:`JSON_MAX_KEYS` object
+  keys in all, or nested deeper than :data:`JSON_MAX_DEPTH`, gets 422 before any route
+  validates it (a 1 MiB body of 110,000 unknown keys made a 21 MB 422 and held the event
+  loop 8 s); the body is parsed in a thread, once more by the route if it passes.
+- :class:`LocalHostMiddleware`: when bound to a loopback address, only loopback ``Host``
+  names (``127.0.0.1``, ``localhost``, ``[::1]``) and the configured host are served
+  (against DNS rebinding), else 400.
+- :func:`install_security`: the above in the right order, and CORS only for
+  ``cors_origins``.
 """
 
 from __future__ import annotations
 
 import hmac
-from collections.abc import Callable
+import json
+from collections.abc import Callable, Iterable
+from urllib.parse import urlsplit
 
 from fastapi import FastAPI
+from starlette.concurrency import run_in_threadpool
 from starlette.middleware.cors import CORSMiddleware
-from starlette.middleware.trustedhost import TrustedHostMiddleware
 from starlette.responses import JSONResponse
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from bbw.server.errors import unprocessable
 from bbw.server.settings import Settings
 
 __all__ = [
     "JSON_BODY_LIMIT",
+    "JSON_MAX_DEPTH",
+    "JSON_MAX_KEYS",
     "MULTIPART_OVERHEAD",
     "MUTATING_METHODS",
     "BodyLimitMiddleware",
+    "JsonShapeMiddleware",
+    "LocalHostMiddleware",
+    "SameOriginMiddleware",
     "TokenAuthMiddleware",
+    "host_name",
     "install_security",
 ]
 
 MUTATING_METHODS = frozenset({"POST", "PUT", "PATCH", "DELETE"})
 _LOOPBACK = {"127.0.0.1", "localhost", "::1"}
+#: ``Sec-Fetch-Site`` values of a request the user or the service's own pages made.
+_OWN_FETCH_SITES = (b"same-origin", b"none")
 #: Bytes past the limit that are still read (and dropped) to answer 413 cleanly.
 _DRAIN_BYTES = 64 * 1024 * 1024
 #: Limit of JSON bodies (every route but uploads) [bytes].
 JSON_BODY_LIMIT = 1024 * 1024
 #: Room for the multipart framing around an uploaded file [bytes].
 MULTIPART_OVERHEAD = 64 * 1024
+#: Most object keys in a JSON body, all objects together (a ``set`` of every parameter
+#: has about 60; a grid a handful).
+JSON_MAX_KEYS = 2000
+#: Deepest nesting of objects and arrays in a JSON body (the API's bodies nest 3 deep).
+JSON_MAX_DEPTH = 16
 
 
 class _TooLargeError(Exception):
@@ -65,6 +93,175 @@ class TokenAuthMiddleware:
                 await response(scope, receive, send)
                 return
         await self.app(scope, receive, send)
+
+
+def _header(scope: Scope, name: bytes) -> bytes | None:
+    for key, value in scope["headers"]:
+        if key == name:
+            return bytes(value)
+    return None
+
+
+def _given_token(scope: Scope, expected: bytes | None) -> bool:
+    given = _header(scope, b"authorization")
+    return expected is not None and given is not None and hmac.compare_digest(given, expected)
+
+
+def host_name(host_header: str) -> str:
+    """The host of a ``Host`` header without its port: ``"[::1]:8000"`` -> ``"::1"``."""
+    host = host_header.strip().lower()
+    if host.startswith("["):
+        return host[1:].split("]", 1)[0]
+    return host.rsplit(":", 1)[0] if host.count(":") == 1 else host
+
+
+async def _refuse(scope: Scope, receive: Receive, send: Send, status: int, detail: str) -> None:
+    await JSONResponse({"detail": detail}, status_code=status)(scope, receive, send)
+
+
+class SameOriginMiddleware:
+    """403 for a mutating request sent by a browser from another site (module docstring).
+
+    Parameters
+    ----------
+    token : str or None
+        The API token: a request that carries it passes (scripts, other tools).
+    allowed_origins : iterable of str
+        Origins allowed besides the service's own (``cors_origins``).
+    """
+
+    def __init__(
+        self, app: ASGIApp, *, token: str | None, allowed_origins: Iterable[str] = ()
+    ) -> None:
+        self.app = app
+        self._expected = f"Bearer {token}".encode() if token else None
+        self._allowed = {o.rstrip("/").lower() for o in allowed_origins}
+
+    def _foreign(self, scope: Scope) -> str | None:
+        """Why the request comes from another site, or None."""
+        site = _header(scope, b"sec-fetch-site")
+        if site is not None and site.lower() not in _OWN_FETCH_SITES:
+            return f"Sec-Fetch-Site: {site.decode('latin-1')}"
+        raw = _header(scope, b"origin")
+        if raw is None:
+            return None
+        origin = raw.decode("latin-1").strip().rstrip("/").lower()
+        if origin in self._allowed:
+            return None
+        own = (_header(scope, b"host") or b"").decode("latin-1").strip().lower()
+        if origin != "null" and own and urlsplit(origin).netloc == own:
+            return None
+        return f"Origin: {origin[:100]}"
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] == "http" and scope["method"] in MUTATING_METHODS:
+            why = self._foreign(scope)
+            if why is not None and not _given_token(scope, self._expected):
+                await _refuse(
+                    scope, receive, send, 403,
+                    f"cross-origin request refused ({why}): state changes come from this"
+                    " service's own pages, or from a script with 'Authorization: Bearer"
+                    " <BBW_API_TOKEN>'",
+                )
+                return
+        await self.app(scope, receive, send)
+
+
+class LocalHostMiddleware:
+    """400 for a ``Host`` header that names none of ``allowed`` (see the module docstring)."""
+
+    def __init__(self, app: ASGIApp, *, allowed: Iterable[str]) -> None:
+        self.app = app
+        self._allowed = {host_name(h) for h in allowed}
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] in ("http", "websocket"):
+            host = host_name((_header(scope, b"host") or b"").decode("latin-1"))
+            if host not in self._allowed:
+                if scope["type"] == "http":
+                    await _refuse(scope, receive, send, 400, "Invalid host header")
+                return
+        await self.app(scope, receive, send)
+
+
+class _ShapeError(Exception):
+    pass
+
+
+def _shape_problem(body: bytes) -> str | None:
+    """Why ``body`` is over the key or depth limit, or None (also for invalid JSON,
+    which the route reports)."""
+    keys = 0
+
+    def count(pairs: list[tuple[str, object]]) -> dict[str, object]:
+        nonlocal keys
+        keys += len(pairs)
+        if keys > JSON_MAX_KEYS:
+            raise _ShapeError
+        return dict(pairs)
+
+    try:
+        document = json.loads(body, object_pairs_hook=count)
+    except _ShapeError:
+        return f"more than {JSON_MAX_KEYS} keys in all"
+    except RecursionError:
+        return f"nested deeper than {JSON_MAX_DEPTH} levels"
+    except ValueError:
+        return None
+    level: list[object] = [document]
+    for _ in range(JSON_MAX_DEPTH + 1):
+        level = [
+            child for item in level if isinstance(item, dict | list)
+            for child in (item.values() if isinstance(item, dict) else item)
+            if isinstance(child, dict | list)
+        ]
+        if not level:
+            return None
+    return f"nested deeper than {JSON_MAX_DEPTH} levels"
+
+
+class JsonShapeMiddleware:
+    """422 for a JSON body over the key-count or nesting limit (module docstring)."""
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if (scope["type"] != "http" or scope["method"] not in MUTATING_METHODS
+                or b"json" not in (_header(scope, b"content-type") or b"").lower()):
+            await self.app(scope, receive, send)
+            return
+        chunks: list[bytes] = []
+        while True:
+            message = await receive()
+            if message["type"] != "http.request":
+                await self.app(scope, _replay([message]), send)
+                return
+            chunks.append(message.get("body", b""))
+            if not message.get("more_body", False):
+                break
+        body = b"".join(chunks)
+        problem = await run_in_threadpool(_shape_problem, body) if body else None
+        if problem is not None:
+            detail = [{"loc": ["body"], "msg": f"too large a JSON document: {problem}",
+                       "type": "json_too_complex"}]
+            await unprocessable(detail)(scope, receive, send)
+            return
+        await self.app(scope, _replay([{"type": "http.request", "body": body}], receive), send)
+
+
+def _replay(messages: list[Message], then: Receive | None = None) -> Receive:
+    """A ``receive`` that gives ``messages``, then defers to ``then`` (or waits)."""
+    pending = list(messages)
+
+    async def receive() -> Message:
+        if pending:
+            return pending.pop(0)
+        if then is not None:
+            return await then()
+        return {"type": "http.disconnect"}
+
+    return receive
 
 
 class BodyLimitMiddleware:
@@ -170,16 +367,17 @@ def install_security(app: FastAPI, settings: Settings) -> None:
         return upload if (method, path.rstrip("/")) == ("POST", "/laps") else json_body
 
     # Starlette runs the last one added first.
+    app.add_middleware(JsonShapeMiddleware)
     app.add_middleware(BodyLimitMiddleware, limit_for=limit_for)
     token = settings.token()
     if token:
         app.add_middleware(TokenAuthMiddleware, token=token)
+    app.add_middleware(SameOriginMiddleware, token=token, allowed_origins=settings.cors_origins)
     if settings.cors_origins:
         app.add_middleware(
             CORSMiddleware, allow_origins=list(settings.cors_origins),
             allow_methods=["GET", "POST", "PUT", "PATCH", "DELETE"],
             allow_headers=["Authorization", "Content-Type"],
         )
-    if settings.host in _LOOPBACK:
-        hosts: list[str] = sorted(_LOOPBACK - {"::1"})
-        app.add_middleware(TrustedHostMiddleware, allowed_hosts=hosts)
+    if host_name(settings.host) in _LOOPBACK:
+        app.add_middleware(LocalHostMiddleware, allowed=[*_LOOPBACK, settings.host])

@@ -96,15 +96,20 @@ def cmd_serve(args: argparse.Namespace) -> int:
     import uvicorn
 
     from bbw.server.app import create_app
+    from bbw.server.protocol import FD_RESERVE, guarded_protocol, raise_fd_limit
 
     settings = _settings(args)
     app = create_app(settings)
+    max_connections = min(settings.max_connections, raise_fd_limit() - FD_RESERVE)
+    protocol = guarded_protocol(header_timeout_s=settings.header_timeout_s,
+                                max_connections=max(16, max_connections))
     config = uvicorn.Config(app, host=settings.host, port=settings.port,
-                            log_level=args.log_level, lifespan="on")
+                            log_level=args.log_level, lifespan="on", http=protocol,
+                            timeout_keep_alive=max(1, round(settings.keep_alive_s)))
     server = uvicorn.Server(config)
     if args.demo:
         host = "127.0.0.1" if settings.host in ("0.0.0.0", "::", "") else settings.host
-        base = f"http://{host}:{settings.port}"
+        base = f"http://{f'[{host}]' if ':' in host else host}:{settings.port}"
 
         def demo() -> None:
             try:

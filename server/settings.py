@@ -53,6 +53,10 @@ class Settings(BaseSettings):
         Largest ``scenario.laps`` a session submitted to the API may run (a ``stint`` of
         20 laps is ~2000 s simulated and ~340 MB at its peak); more is a 422. The
         command line keeps the full range of the parameter.
+    header_timeout_s, keep_alive_s, max_connections
+        HTTP limits of ``bbw serve`` (:mod:`bbw.server.protocol`): the longest wait for a
+        request's headers, for the next request on an idle connection, and the most
+        connections open at once (more get 503 and are closed).
     """
 
     model_config = SettingsConfigDict(env_prefix="BBW_", extra="ignore")
@@ -79,6 +83,10 @@ class Settings(BaseSettings):
     live_pace: float = Field(1.0, gt=0, le=1000, description="simulated s per wall-clock s")
     max_live_sessions: int = Field(8, ge=1, le=64, description="live sessions at once")
     max_session_laps: int = Field(20, ge=1, le=500, description="most scenario.laps per session")
+    header_timeout_s: float = Field(10.0, gt=0, le=600, description="wait for headers [s]")
+    keep_alive_s: float = Field(5.0, gt=0, le=600, description="idle keep-alive [s]")
+    max_connections: int = Field(4096, ge=16, le=1_000_000,
+                                 description="connections open at once")
 
     @field_validator("cors_origins", mode="before")
     @classmethod

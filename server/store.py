@@ -40,10 +40,11 @@ from bbw.server.db import (
     is_id,
     new_id,
 )
-from bbw.server.errors import NotFoundError
+from bbw.server.errors import ConflictError, NotFoundError
 from bbw.server.records import (
     ACTIVE_STATUSES,
     ENDED_STATUSES,
+    RESUBMITTABLE_STATUSES,
     BatchRow,
     BatchRunRow,
     LapInfo,
@@ -146,10 +147,11 @@ class Store:
             db.execute("BEGIN IMMEDIATE")
             try:
                 yield db
+                db.execute("COMMIT")  # may fail too (disk full): then rolled back
             except BaseException:
-                db.execute("ROLLBACK")
+                if db.in_transaction:
+                    db.execute("ROLLBACK")
                 raise
-            db.execute("COMMIT")
             self.version += 1
             for table in tables:
                 self._versions[table] = self._versions.get(table, 0) + 1
@@ -314,17 +316,44 @@ class Store:
                  int(outcome.stopped), dumps(outcome.viewer), session_id),
             )
 
+    def transition(
+        self, table: str, item_id: str, *, allowed: frozenset[Status], to: Status,
+        assign: str = "", args: Sequence[Any] = (),
+    ) -> bool:
+        """Compare and set: move one session or batch to ``to`` if its status is one of
+        ``allowed`` now, in one statement; True if this call made the change.
+
+        Of concurrent requests for the same change exactly one wins (the others find the
+        status moved on). ``assign`` adds ``column = expression`` pairs (with ``?``
+        bound to ``args``) to the same ``UPDATE``.
+        """
+        if table not in ("sessions", "batches"):
+            raise ValueError(f"no status in table {table!r}")
+        extra = f", {assign}" if assign else ""
+        with self.write(table) as db:
+            changed = db.execute(
+                f"UPDATE {table} SET status = ?{extra} WHERE id = ?"  # table, assign: constants
+                f" AND status IN ({sql_list(allowed)})",
+                (to, *args, item_id),
+            ).rowcount
+        return bool(changed == 1)
+
     def requeue_session(self, session_id: str) -> SessionRow:
-        """Reset an ended session to ``queued`` (for a resubmit); returns its row."""
-        with self.write("sessions") as db:
-            db.execute(
-                "UPDATE sessions SET status = ?, started_at = NULL, finished_at = NULL,"
-                " progress_t_s = NULL, duration_s = NULL, kpis = NULL, events = NULL,"
-                " parameter_changes = NULL, error = NULL, stopped = 0, viewer = NULL,"
-                " attempts = attempts + 1 WHERE id = ?",
-                (Status.QUEUED, session_id),
+        """Reset an ``interrupted`` or ``failed`` session to ``queued`` (for a resubmit);
+        returns its row. :class:`ConflictError` if it is in another status by then
+        (a concurrent resubmit won)."""
+        requeued = self.transition(
+            "sessions", session_id, allowed=RESUBMITTABLE_STATUSES, to=Status.QUEUED,
+            assign="started_at = NULL, finished_at = NULL, progress_t_s = NULL,"
+            " duration_s = NULL, kpis = NULL, events = NULL, parameter_changes = NULL,"
+            " error = NULL, stopped = 0, viewer = NULL, attempts = attempts + 1",
+        )
+        row = self.get_session(session_id)
+        if not requeued:
+            raise ConflictError(
+                f"session is {row.status}; only interrupted or failed sessions are resubmitted"
             )
-        return self.get_session(session_id)
+        return row
 
     # --- laps -------------------------------------------------------------------------
 

@@ -9,7 +9,8 @@ constructors do not survive pickling.
 
 Worker processes run at a lower scheduling priority than the API (``nice`` +10) so that
 a busy pool does not slow the event loop, and exit on their own when the server process
-that started them is gone (:func:`start_parent_watchdog`).
+that started them is gone (:func:`bbw.sessions.watchdog.start_parent_watchdog`, which
+every pool runs in each of its workers, and which :func:`init_worker` starts too).
 """
 
 from __future__ import annotations
@@ -18,8 +19,6 @@ import contextlib
 import logging
 import os
 import signal
-import threading
-import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -37,6 +36,7 @@ from bbw.sessions.io.mcap_scan import MCAP_MAGIC
 from bbw.sessions.runner import ChunkedRun, SessionResult
 from bbw.sessions.scenarios import UnknownScenarioError
 from bbw.sessions.version import package_version
+from bbw.sessions.watchdog import WATCH_ENV, start_parent_watchdog, watch_me
 
 __all__ = [
     "EXPECTED_ERRORS",
@@ -66,11 +66,7 @@ EXPECTED_ERRORS: tuple[type[Exception], ...] = (
 )
 #: Niceness added to simulation workers (the API process keeps its priority).
 WORKER_NICE = 10
-#: Environment variable naming the process whose end makes a worker exit.
-WATCH_ENV = "_BBW_WATCH_PID"
-
 _initialised = False
-_watchdog_started = False
 
 
 def exit_reason(exitcode: int | None) -> str:
@@ -144,57 +140,8 @@ class LapRejected:
     truncated: bool
 
 
-def watch_me() -> None:
-    """Make the processes started from now on (through a new forkserver) watch this one.
-
-    Call it before the first child process is started: the forkserver, and every process
-    it forks, inherit the environment variable :data:`WATCH_ENV` naming this process.
-    """
-    os.environ[WATCH_ENV] = str(os.getpid())
-
-
-def _gone(pid: int) -> bool:
-    """True once process ``pid`` has exited (a zombie counts as exited)."""
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return True
-    except PermissionError:  # pragma: no cover - someone else's pid: ours is gone
-        return True
-    try:
-        stat = Path(f"/proc/{pid}/stat").read_text()
-    except OSError:
-        return False
-    return stat.rsplit(")", 1)[-1].split()[0] in ("Z", "X")
-
-
-def start_parent_watchdog(interval_s: float = 0.5) -> None:
-    """Exit this process (``os._exit``) once the process that started the work is gone.
-
-    The watched process is the one named by :data:`WATCH_ENV` (the server, or a batch
-    process for its pool), else the parent. Watching the parent alone is not enough
-    under the forkserver: the forkserver outlives the server as long as any of its
-    children runs, and its children wait for it.
-    """
-    global _watchdog_started
-    if _watchdog_started:
-        return
-    _watchdog_started = True
-    watched = int(os.environ.get(WATCH_ENV) or os.getppid())
-    if watched == os.getpid():
-        return
-
-    def watch() -> None:
-        while True:
-            time.sleep(interval_s)
-            if _gone(watched):
-                os._exit(70)
-
-    threading.Thread(target=watch, name="bbw-parent-watchdog", daemon=True).start()
-
-
 def init_worker() -> None:
-    """Pool initializer: lower the priority, watch the parent (idempotent)."""
+    """Pool initializer: lower the priority, watch the server (idempotent)."""
     global _initialised
     if _initialised:
         return

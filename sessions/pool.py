@@ -8,6 +8,11 @@ process, so that only the culprit dies again; the future of that one fails with
 ``BrokenProcessPool``, every other completes. A pool found broken when a job is
 submitted (a worker died while idle) is replaced first.
 
+Every worker of every pool (the shared one, its replacements, the reruns alone) starts
+with :func:`bbw.sessions.watchdog.start_parent_watchdog` and then the pool's
+``initializer``: a worker that never ran a job still exits within a second of the death
+of the process that started the work (a SIGKILL runs no clean-up).
+
 Both the batch replay (:func:`bbw.sessions.batch.run_batch`) and the server's session
 pool (:class:`bbw.server.engine.Engine`) run their jobs through it.
 """
@@ -24,6 +29,8 @@ from concurrent.futures import wait as wait_for
 from concurrent.futures.process import BrokenProcessPool
 from multiprocessing.context import BaseContext, ForkServerContext, SpawnContext
 from typing import Any, TypeVar
+
+from bbw.sessions.watchdog import start_parent_watchdog
 
 __all__ = ["DIED_TWICE", "ProcessContext", "WorkerPool", "pool_context"]
 
@@ -56,16 +63,27 @@ class WorkerPool:
         Processes of the shared pool.
     context : multiprocessing context
         Used to start every process (of the shared pool and of the reruns alone).
+    initializer : callable, optional
+        Run in every worker when it starts, after the parent watchdog (picklable: a
+        module-level function).
     """
 
-    def __init__(self, workers: int, context: BaseContext) -> None:
+    def __init__(
+        self, workers: int, context: BaseContext, *,
+        initializer: Callable[[], None] | None = None,
+    ) -> None:
         self.workers = workers
         self.context = context
+        self.initializer = initializer
         self._lock = threading.Lock()
         self._pool = self._new_pool()
 
+    def _executor(self, workers: int) -> ProcessPoolExecutor:
+        return ProcessPoolExecutor(max_workers=workers, mp_context=self.context,
+                                   initializer=_start_worker, initargs=(self.initializer,))
+
     def _new_pool(self) -> ProcessPoolExecutor:
-        return ProcessPoolExecutor(max_workers=self.workers, mp_context=self.context)
+        return self._executor(self.workers)
 
     def _replace(self, broken: ProcessPoolExecutor) -> ProcessPoolExecutor:
         """The shared pool, a new one if it is still ``broken``."""
@@ -108,7 +126,7 @@ class WorkerPool:
         self._replace(broken)
         if outer.cancelled():
             return
-        alone = ProcessPoolExecutor(max_workers=1, mp_context=self.context)
+        alone = self._executor(1)
         try:
             again = alone.submit(fn, *args)
             outer.add_done_callback(lambda f: f.cancelled() and again.cancel())
@@ -124,6 +142,13 @@ class WorkerPool:
     def shutdown(self, *, wait: bool = True) -> None:
         """Stop the pool; jobs not started are cancelled (``wait``: for those running)."""
         self._pool.shutdown(wait=wait, cancel_futures=True)
+
+
+def _start_worker(initializer: Callable[[], None] | None) -> None:
+    """Initializer of every worker: the parent watchdog, then the pool's own."""
+    start_parent_watchdog()
+    if initializer is not None:
+        initializer()
 
 
 def _copy(done: Future[_T], outer: Future[_T]) -> None:
