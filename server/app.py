@@ -41,7 +41,14 @@ REST API of bbw, the brake-by-wire controller simulator (docs/design.md §4.7).
   `interrupted` if the server stopped meanwhile (resubmit with `POST .../resubmit`).
 * Parameters are dotted names (`plant.x_dz_mm`); the schemas list each with its unit
   and bounds. Bad input is a 4xx naming the field, never a 500.
+* Request bodies are strictly typed: `"3"` is not a number, `"yes"` or `1` not a boolean,
+  a grid value has its parameter's type. A body has at most 2000 keys, 10,000 items and
+  256 objects and arrays; a 422 lists at most 20 problems, then how many more.
+* POST/PUT/PATCH/DELETE from another web page (a cross-origin `Origin`, or
+  `Sec-Fetch-Site` other than `same-origin`/`none`) get 403 unless they carry the token.
 * With `BBW_API_TOKEN` set, POST/PUT/PATCH/DELETE need `Authorization: Bearer <token>`.
+* A full disk answers 507, a read-only data folder or a busy database 503, each with one
+  line naming the cause.
 """
 
 

@@ -12,10 +12,10 @@
   ``Content-Length`` or counted while streaming, before the route sees it. A body
   somewhat over the limit is read and dropped first, so that the client gets the 413
   rather than a connection reset.
-- :class:`JsonShapeMiddleware`: a JSON body with more than :data:`JSON_MAX_KEYS` object
-  keys in all, or nested deeper than :data:`JSON_MAX_DEPTH`, gets 422 before any route
-  validates it (a 1 MiB body of 110,000 unknown keys made a 21 MB 422 and held the event
-  loop 8 s); the body is parsed in a thread, once more by the route if it passes.
+- :class:`JsonShapeMiddleware`: a JSON body with more than :data:`JSON_MAX_KEYS` keys,
+  :data:`JSON_MAX_ITEMS` items or :data:`JSON_MAX_CONTAINERS` objects and arrays gets
+  422 before anything parses it (a 1 MiB body of 110,000 unknown keys made a 21 MB 422
+  and held the event loop 8 s).
 - :class:`LocalHostMiddleware`: when bound to a loopback address, only loopback ``Host``
   names (``127.0.0.1``, ``localhost``, ``[::1]``) and the configured host are served
   (against DNS rebinding), else 400.
@@ -26,12 +26,10 @@
 from __future__ import annotations
 
 import hmac
-import json
 from collections.abc import Callable, Iterable
 from urllib.parse import urlsplit
 
 from fastapi import FastAPI
-from starlette.concurrency import run_in_threadpool
 from starlette.middleware.cors import CORSMiddleware
 from starlette.responses import JSONResponse
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
@@ -41,7 +39,8 @@ from bbw.server.settings import Settings
 
 __all__ = [
     "JSON_BODY_LIMIT",
-    "JSON_MAX_DEPTH",
+    "JSON_MAX_CONTAINERS",
+    "JSON_MAX_ITEMS",
     "JSON_MAX_KEYS",
     "MULTIPART_OVERHEAD",
     "MUTATING_METHODS",
@@ -67,8 +66,12 @@ MULTIPART_OVERHEAD = 64 * 1024
 #: Most object keys in a JSON body, all objects together (a ``set`` of every parameter
 #: has about 60; a grid a handful).
 JSON_MAX_KEYS = 2000
-#: Deepest nesting of objects and arrays in a JSON body (the API's bodies nest 3 deep).
-JSON_MAX_DEPTH = 16
+#: Most items (keys and array elements) in a JSON body (1000 lap ids, a grid of 8 x 100
+#: values and a full ``set`` stay under 2000).
+JSON_MAX_ITEMS = 10_000
+#: Most objects and arrays in a JSON body, which bounds its nesting too (the API's
+#: bodies have a dozen, 3 deep).
+JSON_MAX_CONTAINERS = 256
 
 
 class _TooLargeError(Exception):
@@ -184,40 +187,20 @@ class LocalHostMiddleware:
         await self.app(scope, receive, send)
 
 
-class _ShapeError(Exception):
-    pass
-
-
 def _shape_problem(body: bytes) -> str | None:
-    """Why ``body`` is over the key or depth limit, or None (also for invalid JSON,
-    which the route reports)."""
-    keys = 0
+    """Why ``body`` is over a shape limit, or None.
 
-    def count(pairs: list[tuple[str, object]]) -> dict[str, object]:
-        nonlocal keys
-        keys += len(pairs)
-        if keys > JSON_MAX_KEYS:
-            raise _ShapeError
-        return dict(pairs)
-
-    try:
-        document = json.loads(body, object_pairs_hook=count)
-    except _ShapeError:
-        return f"more than {JSON_MAX_KEYS} keys in all"
-    except RecursionError:
-        return f"nested deeper than {JSON_MAX_DEPTH} levels"
-    except ValueError:
-        return None
-    level: list[object] = [document]
-    for _ in range(JSON_MAX_DEPTH + 1):
-        level = [
-            child for item in level if isinstance(item, dict | list)
-            for child in (item.values() if isinstance(item, dict) else item)
-            if isinstance(child, dict | list)
-        ]
-        if not level:
-            return None
-    return f"nested deeper than {JSON_MAX_DEPTH} levels"
+    Counted on the raw text, so that no body is parsed to find it too big (parsing 1 MiB
+    of 110,000 keys holds the interpreter ~0.15 s): a ``:``, ``,`` or bracket inside a
+    string counts too, which no request of this API comes near.
+    """
+    if body.count(b":") > JSON_MAX_KEYS:
+        return f"more than {JSON_MAX_KEYS} keys"
+    if body.count(b",") > JSON_MAX_ITEMS:
+        return f"more than {JSON_MAX_ITEMS} items"
+    if body.count(b"{") + body.count(b"[") > JSON_MAX_CONTAINERS:
+        return f"more than {JSON_MAX_CONTAINERS} objects and arrays (or nested deeper)"
+    return None
 
 
 class JsonShapeMiddleware:
@@ -241,7 +224,7 @@ class JsonShapeMiddleware:
             if not message.get("more_body", False):
                 break
         body = b"".join(chunks)
-        problem = await run_in_threadpool(_shape_problem, body) if body else None
+        problem = _shape_problem(body)
         if problem is not None:
             detail = [{"loc": ["body"], "msg": f"too large a JSON document: {problem}",
                        "type": "json_too_complex"}]
