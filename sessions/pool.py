@@ -39,16 +39,22 @@ ProcessContext = ForkServerContext | SpawnContext
 
 _log = logging.getLogger("bbw.pool")
 _T = TypeVar("_T")
+#: Imported first by every forkserver (see :func:`pool_context`).
+_GUARD = "bbw.sessions.forkserver_guard"
 #: The ``BrokenProcessPool`` message of a job that killed its worker again, alone.
 DIED_TWICE = "a worker process terminated abruptly, twice (the second time running alone)"
 
 
 def pool_context(preload: list[str]) -> ProcessContext:
     """A forkserver with ``preload`` imported (processes start in milliseconds, ready to
-    simulate, and none is forked from a threaded parent) where available, else spawn."""
+    simulate, and none is forked from a threaded parent) where available, else spawn.
+
+    The forkserver imports :mod:`bbw.sessions.forkserver_guard` first, so that it dies
+    with the process that started it.
+    """
     if "forkserver" in multiprocessing.get_all_start_methods():
         ctx: ForkServerContext = multiprocessing.get_context("forkserver")
-        ctx.set_forkserver_preload(preload)
+        ctx.set_forkserver_preload([_GUARD, *preload])
         return ctx
     spawn: SpawnContext = multiprocessing.get_context("spawn")  # pragma: no cover - not Linux
     return spawn
