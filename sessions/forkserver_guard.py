@@ -1,6 +1,6 @@
-"""Imported by every forkserver of a :class:`bbw.sessions.pool.WorkerPool` context, first:
-the forkserver dies with the process that started it (:func:`bbw.sessions.watchdog.
-die_with_parent`), even when that one is killed with SIGKILL.
+"""Imported first by every forkserver of :func:`bbw.sessions.pool.pool_context`: the
+forkserver dies with the process that started it, even when that one is killed with
+SIGKILL (:func:`bbw.sessions.watchdog.die_with_parent`).
 
 Listed in the preload of :func:`bbw.sessions.pool.pool_context`; never imported otherwise.
 """

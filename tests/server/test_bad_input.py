@@ -331,6 +331,10 @@ def test_grid_of_too_many_points_is_refused_before_it_is_expanded(
     body = _unprocessable(response, "body", "grid")
     assert "10000000000000000 grid points is more than 10000 runs" in body["message"]
     laps = client.post("/batches", json={"lap_ids": [lap_id],
-                                         "grid": {"scenario.laps": [1, 21.0]}})
+                                         "grid": {"scenario.laps": [1, 21]}})
     assert "BBW_MAX_SESSION_LAPS" in _unprocessable(
         laps, "body", "grid", "scenario.laps", 1)["message"]
+    # strict types: 21.0 is not an integer (it used to be coerced to 21)
+    real = client.post("/batches", json={"lap_ids": [lap_id],
+                                         "grid": {"scenario.laps": [1, 21.0]}})
+    assert "valid integer" in _unprocessable(real, "body", "grid", "scenario.laps", 1)["message"]
