@@ -135,6 +135,8 @@ def test_a_body_of_110000_unknown_keys_is_refused_fast_small_and_off_the_loop(
     # was 8 s each and 16.9 s of loop lag; 2 shared cores: 1 s and 250 ms of margin
     assert max(elapsed_s) < 1.0, elapsed_s
     assert lag_ms < 250, lag_ms
+    print(f"3 x {len(body)} B of 110,000 keys at once: 422 of {len(answers[0].content)} B in"
+          f" {max(elapsed_s) * 1000:.0f} ms at most; loop lag {lag_ms:.1f} ms")
 
 
 def test_a_422_lists_at_most_n_problems_then_how_many_more(client: httpx.Client) -> None:
