@@ -15,6 +15,7 @@ import sqlite3
 import threading
 import time
 from collections.abc import Callable
+from datetime import datetime
 from pathlib import Path
 
 import httpx
@@ -283,3 +284,34 @@ def test_bbw_serve_on_ipv6_loopback_answers(tmp_path: Path) -> None:
             assert client.get("/health", headers={"Host": "evil.example"}).status_code == 400
     finally:
         server.stop(timeout_s=30)
+
+
+# --------------------------------------------------------------------------- lap pool
+
+
+def test_a_slow_lap_upload_does_not_delay_a_session(
+    make_server: Callable[..., ServerProcess], tmp_path: Path
+) -> None:
+    # one session worker: before, the upload's check took it and the session queued behind
+    server = make_server(workers=1, max_upload_mb=64)
+    big = tmp_path / "long.csv"
+    t_s = [k / 500 for k in range(1_500_000)]  # 3000 s at 500 Hz: ~3-9 s to read and check
+    big.write_text("t_s,p_ref_bar\n" + "".join(f"{t:.3f},{(t % 7):.3f}\n" for t in t_s))
+    uploaded_at: list[float] = []
+
+    def send() -> None:
+        with httpx.Client(base_url=server.base_url, timeout=120) as own:
+            assert upload(own, big).status_code == 201
+        uploaded_at.append(time.time())
+
+    sender = threading.Thread(target=send)
+    with server.client() as client:
+        sender.start()
+        time.sleep(1.0)  # the file is sent (22 MB over loopback) and being checked
+        session = client.post("/sessions", json={"scenario": "step"}).json()
+        done = wait_session(client, session["id"], timeout_s=120)
+        sender.join(120)
+    assert done["status"] == "done"
+    started_at = datetime.fromisoformat(done["started_at"]).timestamp()
+    # the session started while the check ran, not after it (same clock: one machine)
+    assert uploaded_at and started_at < uploaded_at[0] - 1.0, (started_at, uploaded_at)
