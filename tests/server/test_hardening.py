@@ -312,6 +312,7 @@ def test_a_slow_lap_upload_does_not_delay_a_session(
         done = wait_session(client, session["id"], timeout_s=120)
         sender.join(120)
     assert done["status"] == "done"
-    started_at = datetime.fromisoformat(done["started_at"]).timestamp()
-    # the session started while the check ran, not after it (same clock: one machine)
-    assert uploaded_at and started_at < uploaded_at[0] - 1.0, (started_at, uploaded_at)
+    finished_at = datetime.fromisoformat(done["finished_at"]).timestamp()
+    # the session ran while the check ran, not after it (same clock: one machine); a
+    # step session takes ~1 s, the check of 1.5 million samples 3-9 s
+    assert uploaded_at and finished_at < uploaded_at[0], (finished_at, uploaded_at)
