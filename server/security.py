@@ -210,9 +210,12 @@ class JsonShapeMiddleware:
         self.app = app
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if (scope["type"] != "http" or scope["method"] not in MUTATING_METHODS
-                or b"json" not in (_header(scope, b"content-type") or b"").lower()):
+        if scope["type"] != "http" or scope["method"] not in MUTATING_METHODS:
             await self.app(scope, receive, send)
+            return
+        content_type = _header(scope, b"content-type")
+        if content_type is not None and b"json" not in content_type.lower():
+            await self.app(scope, receive, send)  # FastAPI reads no content type as JSON
             return
         chunks: list[bytes] = []
         while True:

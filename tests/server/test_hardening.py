@@ -151,6 +151,8 @@ def test_a_422_lists_at_most_n_problems_then_how_many_more(client: httpx.Client)
     assert document["message"].endswith(f"; and {n - MAX_PROBLEMS} more")
     assert document["detail"][0]["loc"] == ["body", "set", "0"]
     assert len(response.content) < 8192
+    untyped = client.post("/sessions", content=_keys_body(110_000))  # no content type
+    assert untyped.status_code == 422 and len(untyped.content) < 1024
 
 
 @pytest.mark.parametrize("body", [
