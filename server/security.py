@@ -86,15 +86,14 @@ class TokenAuthMiddleware:
         self._expected = f"Bearer {token}".encode()
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if scope["type"] == "http" and scope["method"] in MUTATING_METHODS:
-            given = dict(scope["headers"]).get(b"authorization", b"")
-            if not hmac.compare_digest(given, self._expected):
-                response = JSONResponse(
-                    {"detail": "this route needs 'Authorization: Bearer <BBW_API_TOKEN>'"},
-                    status_code=401, headers={"WWW-Authenticate": "Bearer"},
-                )
-                await response(scope, receive, send)
-                return
+        mutating = scope["type"] == "http" and scope["method"] in MUTATING_METHODS
+        if mutating and not _given_token(scope, self._expected):
+            response = JSONResponse(
+                {"detail": "this route needs 'Authorization: Bearer <BBW_API_TOKEN>'"},
+                status_code=401, headers={"WWW-Authenticate": "Bearer"},
+            )
+            await response(scope, receive, send)
+            return
         await self.app(scope, receive, send)
 
 
@@ -183,6 +182,8 @@ class LocalHostMiddleware:
             if host not in self._allowed:
                 if scope["type"] == "http":
                     await _refuse(scope, receive, send, 400, "Invalid host header")
+                else:
+                    await send({"type": "websocket.close", "code": 1008})
                 return
         await self.app(scope, receive, send)
 
