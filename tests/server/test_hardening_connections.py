@@ -34,13 +34,16 @@ def _hold(port: int, n: int) -> list[socket.socket]:
 
 
 def _closed_by_server(sock: socket.socket) -> bool:
+    """True if the server has closed ``sock`` (whatever it sent before is read first)."""
     sock.settimeout(0.01)
     try:
-        return sock.recv(1) == b""
+        while sock.recv(65536):
+            pass
     except TimeoutError:
         return False
     except OSError:  # reset
         return True
+    return True
 
 
 @contextlib.contextmanager
