@@ -302,6 +302,9 @@ class ValidationErrorPublic(BaseModel):
 
     detail: list[ValidationIssue]
     message: str = Field(description="the problems as one readable line")
+    more: int | None = Field(
+        None, ge=1, description="problems past the first 20, not listed (absent: none)"
+    )
 
 
 _ERRORS: dict[int, tuple[type[BaseModel], str]] = {
@@ -311,12 +314,21 @@ _ERRORS: dict[int, tuple[type[BaseModel], str]] = {
     413: (ErrorPublic, "request body over its limit (BBW_MAX_UPLOAD_MB, 1 MiB for JSON)"),
     422: (ValidationErrorPublic, "bad input, naming the field"),
     429: (ErrorPublic, "as many live sessions as BBW_MAX_LIVE_SESSIONS are running"),
-    503: (ErrorPublic, "the service is starting or stopping"),
+    503: (ErrorPublic, "the service is starting or stopping, or the data folder cannot be"
+                       " written (read-only, the database busy)"),
+    403: (ErrorPublic, "a state change sent from another web page, without the token"),
+    507: (ErrorPublic, "the disk of the data folder is full"),
 }
+#: What every state-changing route (those that list 401) can answer besides: a
+#: cross-origin refusal, a full disk, a read-only data folder or a busy database.
+_STATE_CHANGE_ERRORS = (403, 503, 507)
 
 
 def error_responses(*status_codes: int) -> dict[int | str, dict[str, Any]]:
-    """The ``responses=`` of a route that can answer these error statuses."""
+    """The ``responses=`` of a route that can answer these error statuses (with 401, a
+    state-changing route: :data:`_STATE_CHANGE_ERRORS` too)."""
+    if 401 in status_codes:
+        status_codes = tuple(dict.fromkeys((*status_codes, *_STATE_CHANGE_ERRORS)))
     return {
         code: {"model": _ERRORS[code][0], "description": _ERRORS[code][1]}
         for code in status_codes
