@@ -64,6 +64,7 @@ __all__ = [
     "SessionCreate",
     "SessionLinks",
     "SessionPublic",
+    "STRICT_BODY",
     "SessionSummary",
     "ValidationErrorPublic",
     "ValidationIssue",
@@ -75,6 +76,9 @@ __all__ = [
     "parameter_kind",
 ]
 
+#: The config of every request body: unknown fields refused, and strict types (``"3"`` is
+#: not a number, ``"yes"`` or ``1`` not a boolean, a grid value ``"2.0"`` not a float).
+STRICT_BODY = ConfigDict(extra="forbid", strict=True)
 Id = Annotated[str, Field(pattern=ID_REGEX, description="an id given by this service")]
 Scalar = bool | int | float | str
 #: Largest ``offset`` of a list (SQLite takes 64-bit integers only; no list is this long).
@@ -156,7 +160,7 @@ def _parameter_model(model_name: str, *, nullable: bool, doc: str) -> type[BaseM
         row["name"].replace(".", "__"): _leaf(row, nullable=nullable) for row in describe()
     }
     model: type[BaseModel] = create_model(
-        model_name, __config__=ConfigDict(extra="forbid", populate_by_name=False),
+        model_name, __config__=ConfigDict(**STRICT_BODY, populate_by_name=False),
         __doc__=doc, **fields,
     )
     return model
@@ -203,7 +207,7 @@ def check_grid(grid: dict[str, list[Any]]) -> None:
 class SessionCreate(BaseModel):
     """A session to run: a built-in scenario or an uploaded lap."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = STRICT_BODY
 
     scenario: Literal[tuple(SCENARIOS)] | None = Field(  # type: ignore[valid-type]  # names known at import, not to mypy
         None, description="built-in scenario (GET /scenarios); give this or lap_id"
@@ -228,7 +232,7 @@ class SessionCreate(BaseModel):
 class ParametersUpdate(BaseModel):
     """PUT /parameters: the complete set of stored defaults (replaces them)."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = STRICT_BODY
     set: ParameterSet = Field(
         default_factory=ParameterSet, description="overrides new sessions start from"
     )
@@ -237,7 +241,7 @@ class ParametersUpdate(BaseModel):
 class ParametersPatch(BaseModel):
     """PATCH /parameters: changes merged into the stored defaults."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = STRICT_BODY
     set: ParameterPatch = Field(
         default_factory=ParameterPatch, description="overrides to add, change or (null) remove"
     )
@@ -246,7 +250,7 @@ class ParametersPatch(BaseModel):
 class LiveParameterChange(BaseModel):
     """PATCH /sessions/{id}/parameters: applied at the live session's next tick."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = STRICT_BODY
     set: ParameterSet = Field(
         description="the parameters to change, at least one"
     )
@@ -261,7 +265,7 @@ class LiveParameterChange(BaseModel):
 class BatchCreate(BaseModel):
     """Laps × a parameter grid, replayed with the engine of ``bbw replay``."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = STRICT_BODY
 
     lap_ids: list[Id] = Field(min_length=1, max_length=1000, description="uploaded laps")
     set: ParameterSet = Field(
@@ -298,6 +302,9 @@ class ValidationErrorPublic(BaseModel):
 
     detail: list[ValidationIssue]
     message: str = Field(description="the problems as one readable line")
+    more: int | None = Field(
+        None, ge=1, description="problems past the first 20, not listed (absent: none)"
+    )
 
 
 _ERRORS: dict[int, tuple[type[BaseModel], str]] = {
@@ -307,12 +314,21 @@ _ERRORS: dict[int, tuple[type[BaseModel], str]] = {
     413: (ErrorPublic, "request body over its limit (BBW_MAX_UPLOAD_MB, 1 MiB for JSON)"),
     422: (ValidationErrorPublic, "bad input, naming the field"),
     429: (ErrorPublic, "as many live sessions as BBW_MAX_LIVE_SESSIONS are running"),
-    503: (ErrorPublic, "the service is starting or stopping"),
+    503: (ErrorPublic, "the service is starting or stopping, or the data folder cannot be"
+                       " written (read-only, the database busy)"),
+    403: (ErrorPublic, "a state change sent from another web page, without the token"),
+    507: (ErrorPublic, "the disk of the data folder is full"),
 }
+#: What every state-changing route (those that list 401) can answer besides: a
+#: cross-origin refusal, a full disk, a read-only data folder or a busy database.
+_STATE_CHANGE_ERRORS = (403, 503, 507)
 
 
 def error_responses(*status_codes: int) -> dict[int | str, dict[str, Any]]:
-    """The ``responses=`` of a route that can answer these error statuses."""
+    """The ``responses=`` of a route that can answer these error statuses (with 401, a
+    state-changing route: :data:`_STATE_CHANGE_ERRORS` too)."""
+    if 401 in status_codes:
+        status_codes = tuple(dict.fromkeys((*status_codes, *_STATE_CHANGE_ERRORS)))
     return {
         code: {"model": _ERRORS[code][0], "description": _ERRORS[code][1]}
         for code in status_codes

@@ -56,6 +56,10 @@ class Settings(BaseSettings):
     max_lap_s
         Longest lap file accepted (``POST /laps``, lap sessions) [s]; a longer one is
         refused while it is read (:func:`bbw.sessions.io.lever.read_lever`).
+    header_timeout_s, keep_alive_s, max_connections
+        HTTP limits of ``bbw serve`` (:mod:`bbw.server.protocol`): the longest wait for a
+        request's headers, for the next request on an idle connection, and the most
+        connections open at once (more get 503 and are closed).
     """
 
     model_config = SettingsConfigDict(env_prefix="BBW_", extra="ignore")
@@ -83,6 +87,10 @@ class Settings(BaseSettings):
     max_live_sessions: int = Field(8, ge=1, le=64, description="live sessions at once")
     max_session_laps: int = Field(20, ge=1, le=500, description="most scenario.laps per session")
     max_lap_s: float = Field(3600.0, gt=0, le=86400, description="longest uploaded lap [s]")
+    header_timeout_s: float = Field(10.0, gt=0, le=600, description="wait for headers [s]")
+    keep_alive_s: float = Field(5.0, gt=0, le=600, description="idle keep-alive [s]")
+    max_connections: int = Field(4096, ge=16, le=1_000_000,
+                                 description="connections open at once")
 
     @field_validator("cors_origins", mode="before")
     @classmethod
