@@ -5,9 +5,11 @@ The process (:func:`live_main`) advances a :class:`bbw.sessions.runner.ChunkedRu
 waits until the wall clock reaches the chunk's start (``t_s / pace`` after the start),
 serving commands meanwhile, so a chunk is computed when its first tick is due and a
 parameter change received at wall time ``w`` applies from the first tick not yet
-simulated, ``t_s >= w``: at most one chunk after the request. Each chunk goes to the Rerun
-viewer as it is computed (when one is running) and its end time to the parent as
-progress. At the end, or on ``stop``, the files are written and the result sent back.
+simulated, ``t_s >= w``: at most one chunk after the request. Each chunk is offered to
+the Rerun viewer's feed (:class:`bbw.server.viewer_feed.ViewerFeed`, when one is running),
+which never blocks the loop: a viewer that falls behind loses chunks, counted in the
+session's ``viewer`` report. The chunk's end time goes to the parent as progress. At
+the end, or on ``stop``, the files are written and the result sent back.
 
 The parent side (:class:`LiveSession`) talks to it over a :func:`multiprocessing.Pipe`;
 a thread starts the process, receives its messages and writes them to the store, so the
@@ -26,17 +28,16 @@ import contextlib
 import itertools
 import threading
 import time
-from collections.abc import Iterator
 from dataclasses import dataclass
 from multiprocessing.connection import Connection
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, assert_never
+from typing import Any, assert_never
 
 from bbw.core.errors import ParameterError
-from bbw.core.telemetry import BrakingEvent
 from bbw.server.errors import ConflictError, InvalidInputError, UnavailableError
-from bbw.server.records import SessionOutcome, Status, ViewerReport
+from bbw.server.records import SessionOutcome, Status
 from bbw.server.store import Store
+from bbw.server.viewer_feed import ViewerFeed
 from bbw.server.worker import (
     EXPECTED_ERRORS,
     LiveSpec,
@@ -48,9 +49,6 @@ from bbw.server.worker import (
 from bbw.sessions.errors import one_line
 from bbw.sessions.pool import ProcessContext
 from bbw.sessions.runner import ChunkedRun, ParameterChange
-
-if TYPE_CHECKING:
-    from bbw.sessions.io.rerun_output import LiveRecording
 
 __all__ = [
     "Applied",
@@ -139,27 +137,19 @@ FromChild = Started | Progress | Applied | Rejected | Finished | Failed
 # --------------------------------------------------------------------------- child
 
 
-def _open_viewer(spec: LiveSpec) -> tuple[LiveRecording | None, str | None]:
-    if not spec.viewer_url:
-        return None, None
-    from bbw.sessions.io.rerun_output import LiveRecording
-
-    try:
-        rec = LiveRecording(session_id=spec.session_id, url=spec.viewer_url,
-                            flush_timeout_s=5.0)
-    except (RuntimeError, ValueError, OSError) as exc:
-        return None, one_line(exc)
-    return rec, None
+def _open_feed(spec: LiveSpec) -> ViewerFeed | None:
+    """The feed to the viewer, if the session has one (its sender process opens the
+    stream)."""
+    return ViewerFeed(spec.session_id, spec.viewer_url) if spec.viewer_url else None
 
 
 class _Child:
     """State of the live process between chunks."""
 
-    def __init__(self, conn: Connection, run: ChunkedRun, rec: LiveRecording | None) -> None:
+    def __init__(self, conn: Connection, run: ChunkedRun, feed: ViewerFeed | None) -> None:
         self.conn = conn
         self.run = run
-        self.rec = rec
-        self.viewer_error: str | None = None
+        self.feed = feed
         self.stopped = False
 
     def send(self, message: FromChild) -> None:
@@ -175,24 +165,13 @@ class _Child:
                 except ParameterError as exc:
                     self.send(Rejected(request_id, exc.name, exc.value, str(exc)))
                     return
-                for record in records:
-                    text = f"parameter {record['name']}: {record['old']!r} -> {record['new']!r}"
-                    with self.streaming() as rec:
-                        if rec is not None:
-                            rec.mark(record["t_s"], text, level="WARN")
+                if self.feed is not None:
+                    for record in records:
+                        self.feed.mark(record["t_s"], f"parameter {record['name']}:"
+                                       f" {record['old']!r} -> {record['new']!r}")
                 self.send(Applied(request_id, records))
             case _:
                 assert_never(message)
-
-    @contextlib.contextmanager
-    def streaming(self) -> Iterator[LiveRecording | None]:
-        """The recording to send to (None if there is none); an error sending stops the
-        streaming, and is reported with the outcome."""
-        try:
-            yield self.rec
-        except (RuntimeError, ValueError, OSError) as exc:
-            self.viewer_error = one_line(exc)
-            self.rec = None
 
     def wait_until(self, deadline: float) -> None:
         """Serve commands until the monotonic ``deadline`` (or a stop)."""
@@ -203,18 +182,6 @@ class _Child:
                     return
                 continue
             self.handle(self.conn.recv())  # EOFError: the parent is gone
-
-    def close_viewer(self, events: list[BrakingEvent]) -> ViewerReport | None:
-        if self.rec is None:
-            return None if self.viewer_error is None else ViewerReport(
-                streamed=False, error=self.viewer_error)
-        rec, self.rec = self.rec, None
-        try:
-            rec.send_events(events)
-            rec.close()
-        except (RuntimeError, ValueError, OSError) as exc:
-            return ViewerReport(streamed=False, error=one_line(exc))
-        return ViewerReport(streamed=True, error=self.viewer_error)
 
 
 def live_main(conn: Connection, spec: LiveSpec) -> None:
@@ -232,10 +199,9 @@ def live_main(conn: Connection, spec: LiveSpec) -> None:
     except EXPECTED_ERRORS as exc:
         conn.send(Failed(one_line(exc)))
         return
-    rec, viewer_error = _open_viewer(spec)
-    child = _Child(conn, run, rec)
-    child.viewer_error = viewer_error
-    child.send(Started(viewer=rec is not None, ticks=len(run.inputs)))
+    feed = _open_feed(spec)
+    child = _Child(conn, run, feed)
+    child.send(Started(viewer=feed is not None, ticks=len(run.inputs)))
     t0 = time.monotonic()
     try:
         while not run.done:
@@ -243,9 +209,8 @@ def live_main(conn: Connection, spec: LiveSpec) -> None:
             if child.stopped and run.t_s > 0:  # a run has at least one chunk
                 break
             telemetry = run.step(spec.chunk_ticks)
-            with child.streaming() as rec:
-                if rec is not None:
-                    rec.send_chunk(telemetry)
+            if feed is not None:
+                feed.chunk(telemetry)  # never blocks: see bbw.server.viewer_feed
             child.send(Progress(run.t_s))
     except (EOFError, OSError):
         return  # the server is gone: nobody to report to
@@ -255,7 +220,7 @@ def live_main(conn: Connection, spec: LiveSpec) -> None:
     except EXPECTED_ERRORS as exc:
         child.send(Failed(one_line(exc)))
         return
-    viewer = child.close_viewer(result.events)
+    viewer = None if feed is None else feed.close(result.events)
     child.send(Finished(outcome_of(result, viewer=viewer, stopped=child.stopped)))
 
 

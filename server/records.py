@@ -13,7 +13,7 @@ import json
 import sqlite3
 from dataclasses import dataclass
 from enum import StrEnum
-from typing import Any, Self, TypedDict
+from typing import Any, NotRequired, Self, TypedDict
 
 from bbw.sessions.runner import ParameterChange
 
@@ -82,10 +82,21 @@ class RunResult(TypedDict):
 
 
 class ViewerReport(TypedDict):
-    """Whether a session reached the Rerun viewer (the ``viewer`` column)."""
+    """Whether a session reached the Rerun viewer (the ``viewer`` column).
+
+    A live session also says how much of its stream went out (``sent_chunks``) and how
+    much was dropped because the viewer fell behind or was away (``dropped_chunks``,
+    covering ``dropped_s`` of simulated time) and how often the stream was opened again
+    after the viewer came back (``reconnects``); a whole run sends all at once and leaves
+    them out.
+    """
 
     streamed: bool
     error: str | None
+    sent_chunks: NotRequired[int]
+    dropped_chunks: NotRequired[int]
+    dropped_s: NotRequired[float]
+    reconnects: NotRequired[int]
 
 
 _JSON_FIELDS = frozenset({

@@ -416,7 +416,10 @@ class SessionSummary(BaseModel):
     error: str | None = Field(description="why it failed or was interrupted")
     stopped: bool = Field(description="a live session ended by POST /stop")
     attempts: int = Field(ge=1, description="1 + number of resubmits")
-    viewer: dict[str, Any] | None = Field(description="streaming to the viewer: streamed, error")
+    viewer: dict[str, Any] | None = Field(
+        description="streaming to the viewer: streamed, error; live sessions also"
+        " sent_chunks, dropped_chunks, dropped_s (simulated seconds not shown because"
+        " the viewer fell behind or was away) and reconnects")
     viewer_url: str | None = Field(description="web viewer on the live gRPC stream")
     recording_viewer_url: str | None = Field(description="web viewer on this recording.rrd")
     links: SessionLinks

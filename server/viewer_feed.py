@@ -1,0 +1,305 @@
+"""The live session's path to the Rerun viewer: a pipe that never blocks, to a process
+of its own that does every rerun call.
+
+The control loop of a live session (:func:`bbw.server.live.live_main`) must never wait
+on the viewer. It did while it streamed to the viewer itself: on a loaded machine the
+SDK's work (Arrow conversion, encoding, the gRPC client's threads) shared the live
+process and its GIL with the loop, which then fell behind the wall clock (issue 13: 162 s
+of wall time for 103 s simulated; 1-2 s behind after 5 s with four busy processes on two
+cores, measured, while the same session without a viewer kept within 0.07 s), and a
+viewer whose server reads nothing (``re_grpc_server broadcast: Sender has been blocked``)
+made the SDK's sends and final flush wait ("Flush timed out").
+
+The guarantee is :class:`ViewerFeed`: the loop hands each chunk to
+:meth:`ViewerFeed.chunk`, which pickles it and writes it to a non-blocking pipe (enlarged
+to :data:`PIPE_BYTES`); what the pipe cannot take at once waits as one pending message,
+and a chunk that arrives while one is pending is dropped and counted. Nothing there can
+block. The other end is a sender process (:func:`sender_main`, at lowered priority)
+that owns the :class:`~bbw.sessions.io.rerun_output.LiveRecording`, opens it again after
+the viewer was restarted, and reports at the end on its stdout. It watches its parent by
+the pipe: when the live process dies it reads end-of-file, flushes what it has and exits.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import json
+import os
+import pickle
+import select
+import struct
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from typing import IO, TYPE_CHECKING, Any
+
+import numpy as np
+
+from bbw.core.telemetry import BrakingEvent, Telemetry
+from bbw.server.records import ViewerReport
+from bbw.sessions.errors import one_line
+
+if TYPE_CHECKING:
+    from bbw.sessions.io.rerun_output import LiveRecording
+
+__all__ = ["PIPE_BYTES", "ViewerFeed", "sender_main"]
+
+#: Size asked for the pipe to the sender (Linux caps it at /proc/sys/fs/pipe-max-size):
+#: a 50 ms chunk pickles to about 1.7 kB, so the viewer may fall about 4 s behind before
+#: chunks are dropped, and the sender has at most that much to catch up on at the end.
+PIPE_BYTES = 1 << 17
+#: Errors the SDK raises on a stream it cannot write (see ``LiveRecording``).
+_SEND_ERRORS = (RuntimeError, ValueError, OSError)
+#: How long after a failed stream the sender tries to open it again [s].
+_REOPEN_AFTER_S = 1.0
+_HEADER = struct.Struct("<I")
+_FLUSH_TIMEOUT_S = 5.0
+#: The sender's program (``-c``, not ``-m``: the messages it unpickles must be this
+#: module's classes, not those of a ``__main__`` copy).
+_SENDER = "import sys; from bbw.server.viewer_feed import sender_main; sys.exit(sender_main())"
+
+
+@dataclass(frozen=True)
+class _Chunk:
+    telemetry: Telemetry
+
+
+@dataclass(frozen=True)
+class _Mark:
+    t_s: float
+    text: str
+
+
+@dataclass(frozen=True)
+class _End:
+    events: list[BrakingEvent]
+
+
+_Message = _Chunk | _Mark | _End
+
+
+def _span_s(t_s: np.ndarray) -> float:
+    """Simulated time covered by a chunk of samples ``t_s`` (n samples of one period)."""
+    n = len(t_s)
+    return 0.0 if n < 2 else float(t_s[-1] - t_s[0]) * n / (n - 1)
+
+
+# --------------------------------------------------------------------------- live side
+
+
+class ViewerFeed:
+    """Send a live session to the viewer without ever blocking the caller.
+
+    Parameters
+    ----------
+    session_id : str
+        The recording id.
+    url : str
+        The viewer's gRPC proxy.
+    """
+
+    def __init__(self, session_id: str, url: str) -> None:
+        self.dropped_chunks = 0
+        self.dropped_s = 0.0
+        self._pending = b""
+        self._error: str | None = None
+        self._proc: subprocess.Popen[bytes] | None
+        try:
+            self._proc = subprocess.Popen(
+                [sys.executable, "-c", _SENDER, session_id, url],
+                stdin=subprocess.PIPE, stdout=subprocess.PIPE, close_fds=True,
+            )
+        except OSError as exc:
+            self._proc = None
+            self._error = f"the viewer feed could not start ({one_line(exc)})"
+            return
+        assert self._proc.stdin is not None  # noqa: S101 - stdin=PIPE above
+        self._fd = self._proc.stdin.fileno()
+        with contextlib.suppress(OSError, AttributeError):  # Linux only; a smaller pipe works
+            fcntl.fcntl(self._fd, fcntl.F_SETPIPE_SZ, PIPE_BYTES)
+        os.set_blocking(self._fd, False)
+
+    def _write_pending(self) -> None:
+        """Write what the pipe takes now of the pending message."""
+        if not self._pending or self._proc is None:
+            return
+        try:
+            written = os.write(self._fd, self._pending)
+        except BlockingIOError:
+            return
+        except OSError as exc:  # the sender is gone
+            self._error = self._error or f"the viewer feed ended ({one_line(exc)})"
+            self._proc_gone()
+            return
+        self._pending = self._pending[written:]
+
+    def _proc_gone(self) -> None:
+        self._pending = b""
+        if self._proc is not None:
+            with contextlib.suppress(OSError):
+                self._proc.kill()
+            self._proc.wait()
+            self._proc = None
+
+    def _offer(self, message: _Message) -> bool:
+        """Queue ``message`` unless one is still pending; never blocks."""
+        self._write_pending()
+        if self._pending or self._proc is None:
+            return False
+        data = pickle.dumps(message, protocol=pickle.HIGHEST_PROTOCOL)
+        self._pending = _HEADER.pack(len(data)) + data
+        self._write_pending()
+        return True
+
+    def chunk(self, telemetry: Telemetry) -> None:
+        """Send the next chunk of telemetry, or drop it (counted) if the viewer lags."""
+        if not self._offer(_Chunk(telemetry)):
+            self.dropped_chunks += 1
+            self.dropped_s += _span_s(telemetry["t_s"])
+
+    def mark(self, t_s: float, text: str) -> None:
+        """Send a ``/events`` text entry (a parameter change), or drop it."""
+        self._offer(_Mark(t_s, text))
+
+    def close(self, events: list[BrakingEvent], *, timeout_s: float = 10.0) -> ViewerReport:
+        """Send the braking events, let the sender flush, and report.
+
+        Called once the run is over; waits at most ``timeout_s`` in all (half of it for
+        the sender to take the end of the stream), then stops the sender.
+        """
+        deadline = time.monotonic() + timeout_s
+        sent = False
+        while self._proc is not None and time.monotonic() < deadline - timeout_s / 2:
+            if not self._pending and not sent:
+                sent = self._offer(_End(events))
+            if not self._pending and sent:
+                break
+            with contextlib.suppress(OSError, ValueError):
+                select.select([], [self._fd], [], 0.1)
+            self._write_pending()
+        report: dict[str, Any] = {}
+        if self._proc is not None and not sent:
+            self._error = self._error or "the viewer did not take the data in time"
+            self._proc_gone()
+        if self._proc is not None:
+            try:  # it closes the pipe: the sender reads its end, flushes and reports
+                out, _ = self._proc.communicate(timeout=max(deadline - time.monotonic(), 0.1))
+                report = json.loads(out.decode() or "{}")
+            except subprocess.TimeoutExpired:
+                self._error = self._error or "the viewer did not take the data in time"
+            except ValueError:
+                self._error = self._error or "the viewer feed sent no report"
+            self._proc_gone()
+        error = report.get("error") or self._error
+        return ViewerReport(
+            streamed=bool(report.get("streamed")) and sent,
+            error=error,
+            sent_chunks=int(report.get("sent_chunks", 0)),
+            dropped_chunks=self.dropped_chunks + int(report.get("lost_chunks", 0)),
+            dropped_s=round(self.dropped_s + float(report.get("lost_s", 0.0)), 3),
+            reconnects=int(report.get("reconnects", 0)),
+        )
+
+
+# --------------------------------------------------------------------------- sender
+
+
+def _read_message(stream: IO[bytes]) -> _Message | None:
+    header = stream.read(_HEADER.size)
+    if len(header) < _HEADER.size:
+        return None
+    (size,) = _HEADER.unpack(header)
+    data = stream.read(size)
+    if len(data) < size:
+        return None
+    message: _Message = pickle.loads(data)  # noqa: S301 - our own live process wrote it
+    return message
+
+
+class _Sender:
+    """The sender process's state: the stream, opened again after a failure."""
+
+    def __init__(self, session_id: str, url: str) -> None:
+        self.session_id, self.url = session_id, url
+        self.rec: LiveRecording | None = None
+        self.failed_at = -_REOPEN_AFTER_S
+        self.error: str | None = None
+        self.opened = 0
+        self.sent_chunks = 0
+        self.lost_chunks = 0
+        self.lost_s = 0.0
+
+    def stream(self) -> LiveRecording | None:
+        if self.rec is None and time.monotonic() - self.failed_at >= _REOPEN_AFTER_S:
+            from bbw.sessions.io.rerun_output import LiveRecording
+
+            try:
+                self.rec = LiveRecording(session_id=self.session_id, url=self.url,
+                                         flush_timeout_s=_FLUSH_TIMEOUT_S)
+                self.opened += 1
+            except _SEND_ERRORS as exc:
+                self.fail(exc)
+        return self.rec
+
+    def fail(self, exc: BaseException) -> None:
+        self.error = one_line(exc)
+        self.failed_at = time.monotonic()
+        if self.rec is not None:
+            with contextlib.suppress(*_SEND_ERRORS):
+                self.rec.close()
+        self.rec = None
+
+    def handle(self, message: _Message) -> bool:
+        """Send one message; True once the end was sent."""
+        rec = self.stream()
+        try:
+            match message:
+                case _Chunk(telemetry):
+                    if rec is None:
+                        self.lost_chunks += 1
+                        self.lost_s += _span_s(telemetry["t_s"])
+                        return False
+                    rec.send_chunk(telemetry)
+                    self.sent_chunks += 1
+                case _Mark(t_s, text):
+                    if rec is not None:
+                        rec.mark(t_s, text, level="WARN")
+                case _End(events):
+                    if rec is None:
+                        return False
+                    rec.send_events(events)
+                    rec.close()
+                    return True
+        except _SEND_ERRORS as exc:
+            self.fail(exc)
+            if isinstance(message, _Chunk):
+                self.lost_chunks += 1
+                self.lost_s += _span_s(message.telemetry["t_s"])
+        return False
+
+    def report(self, streamed: bool) -> dict[str, Any]:
+        return {"streamed": streamed, "error": self.error,
+                "sent_chunks": self.sent_chunks, "lost_chunks": self.lost_chunks,
+                "lost_s": self.lost_s, "reconnects": max(self.opened - 1, 0)}
+
+
+def sender_main() -> int:
+    """Body of the sender process: ``argv`` is the session id and the viewer's URL; the
+    messages come on stdin; the report goes to stdout as one JSON object."""
+    session_id, url = sys.argv[1:]
+    with contextlib.suppress(OSError):
+        os.nice(10)  # the control loop comes first on a busy machine
+    sender = _Sender(session_id, url)
+    streamed = False
+    while (message := _read_message(sys.stdin.buffer)) is not None:
+        streamed = sender.handle(message)
+        if streamed:
+            break
+    if not streamed and sender.rec is not None:  # the live process died: flush what came
+        with contextlib.suppress(*_SEND_ERRORS):
+            sender.rec.close()
+    sys.stdout.write(json.dumps(sender.report(streamed)))
+    return 0
+
