@@ -7,12 +7,15 @@
    the list) for ``--duration-s``: closed loop (each client sends its next request as soon
    as the last one is answered: the worst case) and paced (each client polls every
    ``--poll-s``, as dashboards do). Reports latency percentiles.
-3. **event-loop stall** — the server measures its own scheduling lag (``/health``:
+3. **uploads** — a 1 kHz lap as MCAP (about 1.2 MB) and a 40 MB CSV lap are uploaded
+   one at a time while ``/health`` is polled every 50 ms: its latency and the server's
+   loop lag during each upload.
+4. **event-loop stall** — the server measures its own scheduling lag (``/health``:
    ``max_loop_lag_ms`` since start, ``recent_max_loop_lag_ms`` over 10 s); sampled each
    second through both phases.
 
 Targets: GET /sessions p99 <= 50 ms while a batch runs; every burst session done; no
-event-loop stall over 100 ms.
+event-loop stall over 100 ms, uploads included.
 
 Usage: ``python bench/api.py [--clients 50] [--duration-s 10] [--sessions 100] [--json]``
 """
@@ -88,6 +91,65 @@ class NoiseProbe:
         out, _ = self.proc.communicate(timeout=10)
         values = [float(v) for v in out.split()]
         return max(values, default=0.0)
+
+
+def _make_upload_files(folder: Path) -> list[Path]:
+    """A 1 kHz lap as MCAP (about 1.2 MB) and a 40 MB CSV (a 2500 s lap at 1 kHz)."""
+    from bbw.sessions.io.lever import write_lever_mcap
+    from bbw.sessions.lapgen import generate_stint, riders
+
+    (trace,) = generate_stint("valle", laps=1, rider=riders()[0], seed=5)
+    t_s = np.arange(0.0, float(trace.t_s[-1]), 1e-3)
+    mcap = folder / "lap-1khz.mcap"
+    write_lever_mcap(mcap, t_s, np.interp(t_s, trace.t_s, trace.p_ref_bar),
+                     metadata=trace.metadata())
+    csv = folder / "lap-40mb.csv"
+    t_long = np.arange(0.0, 2500.0, 1e-3)
+    period_s = float(trace.t_s[-1])
+    p_long = np.interp(t_long % period_s, trace.t_s, trace.p_ref_bar)
+    with open(csv, "w") as out:
+        out.write("t_s,p_ref_bar\n")
+        np.savetxt(out, np.column_stack([t_long, p_long]), fmt=("%.3f", "%.4f"),
+                   delimiter=",")
+    return [mcap, csv]
+
+
+async def _poll_health(client: httpx.AsyncClient, done: asyncio.Event,
+                       latencies: list[float], lags: list[float]) -> None:
+    while not done.is_set():
+        t0 = time.perf_counter()
+        health = (await client.get("/health")).json()
+        latencies.append(time.perf_counter() - t0)
+        lags.append(health["recent_max_loop_lag_ms"])
+        await asyncio.sleep(0.05)
+
+
+async def upload_lag(client: httpx.AsyncClient, files: list[Path]) -> list[dict[str, Any]]:
+    """Each file uploaded alone while ``/health`` is polled every 50 ms."""
+    results = []
+    for path in files:
+        await asyncio.sleep(10.5)  # /health's recent lag window (10 s) starts clean
+        latencies: list[float] = []
+        lags: list[float] = []
+        done = asyncio.Event()
+
+        probe = NoiseProbe()
+        poller = asyncio.create_task(_poll_health(client, done, latencies, lags))
+        t0 = time.perf_counter()
+        with open(path, "rb") as file:
+            response = await client.post("/laps", files={"file": (path.name, file)})
+        upload_s = time.perf_counter() - t0
+        await asyncio.sleep(0.2)
+        done.set()
+        await poller
+        results.append({
+            "file": path.name, "size_mb": path.stat().st_size / 1e6,
+            "status": response.status_code, "upload_s": upload_s,
+            "max_loop_lag_ms": max(lags, default=0.0),
+            "health_max_ms": 1e3 * max(latencies, default=0.0),
+            "idle_probe_max_ms": probe.stop(),
+        })
+    return results
 
 
 class LagSampler:
@@ -201,7 +263,8 @@ async def run(args: argparse.Namespace) -> dict[str, Any]:
     with tempfile.TemporaryDirectory(prefix="bbw-bench-api-") as tmp:
         data_dir = Path(tmp) / "data"
         data_dir.mkdir()
-        env = {"BBW_VIEWER": "false", "BBW_WORKERS": str(args.workers)}
+        env = {"BBW_VIEWER": "false", "BBW_WORKERS": str(args.workers),
+               "BBW_MAX_UPLOAD_MB": "64"}
         proc, base = start_server(data_dir, env)
         try:
             limits = httpx.Limits(max_connections=max(args.clients, args.sessions))
@@ -213,6 +276,7 @@ async def run(args: argparse.Namespace) -> dict[str, Any]:
                     laps.append(response.raise_for_status().json()["id"])
                 probe = NoiseProbe()
                 load_before = os.getloadavg()[0]
+                uploads = await upload_lag(client, _make_upload_files(Path(tmp)))
                 with LagSampler(client) as lag:
                     result: dict[str, Any] = {"burst": await burst(client, args.sessions)}
                     step_mm = 1.0 / max(1, args.grid - 1)  # dead zones 1.5 to 2.5 mm
@@ -228,6 +292,7 @@ async def run(args: argparse.Namespace) -> dict[str, Any]:
                                                   poll_s=args.poll_s)
                     state = (await client.get(f"/batches/{batch['id']}")).json()
                     health = (await client.get("/health")).json()
+                result["uploads"] = uploads
                 result["list_closed_loop"] = closed
                 result["list_closed_loop_raw_client"] = raw
                 result["list_paced"] = {**paced, "poll_s": args.poll_s}
@@ -267,6 +332,14 @@ def _report(r: dict[str, Any]) -> str:
             f"{name}: {s['requests_per_s']:.0f} req/s, p50 {s['p50_ms']:.1f} ms, p95 "
             f"{s['p95_ms']:.1f} ms, p99 {s['p99_ms']:.1f} ms (target <= {TARGET_P99_MS:g}: "
             f"{ok}), max {s['max_ms']:.1f} ms, errors {s['errors']}"
+        )
+    for u in r["uploads"]:
+        ok = "ok" if u["max_loop_lag_ms"] <= TARGET_LAG_MS else "MISSED"
+        lines.append(
+            f"upload {u['file']} ({u['size_mb']:.1f} MB): {u['status']} in "
+            f"{u['upload_s']:.1f} s; loop lag max {u['max_loop_lag_ms']:.1f} ms (target <= "
+            f"{TARGET_LAG_MS:g}: {ok}), /health max {u['health_max_ms']:.0f} ms; an idle "
+            f"asyncio loop in another process saw {u['idle_probe_max_ms']:.1f} ms meanwhile"
         )
     ok = "ok" if lag["max_sampled_ms"] <= TARGET_LAG_MS else "MISSED"
     lines.append(

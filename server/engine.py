@@ -272,7 +272,10 @@ class Engine:
             If the worker dies while reading the file, twice.
         """
         try:
-            return await asyncio.wrap_future(self._workers().submit(inspect_lap, path))
+            # submit in a thread: the pool may start (or replace) a worker process then,
+            # which waits on the forkserver (0.26 s on the loop, measured under load)
+            future = await asyncio.to_thread(self._workers().submit, inspect_lap, path)
+            return await asyncio.wrap_future(future)
         except BrokenProcessPool:
             raise UnavailableError(
                 "the worker process died while checking the file, twice"
