@@ -163,7 +163,7 @@ class ViewerFeed:
         """Send a ``/events`` text entry (a parameter change), or drop it."""
         self._offer(_Mark(t_s, text))
 
-    def close(self, events: list[BrakingEvent], *, timeout_s: float = 10.0) -> ViewerReport:
+    def close(self, events: list[BrakingEvent], *, timeout_s: float = 15.0) -> ViewerReport:
         """Send the braking events, let the sender flush, and report.
 
         Called once the run is over; waits at most ``timeout_s`` in all (half of it for
