@@ -59,6 +59,9 @@ CREATE TABLE IF NOT EXISTS batch_runs (
     kpis TEXT, events TEXT, error TEXT, finished_at REAL,
     PRIMARY KEY (batch_id, idx)
 );
+CREATE TABLE IF NOT EXISTS lap_hashes (
+    sha256 TEXT PRIMARY KEY, lap_id TEXT NOT NULL REFERENCES laps (id)
+);
 CREATE TABLE IF NOT EXISTS parameter_defaults (name TEXT PRIMARY KEY, value TEXT NOT NULL);
 """
 

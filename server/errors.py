@@ -26,6 +26,7 @@ body stays strict JSON.
 
 from __future__ import annotations
 
+import json
 import logging
 import math
 from collections.abc import Awaitable, Callable, Sequence
@@ -161,8 +162,9 @@ def _loc_text(loc: Sequence[Any]) -> str:
 def _line(item: dict[str, Any]) -> str:
     text = f"{_loc_text(item.get('loc', ()))}: {item.get('msg', '')}"
     value = item.get("input")
-    if value is not None and not isinstance(value, dict | list) and len(repr(value)) < 80:
-        text += f" (got {value!r})"
+    shown = json.dumps(value)  # JSON, as the client sent it: false, null, "x"
+    if value is not None and not isinstance(value, dict | list) and len(shown) < 80:
+        text += f" (got {shown})"
     return text
 
 

@@ -34,6 +34,7 @@ from pathlib import Path
 from typing import Any, assert_never
 
 from bbw.core.errors import ParameterError
+from bbw.core.rates import PRESSURE_RATE_HZ
 from bbw.server.errors import ConflictError, InvalidInputError, UnavailableError
 from bbw.server.records import SessionOutcome, Status
 from bbw.server.store import Store
@@ -245,6 +246,8 @@ class LiveSession:
         self.session_id = session_id
         self.store = store
         self.t_s = 0.0
+        self.duration_s: float | None = None
+        self.parameter_changes: list[ParameterChange] = []
         self.viewer = False
         self.finished: concurrent.futures.Future[Status] = concurrent.futures.Future()
         self._pending: dict[int, concurrent.futures.Future[Applied | Rejected]] = {}
@@ -297,8 +300,9 @@ class LiveSession:
             except (EOFError, OSError):
                 break
             match message:
-                case Started(viewer=viewer):
+                case Started(viewer=viewer, ticks=ticks):
                     self.viewer = viewer
+                    self.duration_s = ticks / PRESSURE_RATE_HZ
                     self.store.mark_session_running(self.session_id)
                 case Progress(t_s):
                     self.t_s = t_s
@@ -306,7 +310,12 @@ class LiveSession:
                     if now - last_write >= PROGRESS_WRITE_INTERVAL_S:
                         self.store.set_session_progress(self.session_id, self.t_s)
                         last_write = now
-                case Applied(request_id) | Rejected(request_id):
+                case Applied(request_id, records):
+                    self.parameter_changes.extend(records)
+                    future = self._take(request_id)
+                    if future is not None:
+                        future.set_result(message)
+                case Rejected(request_id):
                     future = self._take(request_id)
                     if future is not None:
                         future.set_result(message)

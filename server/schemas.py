@@ -243,12 +243,27 @@ class ParametersPatch(BaseModel):
     )
 
 
+#: What a live session cannot change mid-run: dotted-name prefix -> why (the one table
+#: PATCH /sessions/{id}/parameters checks and the OpenAPI describes).
+NOT_LIVE_SETTABLE: dict[str, str] = {
+    "scenario.": "the scenario's lever reference (track, laps, seed) is built when the run"
+                 " starts",
+}
+
+
+def not_live_settable(name: str) -> str | None:
+    """Why parameter ``name`` cannot change in a running session, or None if it can."""
+    return next((why for prefix, why in NOT_LIVE_SETTABLE.items()
+                 if name.startswith(prefix)), None)
+
+
 class LiveParameterChange(BaseModel):
     """PATCH /sessions/{id}/parameters: applied at the live session's next tick."""
 
     model_config = ConfigDict(extra="forbid")
     set: ParameterSet = Field(
-        description="the parameters to change, at least one"
+        description="the parameters to change, at least one; not "
+        + ", ".join(f"{prefix}*" for prefix in NOT_LIVE_SETTABLE) + " (422)"
     )
 
     @model_validator(mode="after")
@@ -428,8 +443,10 @@ class SessionSummary(BaseModel):
 class SessionPublic(SessionSummary):
     """A session with its events and parameter changes."""
 
-    events: list[BrakingEventPublic] | None
-    parameter_changes: list[ParameterChangePublic] | None
+    events: list[BrakingEventPublic] | None = Field(
+        description="braking events: [] until the run is done; null if it failed")
+    parameter_changes: list[ParameterChangePublic] | None = Field(
+        description="parameter changes so far (live sessions); null if it failed")
 
 
 class LapPublic(BaseModel):

@@ -23,6 +23,7 @@ the API uses to cache responses.
 from __future__ import annotations
 
 import json
+import shutil
 import sqlite3
 import threading
 import time
@@ -40,7 +41,7 @@ from bbw.server.db import (
     is_id,
     new_id,
 )
-from bbw.server.errors import NotFoundError
+from bbw.server.errors import ConflictError, NotFoundError
 from bbw.server.records import (
     ACTIVE_STATUSES,
     ENDED_STATUSES,
@@ -328,9 +329,22 @@ class Store:
 
     # --- laps -------------------------------------------------------------------------
 
-    def create_lap(self, lap_id: str, info: LapInfo, *, filename: str, size_bytes: int) -> LapRow:
-        """Insert an uploaded lap (its file is already in place); returns its row."""
+    def create_lap(
+        self, lap_id: str, info: LapInfo, *, filename: str, size_bytes: int,
+        sha256: str | None = None,
+    ) -> LapRow:
+        """Insert an uploaded lap (its file is already in place); returns its row.
+
+        With ``sha256`` (of the file's content), a lap with the same content that was
+        stored meanwhile wins: its row is returned and nothing is inserted (the caller
+        removes its own file when the id is not ``lap_id``).
+        """
         with self.write("laps") as db:
+            if sha256 is not None:
+                found = db.execute(
+                    "SELECT lap_id FROM lap_hashes WHERE sha256 = ?", (sha256,)).fetchone()
+                if found is not None:
+                    return self.get_lap(found[0])
             db.execute(
                 "INSERT INTO laps (id, created_at, filename, format, size_bytes, samples,"
                 " duration_s, rate_hz, metadata, has_measured) VALUES (?,?,?,?,?,?,?,?,?,?)",
@@ -338,7 +352,48 @@ class Store:
                  info.samples, info.duration_s, info.rate_hz, dumps(info.metadata),
                  int(info.has_measured)),
             )
+            if sha256 is not None:
+                db.execute("INSERT INTO lap_hashes (sha256, lap_id) VALUES (?, ?)",
+                           (sha256, lap_id))
         return self.get_lap(lap_id)
+
+    def lap_by_content(self, sha256: str) -> LapRow | None:
+        """The stored lap whose file has this SHA-256, if any."""
+        rows = self._all(LapRow, "SELECT l.* FROM laps l JOIN lap_hashes h ON h.lap_id = l.id"
+                                 " WHERE h.sha256 = ?", (sha256,))
+        return rows[0] if rows else None
+
+    def delete_lap(self, lap_id: str) -> None:
+        """Delete a lap and its file; :class:`ConflictError` while a queued or running
+        session or batch uses it (finished ones keep its id as their provenance)."""
+        row = self.get_lap(lap_id)
+        with self.write("laps") as db:
+            used = db.execute(
+                f"SELECT COUNT(*) FROM sessions WHERE lap_id = ? AND status IN ({_ACTIVE})",
+                (lap_id,)).fetchone()[0]
+            used += db.execute(
+                f"SELECT COUNT(*) FROM batches WHERE status IN ({_ACTIVE})"
+                " AND lap_ids LIKE ?", (f'%"{lap_id}"%',)).fetchone()[0]
+            if used:
+                raise ConflictError(
+                    f"lap {lap_id} is used by {used} queued or running session(s) or batch(es)")
+            db.execute("DELETE FROM lap_hashes WHERE lap_id = ?", (lap_id,))
+            db.execute("DELETE FROM laps WHERE id = ?", (lap_id,))
+        self.lap_file(lap_id, row.format).unlink(missing_ok=True)
+
+    def delete_session(self, session_id: str) -> None:
+        """Delete a session and its files; :class:`ConflictError` while it is queued or
+        running."""
+        self.get_session(session_id)
+        with self.write("sessions") as db:
+            gone = db.execute(
+                f"DELETE FROM sessions WHERE id = ? AND status NOT IN ({_ACTIVE})",
+                (session_id,)).rowcount
+        if not gone:
+            raise ConflictError(
+                f"session {session_id} is {self.get_session(session_id).status}:"
+                " stop it or let it end first")
+        shutil.rmtree(self._item("session", session_id), ignore_errors=True)
 
     def get_lap(self, lap_id: str) -> LapRow:
         """The lap's row; :class:`NotFoundError` if there is none."""

@@ -1,4 +1,4 @@
-"""``/laps``: upload a lever reference (MCAP or CSV), list, show.
+"""``/laps``: upload a lever reference (MCAP or CSV), list, show, delete.
 
 An upload is copied to ``tmp/``, read and checked in a worker process
 (:func:`bbw.sessions.io.lever.read_lever`: CRCs, truncation, samples), and only then moved to
@@ -8,20 +8,21 @@ size limit, 422 with the reason for a corrupt, truncated or invalid file.
 
 from __future__ import annotations
 
+import hashlib
 import os
 import re
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Annotated, BinaryIO
 
-from fastapi import APIRouter, File, UploadFile
+from fastapi import APIRouter, File, Response, UploadFile
 from starlette.concurrency import run_in_threadpool
 
 from bbw.server.deps import State
 from bbw.server.errors import InvalidInputError, PayloadTooLargeError
 from bbw.server.records import LapRow
 from bbw.server.schemas import LapPublic, Limit, Offset, error_responses
-from bbw.server.store import new_id
+from bbw.server.store import check_id, new_id
 from bbw.server.worker import LapRejected
 
 __all__ = ["lap_public", "router"]
@@ -43,26 +44,31 @@ def _display_name(name: str | None) -> str:
     return (base or "upload")[:200]
 
 
-def _copy(source: BinaryIO, dest: Path, limit: int) -> int:
-    """Copy at most ``limit`` bytes; :class:`PayloadTooLargeError` past it."""
+def _copy(source: BinaryIO, dest: Path, limit: int) -> tuple[int, str]:
+    """Copy at most ``limit`` bytes; the size and the SHA-256 of the content;
+    :class:`PayloadTooLargeError` past the limit."""
     size = 0
+    digest = hashlib.sha256()
     source.seek(0)
     with open(dest, "wb") as out:
         while chunk := source.read(_COPY_CHUNK):
             size += len(chunk)
+            digest.update(chunk)
             if size > limit:
                 raise PayloadTooLargeError(
                     f"the file is larger than the upload limit of {limit / 2**20:g} MiB"
                 " (BBW_MAX_UPLOAD_MB)"
                 )
             out.write(chunk)
-    return size
+    return size, digest.hexdigest()
 
 
 @router.post("", status_code=201, response_model=LapPublic, summary="Upload a lap",
-             responses=error_responses(401, 413))
+             responses={200: {"model": LapPublic, "description": "the same content was"
+                              " already stored: that lap"}, **error_responses(401, 413)})
 async def upload_lap(
     state: State,
+    response: Response,
     file: Annotated[UploadFile, File(description="lever reference: MCAP (docs/design.md "
                                                  "§4.3) or CSV with header t_s,p_ref_bar")],
 ) -> LapPublic:
@@ -70,7 +76,8 @@ async def upload_lap(
 
     The format is told by the content (MCAP magic bytes), not the file name. 413 if it
     is over ``BBW_MAX_UPLOAD_MB``; 422 with the reason if it is corrupt, truncated or not
-    a valid lever reference.
+    a valid lever reference. A file whose content is already stored is not stored
+    again: the answer is the existing lap, with 200 instead of 201.
     """
     limit = state.settings.max_upload_bytes
     if file.size is not None and file.size > limit:
@@ -81,7 +88,11 @@ async def upload_lap(
     tmp = state.store.tmp_path(".upload")
     dest: Path | None = None
     try:
-        size = await run_in_threadpool(_copy, file.file, tmp, limit)
+        size, sha256 = await run_in_threadpool(_copy, file.file, tmp, limit)
+        existing = await run_in_threadpool(state.store.lap_by_content, sha256)
+        if existing is not None:
+            response.status_code = 200
+            return lap_public(existing)
         info = await state.engine.inspect_lap(str(tmp))
         if isinstance(info, LapRejected):
             kind = "truncated_file" if info.truncated else "invalid_lap_file"
@@ -92,10 +103,14 @@ async def upload_lap(
         os.replace(tmp, dest)
         row = await run_in_threadpool(
             lambda: state.store.create_lap(
-                lap_id, info, filename=_display_name(file.filename), size_bytes=size
+                lap_id, info, filename=_display_name(file.filename), size_bytes=size,
+                sha256=sha256,
             )
         )
-        dest = None  # recorded: keep it
+        if row.id != lap_id:  # the same content was stored meanwhile: that one wins
+            response.status_code = 200
+        else:
+            dest = None  # recorded: keep it
     finally:
         tmp.unlink(missing_ok=True)
         if dest is not None:
@@ -119,3 +134,13 @@ async def list_laps(
 async def get_lap(lap_id: str, state: State) -> LapPublic:
     """One uploaded lap."""
     return lap_public(state.store.get_lap(lap_id))
+
+
+@router.delete("/{lap_id}", status_code=204, summary="Delete a lap",
+               responses=error_responses(401, 404, 409))
+async def delete_lap(lap_id: str, state: State) -> Response:
+    """Delete an uploaded lap and its file; 409 while a queued or running session or
+    batch uses it. Finished sessions and batches keep its id."""
+    check_id("lap", lap_id)
+    await run_in_threadpool(state.store.delete_lap, lap_id)
+    return Response(status_code=204)

@@ -1,4 +1,5 @@
-"""``/sessions``: submit, list, show, download, change parameters live, stop, resubmit.
+"""``/sessions``: submit, list, show, download, change parameters live, stop, resubmit,
+delete.
 
 A session is ``queued`` until a worker (or its live process) takes it, ``running``, then
 ``done`` or ``failed``; a session that a previous server process left queued or running
@@ -18,7 +19,13 @@ from starlette.concurrency import run_in_threadpool
 
 from bbw.server.deps import AppState, State
 from bbw.server.errors import ConflictError, InvalidInputError, NotFoundError
-from bbw.server.records import RESUBMITTABLE_STATUSES, SessionFile, SessionRow, Status
+from bbw.server.records import (
+    ACTIVE_STATUSES,
+    RESUBMITTABLE_STATUSES,
+    SessionFile,
+    SessionRow,
+    Status,
+)
 from bbw.server.routes.meta import checked_overrides
 from bbw.server.schemas import (
     Limit,
@@ -30,6 +37,7 @@ from bbw.server.schemas import (
     SessionSummary,
     error_responses,
     file_response,
+    not_live_settable,
     overrides_of,
 )
 from bbw.server.store import check_id
@@ -62,6 +70,16 @@ def session_public(
     sid = row.id
     progress = row.progress_t_s
     handle = state.engine.live_session(sid)
+    duration_s = row.duration_s
+    events, changes = row.events, row.parameter_changes
+    if row.status in ACTIVE_STATUSES:  # known so far, not null (issue 13)
+        events, changes = [], []
+        if handle is not None:
+            changes = list(handle.parameter_changes)
+            duration_s = duration_s if handle.duration_s is None else handle.duration_s
+        if duration_s is None and row.lap_id is not None:
+            lap = state.store.find_laps([row.lap_id]).get(row.lap_id)
+            duration_s = None if lap is None else lap.duration_s
     if handle is not None and row.status == Status.RUNNING:
         progress = max(progress or 0.0, handle.t_s)
     viewer = state.viewer
@@ -73,7 +91,7 @@ def session_public(
         "lap_id": row.lap_id, "live": row.live, "set": row.request_set,
         "overrides": row.overrides, "created_at": _time(row.created_at),
         "started_at": _time(row.started_at), "finished_at": _time(row.finished_at),
-        "progress_t_s": progress, "duration_s": row.duration_s, "kpis": row.kpis,
+        "progress_t_s": progress, "duration_s": duration_s, "kpis": row.kpis,
         "error": row.error, "stopped": row.stopped, "attempts": row.attempts,
         "viewer": row.viewer,
         "viewer_url": viewer.web_url() if viewer is not None and (streamed or live_now)
@@ -84,7 +102,7 @@ def session_public(
     }
     if not detail:
         return SessionSummary(**fields)
-    return SessionPublic(**fields, events=row.events, parameter_changes=row.parameter_changes)
+    return SessionPublic(**fields, events=events, parameter_changes=changes)
 
 
 @router.post("", status_code=202, response_model=SessionPublic, summary="Submit a session",
@@ -196,6 +214,11 @@ async def patch_session_parameters(
     check_id("session", session_id)
     row = state.store.get_session(session_id)
     overrides = overrides_of(body.set)
+    for name, value in overrides.items():
+        why = not_live_settable(name)
+        if why is not None:
+            raise InvalidInputError(("body", "set", name), f"cannot change while the session"
+                                    f" runs: {why}", value=value, kind="not_live_settable")
     checked_overrides({**row.overrides, **overrides}, max_laps=state.settings.max_session_laps)
     return await state.engine.set_live_parameters(session_id, overrides)
 
@@ -224,3 +247,12 @@ async def resubmit_session(session_id: str, request: Request, state: State) -> A
     row = await run_in_threadpool(state.store.requeue_session, session_id)
     state.engine.submit_session(row)
     return session_public(row, state, str(request.base_url))
+
+
+@router.delete("/{session_id}", status_code=204, summary="Delete a session",
+               responses=error_responses(401, 404, 409))
+async def delete_session(session_id: str, state: State) -> Response:
+    """Delete a finished session and its files; 409 while it is queued or running."""
+    check_id("session", session_id)
+    await run_in_threadpool(state.store.delete_session, session_id)
+    return Response(status_code=204)
