@@ -13,6 +13,7 @@ file download its media type with :func:`file_response`.
 
 from __future__ import annotations
 
+import math
 from datetime import datetime
 from enum import StrEnum
 from typing import TYPE_CHECKING, Annotated, Any, Literal
@@ -33,10 +34,12 @@ from bbw.core.params import describe
 from bbw.server.db import ID_REGEX
 from bbw.server.errors import InvalidInputError
 from bbw.server.records import Status
+from bbw.sessions.io.telemetry_mcap import FLOAT_FORMAT
 from bbw.sessions.scenarios import SCENARIOS
 
 __all__ = [
     "MAX_OFFSET",
+    "NOT_LIVE_SETTABLE",
     "BatchCreate",
     "BatchPublic",
     "BatchReportPublic",
@@ -73,6 +76,8 @@ __all__ = [
     "file_response",
     "overrides_of",
     "parameter_kind",
+    "not_live_settable",
+    "rounded",
 ]
 
 Id = Annotated[str, Field(pattern=ID_REGEX, description="an id given by this service")]
@@ -249,6 +254,19 @@ NOT_LIVE_SETTABLE: dict[str, str] = {
     "scenario.": "the scenario's lever reference (track, laps, seed) is built when the run"
                  " starts",
 }
+
+
+def rounded(value: Any) -> Any:
+    """``value`` with every float written as the telemetry files write it
+    (:data:`~bbw.sessions.io.telemetry_mcap.FLOAT_FORMAT`, 12 significant digits): 0.205,
+    not 0.20500000000000002. Dicts and lists are rounded inside; the rest is kept."""
+    if isinstance(value, float):
+        return float(FLOAT_FORMAT % value) if math.isfinite(value) else value
+    if isinstance(value, dict):
+        return {k: rounded(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [rounded(v) for v in value]
+    return value
 
 
 def not_live_settable(name: str) -> str | None:

@@ -21,7 +21,7 @@ from starlette.concurrency import run_in_threadpool
 from bbw.server.deps import State
 from bbw.server.errors import InvalidInputError, PayloadTooLargeError
 from bbw.server.records import LapRow
-from bbw.server.schemas import LapPublic, Limit, Offset, error_responses
+from bbw.server.schemas import LapPublic, Limit, Offset, error_responses, rounded
 from bbw.server.store import check_id, new_id
 from bbw.server.worker import LapRejected
 
@@ -34,7 +34,8 @@ _COPY_CHUNK = 1024 * 1024
 
 def lap_public(row: LapRow) -> LapPublic:
     """The API view of a lap row."""
-    return LapPublic(**{**vars(row), "created_at": datetime.fromtimestamp(row.created_at, UTC)})
+    return LapPublic(**{**rounded(vars(row)),
+                        "created_at": datetime.fromtimestamp(row.created_at, UTC)})
 
 
 def _display_name(name: str | None) -> str:

@@ -39,6 +39,7 @@ from bbw.server.schemas import (
     file_response,
     not_live_settable,
     overrides_of,
+    rounded,
 )
 from bbw.server.store import check_id
 from bbw.sessions.runner import ParameterChange
@@ -100,9 +101,10 @@ def session_public(
         if viewer is not None and row.status == Status.DONE else None,
         "links": {name.link: f"/sessions/{sid}/{name}" for name in SessionFile},
     }
+    fields = rounded(fields)
     if not detail:
         return SessionSummary(**fields)
-    return SessionPublic(**fields, events=events, parameter_changes=changes)
+    return SessionPublic(**fields, events=rounded(events), parameter_changes=rounded(changes))
 
 
 @router.post("", status_code=202, response_model=SessionPublic, summary="Submit a session",
