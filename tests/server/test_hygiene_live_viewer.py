@@ -5,8 +5,9 @@ the two cores. The viewer is frozen (SIGSTOP: its gRPC server reads nothing, so 
 stream backs up) for 20 s, thawed, then killed and restarted by the supervisor. All the
 while the simulated time must follow the wall clock within 5 % (the live process never
 waits on the viewer: :mod:`bbw.server.viewer_feed`), and the session reports how much of
-its stream it dropped. Before the feed, the same session fell 1-2 s behind within 5 s
-of load alone, viewer not even frozen.
+its stream it dropped. Before the feed, the same session fell 1-2 s behind within 5 s of
+load alone, viewer not even frozen. And a viewer that a SIGKILLed server left running is
+stopped by the next server on the same data folder (``viewer.pid``).
 """
 
 from __future__ import annotations
@@ -18,8 +19,10 @@ import subprocess
 import sys
 import time
 from collections.abc import Callable, Iterator
+from pathlib import Path
 
 import httpx
+import psutil
 import pytest
 from server_harness import ServerProcess, wait_session, wait_until
 
@@ -92,3 +95,25 @@ def test_live_pace_holds_while_the_viewer_is_frozen_and_restarted(
     assert report["sent_chunks"] > 0  # it streamed before the freeze
     assert report["dropped_chunks"] > 0  # 20 s frozen is more than the pipe holds (~4 s)
     assert 0.0 < report["dropped_s"] <= done["duration_s"]
+
+
+def test_a_viewer_left_by_a_killed_server_is_stopped_at_the_next_start(
+    make_server: Callable[..., ServerProcess], tmp_path: Path
+) -> None:
+    data_dir = tmp_path / "data"
+    data_dir.mkdir()
+    first = make_server(data_dir, viewer=True)
+    with first.client() as client:
+        old_pid = client.get("/health").json()["viewer"]["pid"]
+    first.kill()  # SIGKILL: no shutdown, the viewer (a session of its own) stays
+    assert psutil.pid_exists(old_pid)
+    second = make_server(data_dir, viewer=True)
+    try:
+        gone = wait_until(lambda: {"alive": psutil.pid_exists(old_pid) and
+                                   psutil.Process(old_pid).status() != psutil.STATUS_ZOMBIE},
+                          lambda s: not s["alive"], timeout_s=10)
+        assert not gone["alive"]
+        with second.client() as client:
+            assert client.get("/health").json()["viewer"]["pid"] != old_pid
+    finally:
+        second.stop()

@@ -59,7 +59,8 @@ def test_viewer_is_supervised_streamed_to_and_stopped(
         session = client.post("/sessions", json={"scenario": "step", "live": True}).json()
         done = wait_session(client, session["id"], timeout_s=60)
         assert done["status"] == "done", done["error"]
-        assert done["viewer"]["streamed"] is True and done["viewer"]["error"] is None, done["viewer"]
+        report = done["viewer"]
+        assert report["streamed"] is True and report["error"] is None, report
         assert done["viewer"]["dropped_chunks"] == 0  # nothing held the viewer back
         assert done["viewer_url"] == viewer["url"]
         rrd_url = f"{server.base_url}/sessions/{session['id']}/recording.rrd"
