@@ -62,6 +62,10 @@ CREATE TABLE IF NOT EXISTS batch_runs (
 CREATE TABLE IF NOT EXISTS lap_hashes (
     sha256 TEXT PRIMARY KEY, lap_id TEXT NOT NULL REFERENCES laps (id)
 );
+CREATE TABLE IF NOT EXISTS session_labels (
+    session_id TEXT PRIMARY KEY, name TEXT,
+    tags TEXT NOT NULL DEFAULT '[]', notes TEXT
+);
 CREATE TABLE IF NOT EXISTS parameter_defaults (name TEXT PRIMARY KEY, value TEXT NOT NULL);
 """
 

@@ -217,11 +217,13 @@ def live_main(conn: Connection, spec: LiveSpec) -> None:
         return  # the server is gone: nobody to report to
     try:
         result = run.finish()
+        if feed is not None:
+            feed.end(result.events)  # the sender flushes while the files are written
         write_session_files(result, Path(spec.out_dir), session_id=spec.session_id)
     except EXPECTED_ERRORS as exc:
         child.send(Failed(one_line(exc)))
         return
-    viewer = None if feed is None else feed.close(result.events)
+    viewer = None if feed is None else feed.close()
     child.send(Finished(outcome_of(result, viewer=viewer, stopped=child.stopped)))
 
 
@@ -392,8 +394,9 @@ class LiveSession:
                                     value=answer.value, kind="parameter_error")
         return answer.records
 
-    async def stop(self, *, timeout_s: float = 30.0) -> Status:
-        """End the run cleanly (files written); returns the final status."""
+    async def stop(self, *, timeout_s: float = 60.0) -> Status:
+        """End the run cleanly (files written, fsynced: slow on a busy disk, and the
+        viewer's sender given up to 15 s); returns the final status."""
         if not self.finished.done():
             with self._lock:
                 if not self._closed:

@@ -30,6 +30,7 @@ __all__ = [
     "SessionOutcome",
     "SessionRow",
     "Status",
+    "SessionLabels",
     "ViewerReport",
     "sql_list",
 ]
@@ -166,6 +167,15 @@ class SessionRow(_Row):
     stopped: bool = False
     viewer: ViewerReport | None = None
     attempts: int = 1
+
+
+@dataclass(frozen=True)
+class SessionLabels:
+    """What the user calls a session (the ``session_labels`` table)."""
+
+    name: str | None = None
+    tags: tuple[str, ...] = ()
+    notes: str | None = None
 
 
 @dataclass(frozen=True)

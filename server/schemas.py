@@ -65,6 +65,7 @@ __all__ = [
     "ParametersUpdate",
     "ScenarioPublic",
     "SessionCreate",
+    "SessionLabelsPatch",
     "SessionLinks",
     "SessionPublic",
     "SessionSummary",
@@ -205,10 +206,30 @@ def check_grid(grid: dict[str, list[Any]]) -> None:
 # --------------------------------------------------------------------------- requests
 
 
+SessionName = Annotated[str, Field(min_length=1, max_length=200)]
+SessionTag = Annotated[str, Field(min_length=1, max_length=50)]
+SessionTags = Annotated[list[SessionTag], Field(max_length=20)]
+SessionNotes = Annotated[str, Field(max_length=10_000)]
+
+
+class SessionLabelsPatch(BaseModel):
+    """PATCH /sessions/{id}: what to change of its name, tags and notes (null clears)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    name: SessionName | None = Field(None, description="a name for the session")
+    tags: SessionTags | None = Field(None, description="tags (replace the old ones)")
+    notes: SessionNotes | None = Field(None, description="free text")
+
+
 class SessionCreate(BaseModel):
     """A session to run: a built-in scenario or an uploaded lap."""
 
     model_config = ConfigDict(extra="forbid")
+
+    name: SessionName | None = Field(None, description="a name for the session")
+    tags: SessionTags = Field(default_factory=list, description="tags, at most 20")
+    notes: SessionNotes | None = Field(None, description="free text")
 
     scenario: Literal[tuple(SCENARIOS)] | None = Field(  # type: ignore[valid-type]  # names known at import, not to mypy
         None, description="built-in scenario (GET /scenarios); give this or lap_id"
@@ -434,6 +455,9 @@ class SessionSummary(BaseModel):
     """A session in a list."""
 
     id: str
+    name: str | None = Field(description="the name it was given, if any")
+    tags: list[str] = Field(description="its tags")
+    notes: str | None = Field(description="its notes")
     status: Status
     scenario: str | None = Field(description="scenario name, or null for a lap")
     lap_id: str | None

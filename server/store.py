@@ -51,6 +51,7 @@ from bbw.server.records import (
     LapRow,
     RunResult,
     SessionFile,
+    SessionLabels,
     SessionOutcome,
     SessionRow,
     Status,
@@ -381,6 +382,30 @@ class Store:
             db.execute("DELETE FROM laps WHERE id = ?", (lap_id,))
         self.lap_file(lap_id, row.format).unlink(missing_ok=True)
 
+    def set_session_labels(self, session_id: str, labels: SessionLabels) -> SessionLabels:
+        """Store the name, tags and notes of a session (replacing them); returns them."""
+        self.get_session(session_id)
+        with self.write("sessions") as db:
+            db.execute(
+                "INSERT INTO session_labels (session_id, name, tags, notes) VALUES (?,?,?,?)"
+                " ON CONFLICT (session_id) DO UPDATE SET name = excluded.name,"
+                " tags = excluded.tags, notes = excluded.notes",
+                (session_id, labels.name, dumps(list(labels.tags)), labels.notes),
+            )
+        return labels
+
+    def session_labels(self, session_ids: Sequence[str]) -> dict[str, SessionLabels]:
+        """The labels of those of ``session_ids`` that have any."""
+        ids = [i for i in session_ids if is_id(i)]
+        if not ids:
+            return {}
+        marks = ",".join("?" * len(ids))
+        rows = self._db().execute(
+            f"SELECT session_id, name, tags, notes FROM session_labels"
+            f" WHERE session_id IN ({marks})", ids).fetchall()
+        return {r[0]: SessionLabels(name=r[1], tags=tuple(json.loads(r[2])), notes=r[3])
+                for r in rows}
+
     def delete_session(self, session_id: str) -> None:
         """Delete a session and its files; :class:`ConflictError` while it is queued or
         running."""
@@ -389,6 +414,8 @@ class Store:
             gone = db.execute(
                 f"DELETE FROM sessions WHERE id = ? AND status NOT IN ({_ACTIVE})",
                 (session_id,)).rowcount
+            if gone:
+                db.execute("DELETE FROM session_labels WHERE session_id = ?", (session_id,))
         if not gone:
             raise ConflictError(
                 f"session {session_id} is {self.get_session(session_id).status}:"

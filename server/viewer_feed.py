@@ -104,6 +104,8 @@ class ViewerFeed:
         self.dropped_chunks = 0
         self.dropped_s = 0.0
         self._pending = b""
+        self._end_sent = False
+        self._events: list[BrakingEvent] = []
         self._error: str | None = None
         self._proc: subprocess.Popen[bytes] | None
         try:
@@ -163,17 +165,22 @@ class ViewerFeed:
         """Send a ``/events`` text entry (a parameter change), or drop it."""
         self._offer(_Mark(t_s, text))
 
-    def close(self, events: list[BrakingEvent], *, timeout_s: float = 15.0) -> ViewerReport:
-        """Send the braking events, let the sender flush, and report.
+    def end(self, events: list[BrakingEvent]) -> None:
+        """Offer the end of the stream (the braking events) without waiting: the sender
+        flushes while the caller writes the files; :meth:`close` finishes."""
+        self._events = events
+        self._end_sent = self._offer(_End(events))
 
-        Called once the run is over; waits at most ``timeout_s`` in all (half of it for
-        the sender to take the end of the stream), then stops the sender.
+    def close(self, *, timeout_s: float = 15.0) -> ViewerReport:
+        """Finish sending the end of the stream (:meth:`end`), let the sender flush, and
+        report; waits at most ``timeout_s`` in all (half of it for the sender to take
+        the end), then stops the sender.
         """
         deadline = time.monotonic() + timeout_s
-        sent = False
+        sent = self._end_sent
         while self._proc is not None and time.monotonic() < deadline - timeout_s / 2:
             if not self._pending and not sent:
-                sent = self._offer(_End(events))
+                sent = self._offer(_End(self._events))
             if not self._pending and sent:
                 break
             with contextlib.suppress(OSError, ValueError):

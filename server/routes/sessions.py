@@ -23,6 +23,7 @@ from bbw.server.records import (
     ACTIVE_STATUSES,
     RESUBMITTABLE_STATUSES,
     SessionFile,
+    SessionLabels,
     SessionRow,
     Status,
 )
@@ -33,6 +34,7 @@ from bbw.server.schemas import (
     Offset,
     ParameterChangePublic,
     SessionCreate,
+    SessionLabelsPatch,
     SessionPublic,
     SessionSummary,
     error_responses,
@@ -65,10 +67,14 @@ def _time(value: float | None) -> datetime | None:
 
 
 def session_public(
-    row: SessionRow, state: AppState, base_url: str, *, detail: bool = True
+    row: SessionRow, state: AppState, base_url: str, *, detail: bool = True,
+    labels: SessionLabels | None = None,
 ) -> SessionPublic | SessionSummary:
-    """The API view of a session row (with live progress and viewer links)."""
+    """The API view of a session row (with live progress and viewer links); ``labels``
+    are looked up when not given."""
     sid = row.id
+    if labels is None:
+        labels = state.store.session_labels([sid]).get(sid, SessionLabels())
     progress = row.progress_t_s
     handle = state.engine.live_session(sid)
     duration_s = row.duration_s
@@ -88,7 +94,8 @@ def session_public(
     live_now = handle is not None and handle.viewer
     recording = f"{base_url}sessions/{sid}/{SessionFile.RECORDING_RRD}"
     fields: dict[str, Any] = {
-        "id": sid, "status": row.status, "scenario": row.scenario,
+        "id": sid, "name": labels.name, "tags": list(labels.tags), "notes": labels.notes,
+        "status": row.status, "scenario": row.scenario,
         "lap_id": row.lap_id, "live": row.live, "set": row.request_set,
         "overrides": row.overrides, "created_at": _time(row.created_at),
         "started_at": _time(row.started_at), "finished_at": _time(row.finished_at),
@@ -126,14 +133,20 @@ async def create_session(body: SessionCreate, request: Request, state: State) ->
                                 value=body.lap_id)
     if body.live:
         state.engine.check_live_capacity()
-    row = await run_in_threadpool(
-        lambda: state.store.create_session(
+    labels = SessionLabels(name=body.name, tags=tuple(body.tags), notes=body.notes)
+
+    def create() -> SessionRow:
+        row = state.store.create_session(
             scenario=body.scenario, lap_id=body.lap_id, live=body.live,
             request_set=request_set, overrides=overrides,
         )
-    )
+        if labels != SessionLabels():
+            state.store.set_session_labels(row.id, labels)
+        return row
+
+    row = await run_in_threadpool(create)
     state.engine.submit_session(row)
-    return session_public(row, state, str(request.base_url))
+    return session_public(row, state, str(request.base_url), labels=labels)
 
 
 @router.get("", response_model=list[SessionSummary], summary="List sessions")
@@ -150,7 +163,9 @@ async def list_sessions(
 
     def render() -> bytes:
         rows = state.store.list_sessions(status=status, limit=limit, offset=offset)
-        items = [session_public(r, state, base, detail=False) for r in rows]
+        labels = state.store.session_labels([r.id for r in rows])
+        items = [session_public(r, state, base, detail=False,
+                                labels=labels.get(r.id, SessionLabels())) for r in rows]
         return _SUMMARIES.dump_json(items)
 
     body = state.cache.get(("sessions", status, limit, offset, base), render, extra=viewer_up)
@@ -249,6 +264,31 @@ async def resubmit_session(session_id: str, request: Request, state: State) -> A
     row = await run_in_threadpool(state.store.requeue_session, session_id)
     state.engine.submit_session(row)
     return session_public(row, state, str(request.base_url))
+
+
+@router.patch("/{session_id}", response_model=SessionPublic,
+              summary="Name, tag or annotate a session",
+              responses=error_responses(401, 404, 413))
+async def patch_session(
+    session_id: str, body: SessionLabelsPatch, request: Request, state: State
+) -> Any:
+    """Change the name, tags or notes of a session (in any status): the fields given
+    replace the old ones, ``null`` clears one, the others are kept."""
+    check_id("session", session_id)
+    given = body.model_fields_set
+
+    def update() -> SessionLabels:
+        old = state.store.session_labels([session_id]).get(session_id, SessionLabels())
+        new = SessionLabels(
+            name=body.name if "name" in given else old.name,
+            tags=tuple(body.tags or ()) if "tags" in given else old.tags,
+            notes=body.notes if "notes" in given else old.notes,
+        )
+        return state.store.set_session_labels(session_id, new)
+
+    labels = await run_in_threadpool(update)
+    return session_public(state.store.get_session(session_id), state, str(request.base_url),
+                          labels=labels)
 
 
 @router.delete("/{session_id}", status_code=204, summary="Delete a session",

@@ -117,3 +117,23 @@ def test_docs_are_served_from_the_installed_swagger_ui(client: httpx.Client) -> 
     for path in scripts:  # nothing from a CDN: the page works offline
         asset = client.get(path)
         assert asset.status_code == 200 and len(asset.content) > 10_000
+
+
+def test_sessions_carry_a_name_tags_and_notes(client: httpx.Client) -> None:
+    created = client.post("/sessions", json={
+        "scenario": "step", "name": "baseline", "tags": ["valle", "wet"], "notes": "rain",
+    })
+    assert created.status_code == 202, created.text
+    sid = created.json()["id"]
+    assert (created.json()["name"], created.json()["tags"]) == ("baseline", ["valle", "wet"])
+    wait_session(client, sid)
+    patched = client.patch(f"/sessions/{sid}", json={"name": "baseline 2", "notes": None})
+    assert patched.status_code == 200, patched.text
+    shown = client.get(f"/sessions/{sid}").json()
+    assert (shown["name"], shown["tags"], shown["notes"]) == ("baseline 2", ["valle", "wet"],
+                                                              None)
+    listed = {s["id"]: s for s in client.get("/sessions", params={"limit": 1000}).json()}
+    assert listed[sid]["name"] == "baseline 2"
+    too_many = client.patch(f"/sessions/{sid}", json={"tags": [f"t{k}" for k in range(21)]})
+    assert too_many.status_code == 422 and "tags" in too_many.json()["message"]
+    assert client.patch(f"/sessions/{sid}", json={"colour": "red"}).status_code == 422
