@@ -13,7 +13,7 @@ import json
 import sqlite3
 from dataclasses import dataclass
 from enum import StrEnum
-from typing import Any, Self, TypedDict
+from typing import Any, NotRequired, Self, TypedDict
 
 from bbw.sessions.runner import ParameterChange
 
@@ -30,6 +30,7 @@ __all__ = [
     "SessionOutcome",
     "SessionRow",
     "Status",
+    "SessionLabels",
     "ViewerReport",
     "sql_list",
 ]
@@ -82,10 +83,21 @@ class RunResult(TypedDict):
 
 
 class ViewerReport(TypedDict):
-    """Whether a session reached the Rerun viewer (the ``viewer`` column)."""
+    """Whether a session reached the Rerun viewer (the ``viewer`` column).
+
+    A live session also says how much of its stream went out (``sent_chunks``) and how
+    much was dropped because the viewer fell behind or was away (``dropped_chunks``,
+    covering ``dropped_s`` of simulated time) and how often the stream was opened again
+    after the viewer came back (``reconnects``); a whole run sends all at once and leaves
+    them out.
+    """
 
     streamed: bool
     error: str | None
+    sent_chunks: NotRequired[int]
+    dropped_chunks: NotRequired[int]
+    dropped_s: NotRequired[float]
+    reconnects: NotRequired[int]
 
 
 _JSON_FIELDS = frozenset({
@@ -155,6 +167,15 @@ class SessionRow(_Row):
     stopped: bool = False
     viewer: ViewerReport | None = None
     attempts: int = 1
+
+
+@dataclass(frozen=True)
+class SessionLabels:
+    """What the user calls a session (the ``session_labels`` table)."""
+
+    name: str | None = None
+    tags: tuple[str, ...] = ()
+    notes: str | None = None
 
 
 @dataclass(frozen=True)

@@ -13,6 +13,7 @@ file download its media type with :func:`file_response`.
 
 from __future__ import annotations
 
+import math
 from datetime import datetime
 from enum import StrEnum
 from typing import TYPE_CHECKING, Annotated, Any, Literal
@@ -33,10 +34,12 @@ from bbw.core.params import describe
 from bbw.server.db import ID_REGEX
 from bbw.server.errors import InvalidInputError
 from bbw.server.records import Status
+from bbw.sessions.io.telemetry_mcap import FLOAT_FORMAT
 from bbw.sessions.scenarios import SCENARIOS
 
 __all__ = [
     "MAX_OFFSET",
+    "NOT_LIVE_SETTABLE",
     "BatchCreate",
     "BatchPublic",
     "BatchReportPublic",
@@ -62,6 +65,7 @@ __all__ = [
     "ParametersUpdate",
     "ScenarioPublic",
     "SessionCreate",
+    "SessionLabelsPatch",
     "SessionLinks",
     "SessionPublic",
     "STRICT_BODY",
@@ -74,6 +78,8 @@ __all__ = [
     "file_response",
     "overrides_of",
     "parameter_kind",
+    "not_live_settable",
+    "rounded",
 ]
 
 #: The config of every request body: unknown fields refused, and strict types (``"3"`` is
@@ -204,10 +210,30 @@ def check_grid(grid: dict[str, list[Any]]) -> None:
 # --------------------------------------------------------------------------- requests
 
 
+SessionName = Annotated[str, Field(min_length=1, max_length=200)]
+SessionTag = Annotated[str, Field(min_length=1, max_length=50)]
+SessionTags = Annotated[list[SessionTag], Field(max_length=20)]
+SessionNotes = Annotated[str, Field(max_length=10_000)]
+
+
+class SessionLabelsPatch(BaseModel):
+    """PATCH /sessions/{id}: what to change of its name, tags and notes (null clears)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    name: SessionName | None = Field(None, description="a name for the session")
+    tags: SessionTags | None = Field(None, description="tags (replace the old ones)")
+    notes: SessionNotes | None = Field(None, description="free text")
+
+
 class SessionCreate(BaseModel):
     """A session to run: a built-in scenario or an uploaded lap."""
 
     model_config = STRICT_BODY
+
+    name: SessionName | None = Field(None, description="a name for the session")
+    tags: SessionTags = Field(default_factory=list, description="tags, at most 20")
+    notes: SessionNotes | None = Field(None, description="free text")
 
     scenario: Literal[tuple(SCENARIOS)] | None = Field(  # type: ignore[valid-type]  # names known at import, not to mypy
         None, description="built-in scenario (GET /scenarios); give this or lap_id"
@@ -247,12 +273,40 @@ class ParametersPatch(BaseModel):
     )
 
 
+#: What a live session cannot change mid-run: dotted-name prefix -> why (the one table
+#: PATCH /sessions/{id}/parameters checks and the OpenAPI describes).
+NOT_LIVE_SETTABLE: dict[str, str] = {
+    "scenario.": "the scenario's lever reference (track, laps, seed) is built when the run"
+                 " starts",
+}
+
+
+def rounded(value: Any) -> Any:
+    """``value`` with every float written as the telemetry files write it
+    (:data:`~bbw.sessions.io.telemetry_mcap.FLOAT_FORMAT`, 12 significant digits): 0.205,
+    not 0.20500000000000002. Dicts and lists are rounded inside; the rest is kept."""
+    if isinstance(value, float):
+        return float(FLOAT_FORMAT % value) if math.isfinite(value) else value
+    if isinstance(value, dict):
+        return {k: rounded(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [rounded(v) for v in value]
+    return value
+
+
+def not_live_settable(name: str) -> str | None:
+    """Why parameter ``name`` cannot change in a running session, or None if it can."""
+    return next((why for prefix, why in NOT_LIVE_SETTABLE.items()
+                 if name.startswith(prefix)), None)
+
+
 class LiveParameterChange(BaseModel):
     """PATCH /sessions/{id}/parameters: applied at the live session's next tick."""
 
     model_config = STRICT_BODY
     set: ParameterSet = Field(
-        description="the parameters to change, at least one"
+        description="the parameters to change, at least one; not "
+        + ", ".join(f"{prefix}*" for prefix in NOT_LIVE_SETTABLE) + " (422)"
     )
 
     @model_validator(mode="after")
@@ -417,6 +471,9 @@ class SessionSummary(BaseModel):
     """A session in a list."""
 
     id: str
+    name: str | None = Field(description="the name it was given, if any")
+    tags: list[str] = Field(description="its tags")
+    notes: str | None = Field(description="its notes")
     status: Status
     scenario: str | None = Field(description="scenario name, or null for a lap")
     lap_id: str | None
@@ -432,7 +489,10 @@ class SessionSummary(BaseModel):
     error: str | None = Field(description="why it failed or was interrupted")
     stopped: bool = Field(description="a live session ended by POST /stop")
     attempts: int = Field(ge=1, description="1 + number of resubmits")
-    viewer: dict[str, Any] | None = Field(description="streaming to the viewer: streamed, error")
+    viewer: dict[str, Any] | None = Field(
+        description="streaming to the viewer: streamed, error; live sessions also"
+        " sent_chunks, dropped_chunks, dropped_s (simulated seconds not shown because"
+        " the viewer fell behind or was away) and reconnects")
     viewer_url: str | None = Field(description="web viewer on the live gRPC stream")
     recording_viewer_url: str | None = Field(description="web viewer on this recording.rrd")
     links: SessionLinks
@@ -441,8 +501,10 @@ class SessionSummary(BaseModel):
 class SessionPublic(SessionSummary):
     """A session with its events and parameter changes."""
 
-    events: list[BrakingEventPublic] | None
-    parameter_changes: list[ParameterChangePublic] | None
+    events: list[BrakingEventPublic] | None = Field(
+        description="braking events: [] until the run is done; null if it failed")
+    parameter_changes: list[ParameterChangePublic] | None = Field(
+        description="parameter changes so far (live sessions); null if it failed")
 
 
 class LapPublic(BaseModel):

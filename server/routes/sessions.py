@@ -1,4 +1,5 @@
-"""``/sessions``: submit, list, show, download, change parameters live, stop, resubmit.
+"""``/sessions``: submit, list, show, download, change parameters live, stop, resubmit,
+delete.
 
 A session is ``queued`` until a worker (or its live process) takes it, ``running``, then
 ``done`` or ``failed``; a session that a previous server process left queued or running
@@ -18,7 +19,14 @@ from starlette.concurrency import run_in_threadpool
 
 from bbw.server.deps import AppState, State
 from bbw.server.errors import ConflictError, InvalidInputError, NotFoundError
-from bbw.server.records import RESUBMITTABLE_STATUSES, SessionFile, SessionRow, Status
+from bbw.server.records import (
+    ACTIVE_STATUSES,
+    RESUBMITTABLE_STATUSES,
+    SessionFile,
+    SessionLabels,
+    SessionRow,
+    Status,
+)
 from bbw.server.routes.meta import checked_overrides
 from bbw.server.schemas import (
     Limit,
@@ -26,11 +34,14 @@ from bbw.server.schemas import (
     Offset,
     ParameterChangePublic,
     SessionCreate,
+    SessionLabelsPatch,
     SessionPublic,
     SessionSummary,
     error_responses,
     file_response,
+    not_live_settable,
     overrides_of,
+    rounded,
 )
 from bbw.server.store import check_id
 from bbw.sessions.runner import ParameterChange
@@ -56,12 +67,26 @@ def _time(value: float | None) -> datetime | None:
 
 
 def session_public(
-    row: SessionRow, state: AppState, base_url: str, *, detail: bool = True
+    row: SessionRow, state: AppState, base_url: str, *, detail: bool = True,
+    labels: SessionLabels | None = None,
 ) -> SessionPublic | SessionSummary:
-    """The API view of a session row (with live progress and viewer links)."""
+    """The API view of a session row (with live progress and viewer links); ``labels``
+    are looked up when not given."""
     sid = row.id
+    if labels is None:
+        labels = state.store.session_labels([sid]).get(sid, SessionLabels())
     progress = row.progress_t_s
     handle = state.engine.live_session(sid)
+    duration_s = row.duration_s
+    events, changes = row.events, row.parameter_changes
+    if row.status in ACTIVE_STATUSES:  # known so far, not null (issue 13)
+        events, changes = [], []
+        if handle is not None:
+            changes = list(handle.parameter_changes)
+            duration_s = duration_s if handle.duration_s is None else handle.duration_s
+        if duration_s is None and row.lap_id is not None:
+            lap = state.store.find_laps([row.lap_id]).get(row.lap_id)
+            duration_s = None if lap is None else lap.duration_s
     if handle is not None and row.status == Status.RUNNING:
         progress = max(progress or 0.0, handle.t_s)
     viewer = state.viewer
@@ -69,11 +94,12 @@ def session_public(
     live_now = handle is not None and handle.viewer
     recording = f"{base_url}sessions/{sid}/{SessionFile.RECORDING_RRD}"
     fields: dict[str, Any] = {
-        "id": sid, "status": row.status, "scenario": row.scenario,
+        "id": sid, "name": labels.name, "tags": list(labels.tags), "notes": labels.notes,
+        "status": row.status, "scenario": row.scenario,
         "lap_id": row.lap_id, "live": row.live, "set": row.request_set,
         "overrides": row.overrides, "created_at": _time(row.created_at),
         "started_at": _time(row.started_at), "finished_at": _time(row.finished_at),
-        "progress_t_s": progress, "duration_s": row.duration_s, "kpis": row.kpis,
+        "progress_t_s": progress, "duration_s": duration_s, "kpis": row.kpis,
         "error": row.error, "stopped": row.stopped, "attempts": row.attempts,
         "viewer": row.viewer,
         "viewer_url": viewer.web_url() if viewer is not None and (streamed or live_now)
@@ -82,9 +108,10 @@ def session_public(
         if viewer is not None and row.status == Status.DONE else None,
         "links": {name.link: f"/sessions/{sid}/{name}" for name in SessionFile},
     }
+    fields = rounded(fields)
     if not detail:
         return SessionSummary(**fields)
-    return SessionPublic(**fields, events=row.events, parameter_changes=row.parameter_changes)
+    return SessionPublic(**fields, events=rounded(events), parameter_changes=rounded(changes))
 
 
 @router.post("", status_code=202, response_model=SessionPublic, summary="Submit a session",
@@ -106,14 +133,20 @@ async def create_session(body: SessionCreate, request: Request, state: State) ->
                                 value=body.lap_id)
     if body.live:
         state.engine.check_live_capacity()
-    row = await run_in_threadpool(
-        lambda: state.store.create_session(
+    labels = SessionLabels(name=body.name, tags=tuple(body.tags), notes=body.notes)
+
+    def create() -> SessionRow:
+        row = state.store.create_session(
             scenario=body.scenario, lap_id=body.lap_id, live=body.live,
             request_set=request_set, overrides=overrides,
         )
-    )
+        if labels != SessionLabels():
+            state.store.set_session_labels(row.id, labels)
+        return row
+
+    row = await run_in_threadpool(create)
     state.engine.submit_session(row)
-    return session_public(row, state, str(request.base_url))
+    return session_public(row, state, str(request.base_url), labels=labels)
 
 
 @router.get("", response_model=list[SessionSummary], summary="List sessions")
@@ -130,7 +163,9 @@ async def list_sessions(
 
     def render() -> bytes:
         rows = state.store.list_sessions(status=status, limit=limit, offset=offset)
-        items = [session_public(r, state, base, detail=False) for r in rows]
+        labels = state.store.session_labels([r.id for r in rows])
+        items = [session_public(r, state, base, detail=False,
+                                labels=labels.get(r.id, SessionLabels())) for r in rows]
         return _SUMMARIES.dump_json(items)
 
     body = state.cache.get(("sessions", status, limit, offset, base), render, extra=viewer_up)
@@ -196,6 +231,11 @@ async def patch_session_parameters(
     check_id("session", session_id)
     row = state.store.get_session(session_id)
     overrides = overrides_of(body.set)
+    for name, value in overrides.items():
+        why = not_live_settable(name)
+        if why is not None:
+            raise InvalidInputError(("body", "set", name), f"cannot change while the session"
+                                    f" runs: {why}", value=value, kind="not_live_settable")
     checked_overrides({**row.overrides, **overrides}, max_laps=state.settings.max_session_laps)
     return await state.engine.set_live_parameters(session_id, overrides)
 
@@ -224,3 +264,37 @@ async def resubmit_session(session_id: str, request: Request, state: State) -> A
     row = await run_in_threadpool(state.store.requeue_session, session_id)
     state.engine.submit_session(row)
     return session_public(row, state, str(request.base_url))
+
+
+@router.patch("/{session_id}", response_model=SessionPublic,
+              summary="Name, tag or annotate a session",
+              responses=error_responses(401, 404, 413))
+async def patch_session(
+    session_id: str, body: SessionLabelsPatch, request: Request, state: State
+) -> Any:
+    """Change the name, tags or notes of a session (in any status): the fields given
+    replace the old ones, ``null`` clears one, the others are kept."""
+    check_id("session", session_id)
+    given = body.model_fields_set
+
+    def update() -> SessionLabels:
+        old = state.store.session_labels([session_id]).get(session_id, SessionLabels())
+        new = SessionLabels(
+            name=body.name if "name" in given else old.name,
+            tags=tuple(body.tags or ()) if "tags" in given else old.tags,
+            notes=body.notes if "notes" in given else old.notes,
+        )
+        return state.store.set_session_labels(session_id, new)
+
+    labels = await run_in_threadpool(update)
+    return session_public(state.store.get_session(session_id), state, str(request.base_url),
+                          labels=labels)
+
+
+@router.delete("/{session_id}", status_code=204, summary="Delete a session",
+               responses=error_responses(401, 404, 409))
+async def delete_session(session_id: str, state: State) -> Response:
+    """Delete a finished session and its files; 409 while it is queued or running."""
+    check_id("session", session_id)
+    await run_in_threadpool(state.store.delete_session, session_id)
+    return Response(status_code=204)
