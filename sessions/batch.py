@@ -31,6 +31,7 @@ from bbw.core.errors import CoreError
 from bbw.core.params import Params, flatten, with_overrides
 from bbw.core.simulation import PRESSURE_RATE_HZ
 from bbw.core.telemetry import BrakingEvent, Telemetry
+from bbw.sessions.corners import annotate_events, place_lap
 from bbw.sessions.errors import SessionsError, one_line
 from bbw.sessions.io.atomic import write_atomically
 from bbw.sessions.io.lever import read_lever, resample
@@ -112,6 +113,9 @@ class LapJob:
     scenario : str or None
         A built-in scenario (``bbw scenarios``) to run instead of a file; exactly one of
         ``path`` and ``scenario`` is given.
+    channels : dict
+        A channel map (bbw channel -> column): read the file as a logger's channel
+        table (:mod:`bbw.sessions.io.channel_table`); empty for a lever file.
 
     Raises
     ------
@@ -129,6 +133,7 @@ class LapJob:
     salvage: bool = False
     keep_telemetry: bool = False
     scenario: str | None = None
+    channels: Mapping[str, str] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if (self.path is None) == (self.scenario is None):
@@ -272,11 +277,12 @@ def _simulate(job: LapJob, overrides: dict[str, Any]) -> tuple[SessionResult, La
         result = run_scenario(job.scenario, overrides)
         return result, _document(result.as_json(), job.source)
     assert job.path is not None  # LapJob guarantees one of path and scenario
-    ref = read_lever(job.path, salvage=job.salvage)
+    ref = read_lever(job.path, salvage=job.salvage, channels=job.channels or None)
     _, p_ref_bar = resample(ref, PRESSURE_RATE_HZ)
     result = run_reference(p_ref_bar, source=ref.source, overrides=overrides)
     document = _document(result.as_json(), job.path)
     document["salvaged"] = ref.salvaged
+    annotate_events(document["events"], place_lap(ref))
     if ref.measured is not None:
         comparison = compare_measured(result.telemetry, result.events, ref.measured)
         for row, per_event in zip(document["events"], comparison["events"], strict=True):

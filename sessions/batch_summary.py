@@ -4,11 +4,13 @@ the failures (``bbw replay``, ``GET /batches/{id}``, ``bbw analyze robustness``)
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any, TypedDict
+from pathlib import Path
+from typing import Any, NotRequired, TypedDict
 
 import numpy as np
 
 from bbw.sessions.batch import LapOutcome, grid_label
+from bbw.sessions.corners import CornerTableJson, corner_table
 from bbw.sessions.io.json_safe import json_safe
 
 __all__ = [
@@ -50,6 +52,7 @@ class GridPointSummary(TypedDict):
     laps: int
     ok: int
     kpis: dict[str, KpiSummary]
+    corners: NotRequired[CornerTableJson]
 
 
 class WorstEvent(TypedDict):
@@ -100,7 +103,9 @@ def _kpi_summary(pairs: list[tuple[float, str]]) -> KpiSummary:
                       worst_source=worst_source)
 
 
-def summarize(outcomes: Sequence[LapOutcome]) -> BatchSummary:
+def summarize(
+    outcomes: Sequence[LapOutcome], *, reference_lap: str | int | None = None
+) -> BatchSummary:
     """Mean and worst KPIs per grid point, the worst braking events, the failures.
 
     Returns
@@ -115,7 +120,10 @@ def summarize(outcomes: Sequence[LapOutcome]) -> BatchSummary:
         ``worst_events``: the :data:`WORST_EVENTS` braking events with the largest
         ``mse_bar2`` over all laps, ``{"source", "grid_point", "event", "mse_bar2",
         "t_start_s", "peak_p_ref_bar"}``;
-        ``failures``: ``{"source", "grid_point", "error"}`` for each failed job.
+        ``failures``: ``{"source", "grid_point", "error"}`` for each failed job;
+        per grid point, ``corners``: the per-corner ``mse_bar2`` table of its laps
+        (:func:`bbw.sessions.corners.corner_table`) against ``reference_lap`` (a file
+        name or a 0-based index among the laps that ran; the first by default).
     """
     points: dict[tuple[tuple[str, str], ...], GridPointSummary] = {}
     values: dict[tuple[tuple[str, str], ...], dict[str, list[tuple[float, str]]]] = {}
@@ -149,6 +157,11 @@ def summarize(outcomes: Sequence[LapOutcome]) -> BatchSummary:
                 ))
     for key, point in points.items():
         point["kpis"] = {name: _kpi_summary(pairs) for name, pairs in values[key].items()}
+        laps = [
+            (Path(o.path).name, o.result_json["events"]) for o in outcomes
+            if o.ok and o.result_json is not None and _point_key(o.grid_point) == key
+        ]
+        point["corners"] = corner_table(laps, reference=reference_lap).as_json()
     events.sort(key=lambda e: -e["mse_bar2"])
     n_ok = sum(1 for o in outcomes if o.ok)
     return BatchSummary(

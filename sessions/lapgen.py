@@ -26,7 +26,14 @@ from typing import Any, NamedTuple
 import numpy as np
 from scipy.signal import lfilter
 
-from bbw.sessions.circuit import BikeLimits, BrakingZone, Track, load_track, speed_profile
+from bbw.sessions.circuit import (
+    BikeLimits,
+    BrakingZone,
+    SpeedProfile,
+    Track,
+    load_track,
+    speed_profile,
+)
 from bbw.sessions.errors import SessionsError
 
 __all__ = [
@@ -38,6 +45,7 @@ __all__ = [
     "generate_lap",
     "generate_stint",
     "get_rider",
+    "profile_at",
     "riders",
 ]
 
@@ -133,6 +141,9 @@ class LapTrace:
         Track and rider names.
     lap_index : int
         Lap number within the stint, from 0.
+    distance_m, speed_m_per_s : ndarray, shape (n,)
+        Distance from the start line (m) and speed (m/s) at ``t_s``, from the track's
+        speed profile stretched to this lap's time; read-only.
     """
 
     t_s: np.ndarray
@@ -142,15 +153,18 @@ class LapTrace:
     track: str
     lap_index: int
     rider: str
+    distance_m: np.ndarray
+    speed_m_per_s: np.ndarray
 
     def __post_init__(self) -> None:
-        if self.t_s.shape != self.p_ref_bar.shape or self.t_s.ndim != 1:
+        shapes = {a.shape for a in (self.t_s, self.p_ref_bar, self.distance_m, self.speed_m_per_s)}
+        if len(shapes) != 1 or self.t_s.ndim != 1:
             raise LapGenError(
-                f"t_s shape {self.t_s.shape} and p_ref_bar shape {self.p_ref_bar.shape} "
-                "must be equal and one-dimensional"
+                f"t_s, p_ref_bar, distance_m and speed_m_per_s have shapes {sorted(shapes)}: "
+                "they must be equal and one-dimensional"
             )
-        self.t_s.flags.writeable = False
-        self.p_ref_bar.flags.writeable = False
+        for values in (self.t_s, self.p_ref_bar, self.distance_m, self.speed_m_per_s):
+            values.flags.writeable = False
 
     @property
     def rate_hz(self) -> float:
@@ -158,8 +172,12 @@ class LapTrace:
         return float(1.0 / (self.t_s[1] - self.t_s[0]))
 
     def metadata(self) -> dict[str, str]:
-        """String values for the ``bbw.lap`` metadata record of a lever file."""
-        return {"track": self.track, "lap": str(self.lap_index), "rider": self.rider}
+        """String values for the ``bbw.lap`` metadata record of a lever file; ``lap_time_s``
+        lets a reader map the lap's time to the track's distance exactly."""
+        return {
+            "track": self.track, "lap": str(self.lap_index), "rider": self.rider,
+            "lap_time_s": f"{self.lap_time_s:.6f}",
+        }
 
 
 _RIDERS = (
@@ -264,7 +282,27 @@ def generate_lap(
         p_ref_bar[i0:i1] = np.maximum(clean + fade * noise[i0:i1], 0.0)
         peak_bar = float(p_ref_bar[i0:i1].max()) if i1 > i0 else 0.0
         events.append(LeverEvent(plan.t_start_s, plan.t_end_s, plan.kind, peak_bar))
-    return LapTrace(t_s, p_ref_bar, events, float(lap_time_s), track.name, lap_index, rider.name)
+    distance_m, speed_m_per_s = profile_at(profile, t_s, lap_time_s)
+    return LapTrace(
+        t_s, p_ref_bar, events, float(lap_time_s), track.name, lap_index, rider.name,
+        distance_m, speed_m_per_s,
+    )
+
+
+def profile_at(
+    profile: SpeedProfile, t_s: np.ndarray, lap_time_s: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Distance (m) and speed (m/s) at ``t_s`` of a lap ridden on ``profile`` in ``lap_time_s``.
+
+    A lap of :func:`generate_lap` is the profile with its time stretched by
+    ``lap_time_s / profile.lap_time_s`` (and its speed shrunk by the same factor).
+    """
+    scale = lap_time_s / profile.lap_time_s
+    t_profile_s = np.append(profile.t_s, profile.lap_time_s)
+    s_m = np.append(profile.s_m, profile.s_m[-1] + (profile.s_m[1] - profile.s_m[0]))
+    v_mps = np.append(profile.v_mps, profile.v_mps[0])
+    tau_s = np.asarray(t_s, dtype=float) / scale
+    return np.interp(tau_s, t_profile_s, s_m), np.interp(tau_s, t_profile_s, v_mps) / scale
 
 
 def generate_stint(

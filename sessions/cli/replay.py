@@ -25,9 +25,12 @@ from typing import IO, Any
 
 from bbw.core.errors import ParameterError
 from bbw.core.params import Params, with_overrides
+from bbw.core.telemetry import Telemetry
 from bbw.sessions.batch import LapJob, LapOutcome, expand_grid, grid_label, run_batch
 from bbw.sessions.batch_summary import RUN_KPIS, summarize
 from bbw.sessions.cli import common
+from bbw.sessions.corners import CornerError, CornerTableJson, reference_label
+from bbw.sessions.io.channel_table import parse_channel_map
 from bbw.sessions.io.json_safe import dumps
 
 __all__ = [
@@ -79,6 +82,13 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--connect", metavar="URL",
                    help="stream the laps to a running Rerun viewer "
                         "(e.g. rerun+http://127.0.0.1:9876/proxy)")
+    p.add_argument("--channel", action="append", default=[], metavar="NAME=COLUMN",
+                   help="read the inputs as logger channel tables, taking bbw channel NAME "
+                        "(p_ref_bar, t_s, p_bar, x_mm, i_a, distance_m) from COLUMN, e.g. "
+                        "--channel p_ref_bar='Brake Press F' (repeatable)")
+    p.add_argument("--reference-lap", metavar="FILE|N",
+                   help="lap the per-corner table compares against: a file name (with or "
+                        "without its suffix) or a 0-based index (default: the first lap)")
     p.add_argument("--salvage", action="store_true",
                    help="replay the readable prefix of a truncated or corrupt file")
     p.add_argument("--json", action="store_true",
@@ -168,11 +178,20 @@ def _plan(args: argparse.Namespace) -> list[LapJob]:
     overrides = common.parse_overrides(args.set)
     grid = parse_grid(args.grid)
     _check_parameters(overrides, grid)
+    try:
+        channels = parse_channel_map(args.channel) if args.channel else {}
+    except ValueError as exc:
+        raise common.UsageError(f"--channel: {exc}") from None
     inputs = collect_inputs(args.inputs)
     if not inputs:
         raise common.UsageError(
             f"no input files found in {' '.join(args.inputs)} (expected *.mcap or *.csv)"
         )
+    if args.reference_lap is not None:
+        try:
+            reference_label([p.name for p in inputs], args.reference_lap)
+        except CornerError as exc:
+            raise common.UsageError(f"--reference-lap: {exc}") from None
     points = expand_grid(grid)
     out_dir = None
     if args.out is not None:
@@ -199,6 +218,7 @@ def _plan(args: argparse.Namespace) -> list[LapJob]:
                 LapJob(
                     str(path), overrides, point, out_path, args.salvage,
                     keep_telemetry=args.rrd is not None or args.connect is not None,
+                    channels=channels,
                 )
             )
     if out_dir is not None:
@@ -314,9 +334,42 @@ def _reason(outcome_path: str, error: str | None) -> str:
     return text[len(prefix):] if text.startswith(prefix) else text
 
 
-def summary_text(outcomes: list[LapOutcome], elapsed_s: float, out_dir: Path | None) -> str:
-    """The human-readable report: per lap, per grid point, worst events, failures."""
-    summary = summarize(outcomes)
+def _corner_lines(table: CornerTableJson, label: str) -> list[str]:
+    """The per-corner table of one grid point: mean, worst and reference per corner, then
+    each lap against the reference."""
+    if not table["corners"]:
+        return []
+    ref = table["reference_lap"]
+    lines = ["", f"per corner{label}: {table['kpi']} of the worst event at each corner,"
+             f" reference lap {ref}"]
+    header = ["corner", "at [m]", "laps", "mean", "worst", "worst lap", "reference"]
+    rows = [
+        [c["corner"], _fmt(c["distance_m"]), str(c["laps"]), _fmt(c["mean"]),
+         _fmt(c["worst"]), c["worst_lap"] or "-", _fmt(c["reference"])]
+        for c in table["corners"]
+    ]
+    lines += _table(header, rows)
+    lines += ["", f"per corner{label}: each lap against {ref} (difference of {table['kpi']};"
+              " + is worse)"]
+    header = ["lap", *(c["corner"] for c in table["corners"])]
+    rows = []
+    for lap in table["laps"]:
+        if lap == ref:
+            cells = [_fmt(c["reference"]) for c in table["corners"]]
+            rows.append([f"{lap} (reference)", *cells])
+            continue
+        deltas = [c["delta"][lap] for c in table["corners"]]
+        rows.append([lap, *("-" if d is None else f"{d:+.3g}" for d in deltas)])
+    return lines + _table(header, rows)
+
+
+def summary_text(
+    outcomes: list[LapOutcome], elapsed_s: float, out_dir: Path | None,
+    *, reference_lap: str | None = None,
+) -> str:
+    """The human-readable report: per lap, per grid point, per corner, worst events,
+    failures."""
+    summary = summarize(outcomes, reference_lap=reference_lap)
     with_grid = any(o.grid_point for o in outcomes)
     rate = len(outcomes) / elapsed_s if elapsed_s > 0 else 0.0
     lines = [
@@ -347,6 +400,10 @@ def summary_text(outcomes: list[LapOutcome], elapsed_s: float, out_dir: Path | N
         cells = [f"{_fmt(stats[n]['mean'])} / {_fmt(stats[n]['worst'])}" for n in RUN_KPIS]
         rows.append([point["label"], f"{point['ok']}/{point['laps']}", *cells])
     lines += _table(header, rows)
+    for point in summary["grid_points"]:
+        if "corners" in point:
+            label = f" ({point['label']})" if with_grid else ""
+            lines += _corner_lines(point["corners"], label)
 
     if summary["worst_events"]:
         lines += ["", "worst braking events (by mse_bar2)"]
@@ -388,26 +445,33 @@ def _error(message: object) -> None:
     print(f"bbw: error: {message}", file=sys.stderr)
 
 
-def _write_recording(outcomes: list[LapOutcome], *, rrd: Path | None, url: str | None) -> None:
-    """One recording of every lap that replayed, numbered in input order from 0."""
-    import dataclasses
+def _write_recording(
+    outcomes: list[LapOutcome], jobs: list[LapJob], *, rrd: Path | None, url: str | None
+) -> None:
+    """One recording of every lap that replayed, numbered in input order from 0, each
+    labelled by its file (and grid point) and placed on its track when it can be."""
     import uuid
 
-    from bbw.core.telemetry import BrakingEvent, Telemetry
-    from bbw.sessions.io.rerun_output import write_laps_rrd
+    from bbw.sessions.corners import place_lap
+    from bbw.sessions.io.lever import read_lever
+    from bbw.sessions.io.rerun_output import LapSeries, write_laps_rrd
 
-    keys = {f.name for f in dataclasses.fields(BrakingEvent)}
-    laps = []
-    kept = [(o.telemetry, o.result_json) for o in outcomes if o.ok]
-    for lap, (telemetry, document) in enumerate(
-        (t, d) for t, d in kept if t is not None and d is not None
-    ):
-        rows: list[dict[str, Any]] = [
-            {k: (float("nan") if v is None else v) for k, v in e.items() if k in keys}
-            for e in document["events"]
-        ]
-        events = [BrakingEvent(**row) for row in rows]
-        laps.append((lap, Telemetry(telemetry), events))
+    with_grid = any(o.grid_point for o in outcomes)
+    laps: list[LapSeries] = []
+    for outcome, job in zip(outcomes, jobs, strict=True):
+        if not outcome.ok or outcome.telemetry is None or outcome.result_json is None:
+            continue
+        telemetry = Telemetry(outcome.telemetry)
+        ref = read_lever(outcome.path, salvage=job.salvage, channels=job.channels or None)
+        placement = place_lap(ref)
+        distance_m = None if placement is None else placement.distance_m_at(telemetry["t_s"])
+        label = Path(outcome.path).name
+        if with_grid:
+            label += f" [{grid_label(outcome.grid_point)}]"
+        laps.append(LapSeries(len(laps), label, telemetry, outcome.result_json["events"],
+                              distance_m))
+    if not laps:
+        raise ValueError("no lap replayed, so there is nothing to record")
     write_laps_rrd(rrd, laps, session_id=str(uuid.uuid4()), url=url)
 
 
@@ -439,7 +503,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
         return common.EXIT_FAILED
     if args.rrd is not None or args.connect is not None:
         try:
-            _write_recording(outcomes, rrd=args.rrd, url=args.connect)
+            _write_recording(outcomes, jobs, rrd=args.rrd, url=args.connect)
         except (OSError, RuntimeError, ValueError) as exc:
             _error(f"cannot write the Rerun recording: {exc}")
             return common.EXIT_FAILED
@@ -447,5 +511,9 @@ def cmd_replay(args: argparse.Namespace) -> int:
         print(dumps([_document(o) for o in outcomes]))
     else:
         out_dir = args.out.expanduser().absolute() if args.out is not None else None
-        print(summary_text(outcomes, elapsed_s, out_dir))
+        try:
+            print(summary_text(outcomes, elapsed_s, out_dir, reference_lap=args.reference_lap))
+        except CornerError as exc:  # e.g. the reference lap failed to replay
+            _error(exc)
+            return common.EXIT_FAILED
     return common.EXIT_OK if all(o.ok for o in outcomes) else common.EXIT_FAILED

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import json
 import os
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -28,6 +29,7 @@ from mcap.records import Channel, Message
 from mcap.writer import Writer
 
 from bbw.sessions.errors import LeverFileError, TruncatedFileError
+from bbw.sessions.io.channel_table import read_channel_table
 from bbw.sessions.io.mcap_scan import MCAP_MAGIC, McapScan, scan_mcap
 from bbw.sessions.io.telemetry_mcap import (
     FLOAT_FORMAT,
@@ -345,7 +347,9 @@ def _lever_from_csv(path: PathLike, raw: bytes, *, salvage: bool) -> LeverRefere
 # --- public API -----------------------------------------------------------------------
 
 
-def read_lever(path: PathLike, *, salvage: bool = False) -> LeverReference:
+def read_lever(
+    path: PathLike, *, salvage: bool = False, channels: Mapping[str, str] | None = None
+) -> LeverReference:
     """Read and validate a lever-reference file (MCAP or CSV, told by its content).
 
     Parameters
@@ -357,6 +361,9 @@ def read_lever(path: PathLike, *, salvage: bool = False) -> LeverReference:
         For a file broken part-way (MCAP cut short or corrupt, CSV with an unreadable
         line), return its readable prefix (at least :data:`MIN_SAMPLES` samples) with
         ``salvaged=True`` instead of raising.
+    channels : mapping of str to str, optional
+        Read the file as a logger's channel table with this channel map
+        (:func:`bbw.sessions.io.channel_table.read_channel_table`) instead.
 
     Returns
     -------
@@ -392,6 +399,10 @@ def read_lever(path: PathLike, *, salvage: bool = False) -> LeverReference:
         raise LeverFileError(path, f"cannot be read ({exc.strerror or exc})") from exc
     if not raw:
         raise LeverFileError(path, "file is empty")
+    if channels:
+        table = read_channel_table(path, raw, channels)
+        return _reference(path, table.t_s, table.p_ref_bar, metadata=table.metadata,
+                          measured=table.measured)
     if raw.startswith(MCAP_MAGIC):
         return _lever_from_mcap(path, raw, salvage=salvage)
     if Path(path).suffix.lower() == ".mcap":

@@ -15,6 +15,7 @@ __all__ = [
     "APPLICATION_ID",
     "EVENTS_ENTITY",
     "KPI_ENTITY",
+    "LAP_DISTANCE_TIMELINE",
     "LAP_PALETTE",
     "LAP_SERIES",
     "LAP_TIMELINE",
@@ -30,6 +31,9 @@ APPLICATION_ID = "bbw"
 TIMELINE = "sim_time"
 #: Lap timeline: duration since the lap's start (only under ``/laps``).
 LAP_TIMELINE = "lap_time"
+#: Lap timeline: distance from the start line, a sequence in whole metres (one sample per
+#: metre, only under ``/laps``, only for laps placed on their track).
+LAP_DISTANCE_TIMELINE = "lap_distance"
 
 # Okabe-Ito colours: distinguishable for colour-blind readers.
 _BLUE = (0, 114, 178)
@@ -101,8 +105,32 @@ def _time_series_view(
     )
 
 
-def build_blueprint(*, laps: Sequence[int] = ()) -> rrb.Blueprint:
-    """The default viewer layout of a session.
+def _overlay(laps: Sequence[int], timeline: str) -> rrb.Vertical:
+    """Pressure and position of ``laps`` overlaid; the x axis is the time panel's
+    timeline (``lap_distance`` or ``lap_time``: switch it there)."""
+    lap_numbers = [check_lap(lap) for lap in laps]
+    legend = rrb.PlotLegend(corner="RightTop")
+    return rrb.Vertical(
+        rrb.TimeSeriesView(
+            name=f"pressure by lap [bar] ({timeline})",
+            origin="/laps",
+            contents=[f"/laps/{lap}/pressure/**" for lap in lap_numbers],
+            plot_legend=legend,
+        ),
+        rrb.TimeSeriesView(
+            name=f"position by lap [mm] ({timeline})",
+            origin="/laps",
+            contents=[f"/laps/{lap}/position/**" for lap in lap_numbers],
+            plot_legend=legend,
+        ),
+        name=f"laps overlaid ({timeline})",
+    )
+
+
+def build_blueprint(
+    *, laps: Sequence[int] = (), session: bool = True, by_distance: bool = False
+) -> rrb.Blueprint:
+    """The default viewer layout of a session, or of laps overlaid.
 
     A stack of time-series views, one per quantity (pressure, position, current,
     estimate a with its true value, estimate b with its true value, FSM zone as a 0/1
@@ -112,59 +140,53 @@ def build_blueprint(*, laps: Sequence[int] = ()) -> rrb.Blueprint:
     Parameters
     ----------
     laps : sequence of int, optional
-        Lap numbers logged under ``/laps/{lap}``. When given, the session stack becomes
-        the first tab and a second tab overlays pressure and position of those laps on
-        the ``lap_time`` timeline.
+        Lap numbers logged under ``/laps/{lap}``. When given, a tab overlays pressure
+        and position of those laps; it is the active tab when ``session`` is False.
+    session : bool, default True
+        Whether the recording holds a session on ``sim_time`` (a tab of its own, active);
+        False for recordings of laps only (replays, batches, comparisons).
+    by_distance : bool, default False
+        Open the overlay on ``lap_distance`` (the laps were placed on their track) rather
+        than on ``lap_time``.
 
     Returns
     -------
     rerun.blueprint.Blueprint
     """
-    views = [
-        _time_series_view(
-            title,
-            entities,
-            y_range=_STATE_RANGE if all(SERIES[e][4] for e in entities) else None,
-        )
-        for title, entities in _VIEWS.items()
-    ]
-    session = rrb.Vertical(
-        *views,
-        row_shares=[_VIEW_SHARES.get(title, 1.5) for title in _VIEWS],
-        name="session (sim_time)",
-    )
-    left: rrb.Container = session
+    if not laps and not session:
+        raise ValueError("a blueprint without a session needs laps")
+    overlay_timeline = LAP_DISTANCE_TIMELINE if by_distance else LAP_TIMELINE
+    tabs: list[rrb.Container] = []
+    if session:
+        views = [
+            _time_series_view(
+                title,
+                entities,
+                y_range=_STATE_RANGE if all(SERIES[e][4] for e in entities) else None,
+            )
+            for title, entities in _VIEWS.items()
+        ]
+        tabs.append(rrb.Vertical(
+            *views,
+            row_shares=[_VIEW_SHARES.get(title, 1.5) for title in _VIEWS],
+            name="session (sim_time)",
+        ))
     if laps:
-        lap_numbers = [check_lap(lap) for lap in laps]
-        by_lap = rrb.Vertical(
-            rrb.TimeSeriesView(
-                name="pressure by lap [bar] (lap_time)",
-                origin="/laps",
-                contents=[f"/laps/{lap}/pressure/**" for lap in lap_numbers],
-            ),
-            rrb.TimeSeriesView(
-                name="position by lap [mm] (lap_time)",
-                origin="/laps",
-                contents=[f"/laps/{lap}/position/**" for lap in lap_numbers],
-            ),
-            name="laps (lap_time)",
-        )
-        left = rrb.Tabs(session, by_lap, active_tab=0)
+        tabs.append(_overlay(laps, overlay_timeline))
+    left = tabs[0] if len(tabs) == 1 else rrb.Tabs(*tabs, active_tab=0)
     events = rrb.Vertical(
         rrb.TextLogView(name="events", origin=EVENTS_ENTITY),
         rrb.TextDocumentView(name="braking-event KPIs", origin=KPI_ENTITY),
-        row_shares=[2, 1],
+        row_shares=[2, 1] if session else [1, 2],
     )
     return rrb.Blueprint(
-        rrb.Horizontal(left, events, column_shares=[3, 1]),
-        rrb.TimePanel(timeline=TIMELINE),
+        rrb.Horizontal(left, events, column_shares=[3, 1] if session else [3, 2]),
+        rrb.TimePanel(timeline=TIMELINE if session else overlay_timeline),
         rrb.BlueprintPanel(state="collapsed"),
         rrb.SelectionPanel(state="collapsed"),
         auto_layout=False,
         auto_views=False,
     )
-
-
 
 
 def check_lap(lap: int) -> int:

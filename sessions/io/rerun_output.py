@@ -25,7 +25,10 @@ entity                        content
                               the supervisor reported (``ERROR``, at its start)
 ``/events/kpis``              markdown table of the per-event KPIs (static)
 ``/laps/{lap}/...``           pressure and position again, on a ``lap_time`` timeline
-                              (seconds from the lap's start), so laps overlay
+                              (seconds from the lap's start) and, for a lap placed on
+                              its track, a ``lap_distance`` timeline (a sequence, whole
+                              metres from the start line), so laps overlay; the legend
+                              names each lap by its file or session
 ============================  =========================================================
 
 Whole runs go out with :func:`rerun.send_columns`, one call per entity; only the static
@@ -38,6 +41,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
 from typing import Any
@@ -51,6 +55,7 @@ from bbw.sessions.io.rerun_layout import (
     APPLICATION_ID,
     EVENTS_ENTITY,
     KPI_ENTITY,
+    LAP_DISTANCE_TIMELINE,
     LAP_PALETTE,
     LAP_SERIES,
     LAP_TIMELINE,
@@ -62,8 +67,10 @@ from bbw.sessions.io.rerun_layout import (
 
 __all__ = [
     "APPLICATION_ID",
+    "LAP_DISTANCE_TIMELINE",
     "LAP_TIMELINE",
     "TIMELINE",
+    "LapSeries",
     "LiveRecording",
     "build_blueprint",
     "log_laps",
@@ -124,12 +131,29 @@ def _send_telemetry(rec: rr.RecordingStream, telemetry: Telemetry) -> None:
         _send_series(rec, entity, TIMELINE, t_s, values, time_column)
 
 
-def _send_lap(rec: rr.RecordingStream, telemetry: Telemetry, lap: int) -> None:
+def _send_lap(
+    rec: rr.RecordingStream,
+    telemetry: Telemetry,
+    lap: int,
+    *,
+    label: str | None = None,
+    distance_m: np.ndarray | None = None,
+) -> None:
+    """Pressure and position of one lap under ``/laps/{lap}/`` on ``lap_time`` and, with
+    ``distance_m`` (m at each row), on ``lap_distance`` resampled to one sample a metre;
+    the legend names the lap ``label`` (``lap {lap}`` by default)."""
     if len(telemetry) == 0:
         return
     t_s = np.ascontiguousarray(telemetry["t_s"], dtype=np.float64)
     lap_t_s = t_s - t_s[0]
     time_column = rr.TimeColumn(LAP_TIMELINE, duration=lap_t_s)
+    grid_m = None
+    if distance_m is not None:
+        d_m = np.maximum.accumulate(np.asarray(distance_m, dtype=np.float64))  # never back
+        if d_m.shape != t_s.shape or not np.isfinite(d_m).all():
+            raise ValueError(f"lap {lap}: distance_m must be finite, one value per row")
+        grid_m = np.arange(math.ceil(d_m[0]), math.floor(d_m[-1]) + 1, dtype=np.int64)
+        distance_column = rr.TimeColumn(LAP_DISTANCE_TIMELINE, sequence=grid_m)
     color = LAP_PALETTE[lap % len(LAP_PALETTE)]
     for entity in LAP_SERIES:
         column, name, *_ = SERIES[entity]
@@ -138,7 +162,7 @@ def _send_lap(rec: rr.RecordingStream, telemetry: Telemetry, lap: int) -> None:
         rec.log(
             path,
             rr.SeriesLines(
-                names=f"lap {lap} {name}",
+                names=f"{label or f'lap {lap}'} {name}",
                 colors=color if measured else tuple(int(0.5 * c + 127.5) for c in color),
                 widths=1.5 if measured else 1.0,
             ),
@@ -146,6 +170,12 @@ def _send_lap(rec: rr.RecordingStream, telemetry: Telemetry, lap: int) -> None:
         )
         values = np.ascontiguousarray(telemetry[column], dtype=np.float64)
         _send_series(rec, path, LAP_TIMELINE, lap_t_s, values, time_column)
+        if grid_m is not None and grid_m.size:
+            finite = np.isfinite(values)
+            on_grid = np.interp(grid_m, d_m[finite], values[finite])
+            rec.send_columns(
+                path, indexes=[distance_column], columns=rr.Scalars.columns(scalars=on_grid)
+            )
 
 
 def _fmt(value: float, spec: str) -> str:
@@ -329,45 +359,95 @@ def write_rrd(
         rec.disconnect()
 
 
-def log_laps(
-    rec: rr.RecordingStream, laps: Sequence[tuple[int, Telemetry, list[BrakingEvent]]]
-) -> None:
-    """Send replayed laps under ``/laps/{lap}/`` on the ``lap_time`` timeline, one event
-    text-log entry per braking event and one KPI table with a row per lap and event."""
-    rows = ["| lap | event | t_start [s] | peak p_ref [bar] | MSE [bar²] "
-            "| dead-zone crossing [ms] | overshoot [%] | delay [ms] |",
-            "|---|---|---|---|---|---|---|---|"]
-    for lap, telemetry, events in laps:
-        _send_lap(rec, telemetry, check_lap(lap))
-        for e in events:
-            rec.log(
-                f"/laps/{lap}/events",
-                rr.TextLog(f"lap {lap} {_event_text(e)}", level="INFO"),
-            )
-            rows.append(
-                f"| {lap} | {e.event} | {_fmt(e.t_start_s, '.2f')} | "
-                f"{_fmt(e.peak_p_ref_bar, '.2f')} | {_fmt(e.mse_bar2, '.4f')} | "
-                f"{_fmt(e.dead_zone_crossing_ms, '.1f')} | {_fmt(e.overshoot_pct, '.2f')} | "
-                f"{_fmt(e.delay_ms, '.1f')} |"
-            )
+@dataclass(frozen=True, eq=False)
+class LapSeries:
+    """One lap (or session) of an overlay recording.
+
+    Parameters
+    ----------
+    lap : int
+        Number of the lap in the recording (its entity path ``/laps/{lap}``).
+    label : str
+        What the legend calls it: the lap file or the session name.
+    telemetry : Telemetry
+        Its run, one row per pressure-loop tick.
+    events : list of dict
+        Its braking-event rows (``bbw.BrakingEvent`` fields, with ``corner`` and
+        ``distance_m`` when known).
+    distance_m : ndarray or None
+        Distance from the start line at each telemetry row (m), None if not placed.
+    """
+
+    lap: int
+    label: str
+    telemetry: Telemetry
+    events: list[dict[str, Any]]
+    distance_m: np.ndarray | None = None
+
+
+def _cell(value: Any, spec: str) -> str:
+    if isinstance(value, int | float) and not isinstance(value, bool):
+        return _fmt(float(value), spec)
+    return "-" if value is None else str(value)
+
+
+def log_laps(rec: rr.RecordingStream, laps: Sequence[LapSeries]) -> None:
+    """Send laps under ``/laps/{lap}/`` on ``lap_time`` (and ``lap_distance`` for those
+    placed on their track), one ``/events`` entry per braking event and one KPI table
+    with a row per lap and event."""
+    rows = ["| lap | event | corner | at [m] | peak p_ref [bar] | MSE [bar²] | delay [ms] |",
+            "|---|---:|---|---:|---:|---:|---:|"]
+    for series in laps:
+        lap = check_lap(series.lap)
+        _send_lap(rec, series.telemetry, lap, label=series.label, distance_m=series.distance_m)
+        texts = [
+            f"{series.label}: braking event {e['event']}"
+            + (f" at {e['corner']}" if e.get("corner") else "")
+            + f", peak p_ref {_cell(e.get('peak_p_ref_bar'), '.2f')} bar,"
+            f" MSE {_cell(e.get('mse_bar2'), '.4g')} bar²,"
+            f" delay {_cell(e.get('delay_ms'), '.1f')} ms"
+            for e in series.events
+        ]
+        if texts:
+            t_s = [float(e["t_start_s"]) - float(series.telemetry["t_s"][0]) for e in series.events]
+            indexes = [rr.TimeColumn(LAP_TIMELINE, duration=t_s)]
+            where = [e.get("distance_m") for e in series.events]
+            if all(isinstance(d, int | float) for d in where):
+                indexes.append(rr.TimeColumn(
+                    LAP_DISTANCE_TIMELINE, sequence=[int(round(d)) for d in where]
+                ))
+            rec.send_columns(EVENTS_ENTITY, indexes=indexes,
+                             columns=rr.TextLog.columns(text=texts, level=["INFO"] * len(texts)))
+        rows += [
+            f"| {series.label} | {e['event']} | {e.get('corner') or '-'} "
+            f"| {_cell(e.get('distance_m'), '.0f')} | {_cell(e.get('peak_p_ref_bar'), '.2f')} "
+            f"| {_cell(e.get('mse_bar2'), '.4f')} | {_cell(e.get('delay_ms'), '.1f')} |"
+            for e in series.events
+        ]
     rec.log(KPI_ENTITY, rr.TextDocument("\n".join(rows), media_type="text/markdown"),
             static=True)
 
 
 def write_laps_rrd(
     path: str | Path | None,
-    laps: Sequence[tuple[int, Telemetry, list[BrakingEvent]]],
+    laps: Sequence[LapSeries],
     *,
     session_id: str,
     url: str | None = None,
 ) -> None:
-    """Write replayed laps to an ``.rrd`` file and/or stream them to a viewer at ``url``,
-    with a blueprint that overlays the laps on ``lap_time``."""
+    """Write laps (or sessions) overlaid to an ``.rrd`` file and/or stream them to a
+    viewer at ``url``, with a blueprint that opens on the overlay: on ``lap_distance``
+    when every lap is placed on its track, else on ``lap_time``."""
     if not session_id:
         raise ValueError(f"session_id={session_id!r} must be a non-empty string")
     if path is None and url is None:
         raise ValueError("write_laps_rrd needs a path or a url")
-    blueprint = build_blueprint(laps=[lap for lap, _, _ in laps])
+    if not laps:
+        raise ValueError("write_laps_rrd needs at least one lap")
+    by_distance = all(series.distance_m is not None for series in laps)
+    blueprint = build_blueprint(
+        laps=[series.lap for series in laps], session=False, by_distance=by_distance
+    )
     rec = rr.RecordingStream(APPLICATION_ID, recording_id=session_id)
     if url is not None:
         sinks = [rr.GrpcSink(url)] + ([] if path is None else [rr.FileSink(str(path))])
