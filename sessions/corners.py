@@ -25,6 +25,7 @@ from bbw.sessions.lapgen import profile_at
 __all__ = [
     "CORNER_KPIS",
     "ANTICIPATION_S",
+    "LAP_TIME_SPREAD",
     "CornerError",
     "CornerRow",
     "CornerTable",
@@ -39,6 +40,9 @@ __all__ = [
 
 #: Event KPIs the corner table can compare; for each, larger is worse.
 CORNER_KPIS = ("mse_bar2", "delay_ms", "overshoot_pct", "dead_zone_crossing_ms")
+#: How far a whole lap's time may be from the track model's (a fraction) for the lap's
+#: span to stand for its lap time: riders of one class lap within a few per cent.
+LAP_TIME_SPREAD = 0.15
 #: How long before the start of a braking zone (s, at the zone's entry speed) a rider may
 #: already touch the lever for it: an event starting earlier than that belongs to no corner.
 ANTICIPATION_S = 1.0
@@ -144,7 +148,9 @@ def place_lap(ref: _LeverLike) -> LapPlacement | None:
 
     The distance is the reference's own ``distance_m`` when it has that attribute (and
     it is not None), else the track's profile with its time stretched to the lap's
-    (``lap_time_s`` of the metadata, else the span of the samples plus one period).
+    (``lap_time_s`` of the metadata, else the span of the samples plus one period if
+    that is within :data:`LAP_TIME_SPREAD` of the model's lap time: a part of a lap
+    without its lap time is not placed).
     """
     t_s = np.asarray(ref.t_s, dtype=float)
     own = getattr(ref, "distance_m", None)
@@ -158,6 +164,8 @@ def place_lap(ref: _LeverLike) -> LapPlacement | None:
         lap_time_s = float(ref.metadata["lap_time_s"])
     except (KeyError, ValueError):
         lap_time_s = float(t_s[-1] + np.median(np.diff(t_s)))
+        if abs(lap_time_s / model.profile.lap_time_s - 1.0) > LAP_TIME_SPREAD:
+            return None  # not a whole lap: its time cannot be stretched onto the track
     if not (math.isfinite(lap_time_s) and lap_time_s > 0):
         return None
     distance_m, _ = profile_at(model.profile, t_s, lap_time_s)

@@ -2,8 +2,8 @@
 
 A logger export is text: optional metadata rows on top (``Venue,Valle``,
 ``"Driver";"Rossi"``), a names row, an optional units row (``s;bar;mm``), then one row
-per sample. The separator is ``,``, ``;`` or a tab (the one that splits the names row
-into the most cells); with ``;`` or a tab a decimal comma (``12,5``) is read as a point.
+per sample. The separator is a tab, ``;`` or ``,`` (the first of them that gives a row
+naming every mapped column); with ``;`` or a tab a decimal comma (``12,5``) is read as a point.
 A channel map names the columns: ``{"p_ref_bar": "Brake Press F", "t_s": "Time"}``
 (``t_s`` defaults to a column named ``Time``, ``t`` or ``t_s``). The names row is the
 first row that holds every mapped name. Each mapped channel is converted to bbw's unit
@@ -20,7 +20,6 @@ are measured channels (they go to the measured-vs-simulated comparison of a repl
 from __future__ import annotations
 
 import csv
-import io
 import math
 import os
 from collections.abc import Mapping
@@ -66,7 +65,7 @@ METADATA_KEYS: dict[str, str] = {
     "lap": "lap", "date": "date",
 }
 _TIME_NAMES = ("time", "t", "t_s")
-_SEPARATORS = (",", ";", "\t")
+_SEPARATORS = ("\t", ";", ",")
 
 
 @dataclass(frozen=True, eq=False)
@@ -118,12 +117,33 @@ def parse_channel_map(items: list[str] | Mapping[str, str]) -> dict[str, str]:
     return channels
 
 
-def _rows(text: str) -> tuple[list[list[str]], str]:
-    """The rows split by the separator that splits the widest row most."""
+def _split(text: str, sep: str) -> list[list[str]]:
     lines = [line for line in text.splitlines() if line.strip()]
-    best = max(_SEPARATORS, key=lambda sep: max((line.count(sep) for line in lines), default=0))
-    reader = csv.reader(io.StringIO("\n".join(lines)), delimiter=best)
-    return [[cell.strip() for cell in row] for row in reader], best
+    return [[cell.strip() for cell in row] for row in csv.reader(lines, delimiter=sep)]
+
+
+def _header(
+    path: PathLike, text: str, channels: Mapping[str, str]
+) -> tuple[list[list[str]], str, int, dict[str, str]]:
+    """The rows, the separator, the index of the names row and the full channel map
+    (``t_s`` found by name when not mapped): the first separator, of tab, ``;`` and
+    ``,``, that gives a row naming every mapped column (and a time column)."""
+    wanted = [name.casefold() for name in channels.values()]
+    for sep in _SEPARATORS:
+        rows = _split(text, sep)
+        for k, row in enumerate(rows):
+            cells = {cell.casefold(): cell for cell in row}
+            if not all(name in cells for name in wanted):
+                continue
+            mapping = dict(channels)
+            if "t_s" not in mapping:
+                found = next((cells[n] for n in _TIME_NAMES if n in cells), None)
+                if found is None:
+                    raise LeverFileError(path, "no time column: map one with t_s=COLUMN")
+                mapping["t_s"] = found
+            return rows, sep, k, mapping
+    names = ", ".join(repr(n) for n in channels.values())
+    raise LeverFileError(path, f"no row names all the mapped columns ({names})")
 
 
 def _number(cell: str, decimal_comma: bool) -> float:
@@ -138,17 +158,6 @@ def _is_numeric_row(row: list[str], decimal_comma: bool) -> bool:
     except ValueError:
         return False
     return True
-
-
-def _header_index(path: PathLike, rows: list[list[str]], wanted: list[str]) -> int:
-    folded = [name.casefold() for name in wanted]
-    for k, row in enumerate(rows):
-        cells = {cell.casefold() for cell in row}
-        if all(name in cells for name in folded):
-            return k
-    raise LeverFileError(
-        path, f"no row names all the mapped columns ({', '.join(repr(n) for n in wanted)})"
-    )
 
 
 def _metadata(rows: list[list[str]]) -> dict[str, str]:
@@ -197,15 +206,7 @@ def read_channel_table(path: PathLike, raw: bytes, channels: Mapping[str, str]) 
         text = raw.decode("utf-8-sig")
     except UnicodeDecodeError:
         text = raw.decode("latin-1")
-    rows, sep = _rows(text)
-    mapping = dict(channels)
-    if "t_s" not in mapping:
-        names = {cell.casefold(): cell for row in rows for cell in row}
-        found = next((names[n] for n in _TIME_NAMES if n in names), None)
-        if found is None:
-            raise LeverFileError(path, "no time column: map one with t_s=COLUMN")
-        mapping["t_s"] = found
-    header_k = _header_index(path, rows, list(mapping.values()))
+    rows, sep, header_k, mapping = _header(path, text, channels)
     header = [cell.casefold() for cell in rows[header_k]]
     index = {ch: header.index(col.casefold()) for ch, col in mapping.items()}
     decimal_comma = sep != ","

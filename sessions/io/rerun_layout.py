@@ -105,24 +105,30 @@ def _time_series_view(
     )
 
 
+#: The overlay views: title -> the entity under ``/laps/{lap}`` each shows, one legend
+#: entry (the lap's label) per lap.
+_OVERLAY_VIEWS = {
+    "brake pressure [bar]": "/pressure/measured",
+    "lever request p_ref [bar]": "/pressure/reference",
+    "position [mm]": "/position/measured",
+}
+
+
 def _overlay(laps: Sequence[int], timeline: str) -> rrb.Vertical:
-    """Pressure and position of ``laps`` overlaid; the x axis is the time panel's
+    """The laps overlaid, one view per quantity; the x axis is the time panel's
     timeline (``lap_distance`` or ``lap_time``: switch it there)."""
     lap_numbers = [check_lap(lap) for lap in laps]
-    legend = rrb.PlotLegend(corner="RightTop")
     return rrb.Vertical(
-        rrb.TimeSeriesView(
-            name=f"pressure by lap [bar] ({timeline})",
-            origin="/laps",
-            contents=[f"/laps/{lap}/pressure/**" for lap in lap_numbers],
-            plot_legend=legend,
+        *(
+            rrb.TimeSeriesView(
+                name=f"{title} by {timeline}",
+                origin="/laps",
+                contents=[f"/laps/{lap}{entity}" for lap in lap_numbers],
+                plot_legend=rrb.PlotLegend(corner="RightTop"),
+            )
+            for title, entity in _OVERLAY_VIEWS.items()
         ),
-        rrb.TimeSeriesView(
-            name=f"position by lap [mm] ({timeline})",
-            origin="/laps",
-            contents=[f"/laps/{lap}/position/**" for lap in lap_numbers],
-            plot_legend=legend,
-        ),
+        row_shares=[3, 2, 2],
         name=f"laps overlaid ({timeline})",
     )
 

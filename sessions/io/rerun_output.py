@@ -141,7 +141,8 @@ def _send_lap(
 ) -> None:
     """Pressure and position of one lap under ``/laps/{lap}/`` on ``lap_time`` and, with
     ``distance_m`` (m at each row), on ``lap_distance`` resampled to one sample a metre;
-    the legend names the lap ``label`` (``lap {lap}`` by default)."""
+    the legend names each series by the lap's ``label`` (by default ``lap {lap}`` and
+    the quantity)."""
     if len(telemetry) == 0:
         return
     t_s = np.ascontiguousarray(telemetry["t_s"], dtype=np.float64)
@@ -162,7 +163,7 @@ def _send_lap(
         rec.log(
             path,
             rr.SeriesLines(
-                names=f"{label or f'lap {lap}'} {name}",
+                names=label or f"lap {lap} {name}",
                 colors=color if measured else tuple(int(0.5 * c + 127.5) for c in color),
                 widths=1.5 if measured else 1.0,
             ),

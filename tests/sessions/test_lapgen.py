@@ -275,9 +275,13 @@ def test_the_two_tracks_differ(stints: dict) -> None:
 
 def test_metadata_and_read_only_arrays(stints: dict) -> None:
     lap = stints[("porto", "Okafor")][3]
-    assert lap.metadata() == {"track": "porto", "lap": "3", "rider": "Okafor"}
+    assert lap.metadata() == {
+        "track": "porto", "lap": "3", "rider": "Okafor", "lap_time_s": f"{lap.lap_time_s:.6f}",
+    }
     with pytest.raises(ValueError):
         lap.p_ref_bar[0] = 1.0
+    with pytest.raises(ValueError):
+        lap.distance_m[0] = 1.0
 
 
 @pytest.mark.parametrize(
@@ -302,3 +306,26 @@ def test_bad_requests_are_rejected() -> None:
         generate_stint("valle", laps=0, rider=rider, seed=0)
     with pytest.raises(ValueError, match="Marchetti"):
         get_rider("nobody")
+
+
+@pytest.mark.parametrize("name", TRACKS)
+def test_distance_and_speed_follow_the_track(stints: dict, name: str) -> None:
+    length_m = load_track(name).length_m
+    for rider in RIDERS:
+        for lap in stints[(name, rider.name)]:
+            d_m, v_mps = lap.distance_m, lap.speed_m_per_s
+            assert d_m[0] == 0.0 and np.all(np.diff(d_m) > 0)
+            # the lap ends one sample short of the line: at most one sample of travel
+            assert 0.0 < length_m - d_m[-1] <= v_mps[-1] / lap.rate_hz + 1.0
+            # speed is the derivative of distance, to what the profile's 1 m grid resolves:
+            # the speed change across one cell, at most 1.3 g over the time 1 m takes
+            v_num = np.gradient(d_m, lap.t_s)
+            cell_dv = BikeLimits().brake_decel_mps2 * 1.0 / v_mps
+            assert np.all(np.abs(v_num - v_mps)[1:-1] <= cell_dv[1:-1])
+            # a superbike: 50 to 300 km/h
+            assert 12.0 < v_mps.min() and v_mps.max() <= 300.0 / 3.6 + 1e-9
+            # braking happens while the speed falls
+            for event in lap.braking_events:
+                if event.kind == "hard":
+                    i0, i1 = np.searchsorted(lap.t_s, [event.t_start_s, event.t_end_s])
+                    assert v_mps[i1 - 1] < v_mps[i0] - 5.0
