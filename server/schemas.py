@@ -464,6 +464,29 @@ class KpiStatsPublic(BaseModel):
     worst_source: str | None = Field(description="the lap that gave the worst value")
 
 
+class CornerRowPublic(BaseModel):
+    """One corner across the laps (:class:`bbw.sessions.corners.CornerRowJson`)."""
+
+    corner: str = Field(description='the corner braked for, e.g. "T1 Faro"')
+    distance_m: float | None = Field(description="mean start of its events [m]")
+    laps: int = Field(ge=0, description="laps with a value here")
+    mean: float | None
+    worst: float | None
+    worst_lap: str | None
+    reference: float | None = Field(description="the reference lap's value")
+    per_lap: dict[str, float | None] = Field(description="lap -> the worst event's value")
+    delta: dict[str, float | None] = Field(description="lap -> value minus the reference's")
+
+
+class CornerTablePublic(BaseModel):
+    """The per-corner table of a grid point (:func:`bbw.sessions.corners.corner_table`)."""
+
+    kpi: str = Field(description="the event KPI compared (larger is worse)")
+    reference_lap: str | None = Field(description="the lap the deltas are taken against")
+    laps: list[str]
+    corners: list[CornerRowPublic] = Field(description="in lap order")
+
+
 class GridPointPublic(BaseModel):
     """The runs at one grid point."""
 
@@ -472,6 +495,9 @@ class GridPointPublic(BaseModel):
     laps: int = Field(ge=0)
     ok: int = Field(ge=0)
     kpis: dict[str, KpiStatsPublic] = Field(description="mse_bar2, max_overshoot_pct, ...")
+    corners: CornerTablePublic | None = Field(
+        default=None, description="per corner: mean, worst, each lap against the first"
+    )
 
 
 class WorstEventPublic(BaseModel):

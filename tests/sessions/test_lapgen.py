@@ -323,7 +323,7 @@ def test_distance_and_speed_follow_the_track(stints: dict, name: str) -> None:
             cell_dv = BikeLimits().brake_decel_mps2 * 1.0 / v_mps
             assert np.all(np.abs(v_num - v_mps)[1:-1] <= cell_dv[1:-1])
             # a superbike: 50 to 300 km/h
-            assert 12.0 < v_mps.min() and v_mps.max() <= 300.0 / 3.6 + 1e-9
+            assert v_mps.min() > 12.0 and v_mps.max() <= 300.0 / 3.6 + 1e-9
             # braking happens while the speed falls
             for event in lap.braking_events:
                 if event.kind == "hard":

@@ -114,10 +114,10 @@ def column(batches: list[pa.RecordBatch], name: str) -> list:
 
 
 def scalars(batches: list[pa.RecordBatch], timeline: str = "sim_time") -> tuple[np.ndarray, ...]:
-    """(time in s, values) of a Scalars entity, sorted by time."""
+    """(time in s, values) of a Scalars entity on ``timeline``, sorted by time."""
     t_ns, values = [], []
     for batch in batches:
-        if "Scalars:scalars" not in batch.schema.names:
+        if "Scalars:scalars" not in batch.schema.names or timeline not in batch.schema.names:
             continue
         t_ns.append(batch.column(timeline).cast(pa.int64()).to_numpy())
         values.append(np.array([v[0] for v in batch.column("Scalars:scalars").to_pylist()]))
@@ -344,8 +344,9 @@ def test_blueprint_is_embedded(rrd_file: tuple[Path, Telemetry]) -> None:
         "estimate a [bar/mm²]",
         "estimate b [bar/mm]",
         "FSM zone",
-        "pressure by lap [bar] (lap_time)",
-        "position by lap [mm] (lap_time)",
+        "brake pressure [bar] by lap_time",
+        "lever request p_ref [bar] by lap_time",
+        "position [mm] by lap_time",
     } == time_series
     assert views["events"] == "TextLog"
     assert views["braking-event KPIs"] == "TextDocument"
