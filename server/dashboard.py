@@ -9,12 +9,15 @@ block (``<script id="bbw-facts">``, :func:`page_facts`): the statuses and which 
 are active or can be resubmitted, the KPI columns, the parameter kinds and the session
 files, all taken from the Python definitions, so the script lists none of its own. Its
 plain script (ES modules in ``static/``, no build step: the entry
-``dashboard.js`` with ``lib.js``, ``params.js``, ``compare.js`` and ``batches.js``) then
+``dashboard.js`` with ``lib.js``, ``params.js``, ``compare.js``, ``batches.js`` and
+``corners.js``) then
 talks to the REST API of docs/design.md §4.7 on the same origin: it replaces those lists with
 the server's current ones (``GET /scenarios``, ``GET /parameters``, ``GET /laps``), lists
 sessions, laps and batches, refreshes them every 1.5 s while anything runs, submits
-sessions, lap uploads, batches and live parameter changes, compares two sessions event by
-event and links each session to its files and to the Rerun web viewer.
+sessions, lap uploads, batches and live parameter changes, shows a batch's per-corner table,
+compares two sessions event by event with the Rerun web viewer embedded on one recording
+of both overlaid (``POST /sessions/compare``; a warning, and no better/worse colours, when
+their lever references differ) and links each session to its files and to the viewer.
 
 The static files are served by name from a table of the package's ``static`` folder, read
 once, so no request can make the server read a path it chose.

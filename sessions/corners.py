@@ -148,9 +148,9 @@ def place_lap(ref: _LeverLike) -> LapPlacement | None:
 
     The distance is the reference's own ``distance_m`` when it has that attribute (and
     it is not None), else the track's profile with its time stretched to the lap's
-    (``lap_time_s`` of the metadata, else the span of the samples plus one period if
-    that is within :data:`LAP_TIME_SPREAD` of the model's lap time: a part of a lap
-    without its lap time is not placed).
+    (``lap_time_s`` of the metadata, else the span of the samples plus one period).
+    Only a whole lap is placed that way: samples from 0 s spanning the lap time, which
+    is within :data:`LAP_TIME_SPREAD` of the model's; a part of a lap is not.
     """
     t_s = np.asarray(ref.t_s, dtype=float)
     own = getattr(ref, "distance_m", None)
@@ -160,14 +160,17 @@ def place_lap(ref: _LeverLike) -> LapPlacement | None:
         return LapPlacement(t_s, np.asarray(own, dtype=float), zones, length_m)
     if model is None:
         return None
+    span_s = float(t_s[-1] + np.median(np.diff(t_s)))
     try:
         lap_time_s = float(ref.metadata["lap_time_s"])
     except (KeyError, ValueError):
-        lap_time_s = float(t_s[-1] + np.median(np.diff(t_s)))
-        if abs(lap_time_s / model.profile.lap_time_s - 1.0) > LAP_TIME_SPREAD:
-            return None  # not a whole lap: its time cannot be stretched onto the track
+        lap_time_s = span_s
     if not (math.isfinite(lap_time_s) and lap_time_s > 0):
         return None
+    whole = (abs(span_s / lap_time_s - 1.0) <= LAP_TIME_SPREAD
+             and abs(lap_time_s / model.profile.lap_time_s - 1.0) <= LAP_TIME_SPREAD)
+    if t_s[0] != 0.0 or not whole:
+        return None  # not a whole lap from the line: it cannot be stretched onto the track
     distance_m, _ = profile_at(model.profile, t_s, lap_time_s)
     return LapPlacement(t_s, distance_m, zones, length_m)
 

@@ -2,6 +2,7 @@
 
 import { BASE, RESUBMITTABLE, SESSION_KPIS, $, state, el, fmt, fmtTime, shortId, lapLabel, statusBadge, setMsg, api } from "./lib.js";
 import { collectOverrides } from "./params.js";
+import { cornerTable } from "./corners.js";
 import { sortNewestFirst, resubmit, refresh } from "./dashboard.js";
 
 // ------------------------------------------------------------------ batches
@@ -92,6 +93,12 @@ export async function showBatch(id) {
               ),
             ]
           : null,
+        b.summary.grid_points
+          .filter((p) => p.corners && p.corners.corners.length)
+          .map((p) => [
+            el("h3", { text: `Per corner (${p.label})` }),
+            cornerTable(p.corners, lapLabel, `${p.corners.kpi} of the worst event at each corner; Δ = lap − reference, higher is worse`),
+          ]),
       ),
     );
   } catch (err) {

@@ -1,6 +1,9 @@
-// Comparison of two sessions: whole-run KPIs and KPI deltas per braking event.
+// Comparison of two sessions: whole-run KPIs and KPI deltas per braking event, and the
+// Rerun web viewer on one recording of both overlaid (POST /sessions/compare). When the
+// two followed different lever references the page says so and does not colour the
+// deltas better or worse: they compare different requests, not controllers.
 
-import { SESSION_KPIS, EVENT_KPIS, $, state, el, fmt, fmtDelta, shortId, setMsg, api, num } from "./lib.js";
+import { SESSION_KPIS, EVENT_KPIS, $, state, el, fmt, fmtDelta, deltaClass, shortId, setMsg, api, num } from "./lib.js";
 import { sessionSource } from "./dashboard.js";
 
 // ------------------------------------------------------------------ comparison
@@ -10,27 +13,50 @@ export function eventsOf(session) {
   return new Map((session.events ?? []).map((e) => [e.event, e]));
 }
 
-export function deltaCell(a, b) {
+const UNJUDGED = "the lever references differ: not better or worse, only different";
+
+function judged(d, judge) {
+  // class and title of a difference B − A (higher is worse) when it may be judged
+  if (!judge) return ["delta", d === null ? "" : UNJUDGED];
+  return [deltaClass(d), d === null ? "" : d > 0 ? "B is higher (worse)" : d < 0 ? "B is lower (better)" : ""];
+}
+
+export function deltaCell(a, b, judge = true) {
   const d = a === null || b === null ? null : b - a;
-  return el("td", { class: `num ${deltaClass(d)}`, title: d === null ? "" : d > 0 ? "B is higher (worse)" : d < 0 ? "B is lower (better)" : "", text: fmtDelta(d) });
+  const [cls, title] = judged(d, judge);
+  return el("td", { class: `num ${cls}`, title, text: fmtDelta(d) });
 }
 
-export function deltaClass(d) {
-  return d === null || d === 0 ? "delta" : d > 0 ? "delta worse" : "delta better";
-}
-
-export function compareCell(a, b, key) {
+export function compareCell(a, b, key, judge = true) {
   // "A → B" over the difference; the colour repeats what the sign says
   const d = a === null || b === null ? null : b - a;
+  const [cls, title] = judged(d, judge);
   return el(
     "td",
     { class: "num", dataset: { kpi: key } },
     el("div", { text: `${fmt(a)} → ${fmt(b)}` }),
-    el("div", { class: deltaClass(d), title: d === null ? "" : d > 0 ? "B is higher (worse)" : d < 0 ? "B is lower (better)" : "", text: `Δ ${fmtDelta(d)}` }),
+    el("div", { class: cls, title, text: `Δ ${fmtDelta(d)}` }),
   );
 }
 
-export function renderComparison(sa, sb) {
+function overlayCard(overlay) {
+  // overlay: POST /sessions/compare {recording_rrd, recording_viewer_url, timeline, sessions, warning}
+  if (!overlay) return null;
+  const legend = overlay.sessions.map((s) => s.label).join(", ");
+  const link = el("a", { href: overlay.recording_rrd, download: "", text: "download the recording (.rrd)" });
+  return el(
+    "div",
+    { class: "card", id: "compare-overlay" },
+    el("h3", { text: `Overlay on ${overlay.timeline}: ${legend}` }),
+    overlay.recording_viewer_url
+      ? el("iframe", { id: "compare-viewer", src: overlay.recording_viewer_url, title: "Rerun viewer: the sessions overlaid" })
+      : el("p", { class: "hint", text: "The Rerun viewer is not running: " }, link),
+    overlay.recording_viewer_url ? el("p", { class: "hint" }, link) : null,
+  );
+}
+
+export function renderComparison(sa, sb, overlay = null) {
+  const judge = !(overlay && overlay.references_differ);
   const out = $("compare-result");
   const idA = sa.id;
   const idB = sb.id;
@@ -45,7 +71,7 @@ export function renderComparison(sa, sb) {
       "tbody",
       {},
       SESSION_KPIS.map(([key, header, unit]) =>
-        el("tr", {}, el("th", { scope: "row", text: `${header} [${unit}]` }), el("td", { class: "num", text: fmt(kpisA[key]) }), el("td", { class: "num", text: fmt(kpisB[key]) }), deltaCell(num(kpisA[key]), num(kpisB[key]))),
+        el("tr", {}, el("th", { scope: "row", text: `${header} [${unit}]` }), el("td", { class: "num", text: fmt(kpisA[key]) }), el("td", { class: "num", text: fmt(kpisB[key]) }), deltaCell(num(kpisA[key]), num(kpisB[key]), judge)),
       ),
     ),
   );
@@ -69,7 +95,7 @@ export function renderComparison(sa, sb) {
       el("th", { scope: "row", text: String(k) }),
       el("td", { class: "num", text: fmt(a.t_start_s ?? b.t_start_s) }),
       el("td", { class: "num", text: fmt(a.peak_p_ref_bar ?? b.peak_p_ref_bar) }),
-      EVENT_KPIS.map(([key]) => compareCell(num(a[key]), num(b[key]), key)),
+      EVENT_KPIS.map(([key]) => compareCell(num(a[key]), num(b[key]), key, judge)),
     );
   });
   const perEvent = el(
@@ -80,9 +106,11 @@ export function renderComparison(sa, sb) {
     el("tbody", {}, rows.length ? rows : el("tr", { class: "empty" }, el("td", { colspan: 3 + EVENT_KPIS.length, text: "Neither session has braking events." }))),
   );
   const notes = [];
+  const warning = overlay && overlay.warning ? el("p", { class: "warning", id: "compare-warning", role: "alert", text: `A and B ${overlay.warning}.` }) : null;
   if (eventsA.size !== eventsB.size) notes.push(`A has ${eventsA.size} braking events, B has ${eventsB.size}: unmatched events show “—”.`);
   out.replaceChildren(
-    el("div", { class: "card" }, el("div", { class: "scroll" }, summary), el("h3", { text: "Per braking event" }), el("div", { class: "scroll" }, perEvent), notes.map((n) => el("p", { class: "hint", text: n }))),
+    el("div", { class: "card" }, warning, el("div", { class: "scroll" }, summary), el("h3", { text: "Per braking event" }), el("div", { class: "scroll" }, perEvent), notes.map((n) => el("p", { class: "hint", text: n }))),
+    overlayCard(overlay),
   );
 }
 
@@ -100,7 +128,8 @@ export function setupCompare() {
     setMsg(msg, "loading…");
     try {
       const [sa, sb] = await Promise.all([api("GET", `/sessions/${encodeURIComponent(a)}`), api("GET", `/sessions/${encodeURIComponent(b)}`)]);
-      renderComparison(sa, sb);
+      const overlay = a === b ? null : await api("POST", "/sessions/compare", { session_ids: [a, b] });
+      renderComparison(sa, sb, overlay);
       setMsg(msg, a === b ? "A and B are the same session." : "", a === b ? false : undefined);
     } catch (err) {
       setMsg(msg, err.message, false);

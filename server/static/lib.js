@@ -57,6 +57,11 @@ export function fmt(value) {
   return String(parseFloat(value.toPrecision(4)));
 }
 
+export function deltaClass(d) {
+  // a difference where higher is worse: coloured worse / better (never for null or 0)
+  return d === null || d === undefined || d === 0 ? "delta" : d > 0 ? "delta worse" : "delta better";
+}
+
 export function fmtDelta(value) {
   if (value === null || !Number.isFinite(value)) return "—";
   const text = fmt(Math.abs(value));

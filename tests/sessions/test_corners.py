@@ -71,6 +71,9 @@ def test_the_lap_s_own_distance_wins_and_an_unknown_track_places_nothing() -> No
     assert place_lap(_Lap(t_s)) is None
     # 10 s of a ~95 s lap of porto, with no lap time to stretch: not placed
     assert place_lap(_Lap(t_s, {"track": "porto"})) is None
+    # nor 30 s of a lap that carries the whole lap's metadata
+    trace = generate_stint("valle", laps=1, rider=riders()[0], seed=2)[0]
+    assert place_lap(_Lap(trace.t_s[trace.t_s < 30.0], trace.metadata())) is None
     rows = [{"event": 0, "t_start_s": 1.0}]
     annotate_events(rows, None)
     assert rows == [{"event": 0, "t_start_s": 1.0, "distance_m": None, "corner": None}]
