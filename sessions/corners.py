@@ -55,8 +55,11 @@ class CornerError(SessionsError, ValueError):
 class _LeverLike(Protocol):
     """What :func:`place_lap` reads of a :class:`bbw.sessions.io.lever.LeverReference`."""
 
-    t_s: np.ndarray
-    metadata: dict[str, str]
+    @property
+    def t_s(self) -> np.ndarray: ...
+
+    @property
+    def metadata(self) -> dict[str, str]: ...
 
 
 @dataclass(frozen=True)

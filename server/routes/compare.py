@@ -97,7 +97,7 @@ def _series(state: AppState, k: int, row: SessionRow, label: str) -> LapSeries:
         annotate_events(events, placement)
         if placement is not None:
             distance_m = placement.distance_m_at(file.columns["t_s"])
-    return LapSeries(k, label, file.columns, events, distance_m)  # type: ignore[arg-type]  # the columns are what a Telemetry gives by name
+    return LapSeries(k, label, file.columns, events, distance_m)
 
 
 def _same_reference(a: LapSeries, b: LapSeries) -> bool:

@@ -231,7 +231,9 @@ def read_channel_table(path: PathLike, raw: bytes, channels: Mapping[str, str]) 
     if len(body) < 2:
         raise LeverFileError(path, f"has {len(body)} sample rows; at least 2 are needed")
     columns = {ch: data[:, j] * factors[ch] for j, ch in enumerate(index)}
-    measured = {ch: columns[ch] for ch in ("p_bar", "x_mm", "i_a") if ch in columns}
+    measured: dict[str, np.ndarray] = {
+        ch: columns[ch] for ch in ("p_bar", "x_mm", "i_a") if ch in columns
+    }
     return ChannelTable(
         t_s=columns["t_s"], p_ref_bar=columns["p_ref_bar"],
         measured={"t_s": columns["t_s"], **measured} if measured else None,

@@ -44,7 +44,7 @@ from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 import rerun as rr
@@ -133,7 +133,7 @@ def _send_telemetry(rec: rr.RecordingStream, telemetry: Telemetry) -> None:
 
 def _send_lap(
     rec: rr.RecordingStream,
-    telemetry: Telemetry,
+    telemetry: Columns,
     lap: int,
     *,
     label: str | None = None,
@@ -143,9 +143,9 @@ def _send_lap(
     ``distance_m`` (m at each row), on ``lap_distance`` resampled to one sample a metre;
     the legend names each series by the lap's ``label`` (by default ``lap {lap}`` and
     the quantity)."""
-    if len(telemetry) == 0:
-        return
     t_s = np.ascontiguousarray(telemetry["t_s"], dtype=np.float64)
+    if len(t_s) == 0:
+        return
     lap_t_s = t_s - t_s[0]
     time_column = rr.TimeColumn(LAP_TIMELINE, duration=lap_t_s)
     grid_m = None
@@ -360,6 +360,13 @@ def write_rrd(
         rec.disconnect()
 
 
+class Columns(Protocol):
+    """Telemetry columns by name: a :class:`~bbw.core.telemetry.Telemetry`, or the
+    ``columns`` of a telemetry file read back."""
+
+    def __getitem__(self, name: str, /) -> np.ndarray: ...
+
+
 @dataclass(frozen=True, eq=False)
 class LapSeries:
     """One lap (or session) of an overlay recording.
@@ -370,8 +377,8 @@ class LapSeries:
         Number of the lap in the recording (its entity path ``/laps/{lap}``).
     label : str
         What the legend calls it: the lap file or the session name.
-    telemetry : Telemetry
-        Its run, one row per pressure-loop tick.
+    telemetry : Columns
+        Its run, one row per pressure-loop tick (``t_s`` and the lap series' columns).
     events : list of dict
         Its braking-event rows (``bbw.BrakingEvent`` fields, with ``corner`` and
         ``distance_m`` when known).
@@ -381,7 +388,7 @@ class LapSeries:
 
     lap: int
     label: str
-    telemetry: Telemetry
+    telemetry: Columns
     events: list[dict[str, Any]]
     distance_m: np.ndarray | None = None
 
@@ -413,10 +420,9 @@ def log_laps(rec: rr.RecordingStream, laps: Sequence[LapSeries]) -> None:
             t_s = [float(e["t_start_s"]) - float(series.telemetry["t_s"][0]) for e in series.events]
             indexes = [rr.TimeColumn(LAP_TIMELINE, duration=t_s)]
             where = [e.get("distance_m") for e in series.events]
-            if all(isinstance(d, int | float) for d in where):
-                indexes.append(rr.TimeColumn(
-                    LAP_DISTANCE_TIMELINE, sequence=[int(round(d)) for d in where]
-                ))
+            placed = [round(d) for d in where if isinstance(d, int | float)]
+            if len(placed) == len(where):
+                indexes.append(rr.TimeColumn(LAP_DISTANCE_TIMELINE, sequence=placed))
             rec.send_columns(EVENTS_ENTITY, indexes=indexes,
                              columns=rr.TextLog.columns(text=texts, level=["INFO"] * len(texts)))
         rows += [
