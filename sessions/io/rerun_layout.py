@@ -114,6 +114,12 @@ _OVERLAY_VIEWS = {
 }
 
 
+#: The overlay shows the whole lap, whatever the time cursor.
+_WHOLE_LAP = rrb.TimeRange(
+    start=rrb.TimeRangeBoundary.infinite(), end=rrb.TimeRangeBoundary.infinite()
+)
+
+
 def _overlay(laps: Sequence[int], timeline: str) -> rrb.Vertical:
     """The laps overlaid, one view per quantity; the x axis is the time panel's
     timeline (``lap_distance`` or ``lap_time``: switch it there)."""
@@ -125,6 +131,7 @@ def _overlay(laps: Sequence[int], timeline: str) -> rrb.Vertical:
                 origin="/laps",
                 contents=[f"/laps/{lap}{entity}" for lap in lap_numbers],
                 plot_legend=rrb.PlotLegend(corner="RightTop"),
+                axis_x=rrb.TimeAxis(view_range=_WHOLE_LAP),
             )
             for title, entity in _OVERLAY_VIEWS.items()
         ),
@@ -187,7 +194,8 @@ def build_blueprint(
     )
     return rrb.Blueprint(
         rrb.Horizontal(left, events, column_shares=[3, 1] if session else [3, 2]),
-        rrb.TimePanel(timeline=TIMELINE if session else overlay_timeline),
+        rrb.TimePanel(timeline=TIMELINE) if session
+        else rrb.TimePanel(timeline=overlay_timeline, play_state="paused"),
         rrb.BlueprintPanel(state="collapsed"),
         rrb.SelectionPanel(state="collapsed"),
         auto_layout=False,

@@ -159,7 +159,8 @@ def test_compare_page_embeds_the_overlay_and_warns_on_different_references(
         page.goto(f"{base_url}/#compare", wait_until="load")
         pw_expect(page.locator("#health")).to_have_class("health ok", timeout=WAIT_MS)
         pw_expect(page.locator(f"#compare-a option[value='{ids[1]}']")).to_have_count(1)
-        # the same lap, slower hydraulics: no warning, deltas judged, both overlaid
+        # the same lap, slower hydraulics: no warning, the deltas judged, the viewer embedded
+        # (the two pressures lie on top of each other: no pixel count tells them apart)
         page.select_option("#compare-a", ids[0])
         page.select_option("#compare-b", ids[1])
         page.click("#compare-btn")
@@ -168,19 +169,20 @@ def test_compare_page_embeds_the_overlay_and_warns_on_different_references(
         pw_expect(page.locator("#compare-warning")).to_have_count(0)
         assert page.locator("#compare-summary .delta.worse, #compare-summary .delta.better") \
             .count() > 0
-        frame_el.scroll_into_view_if_needed()
-        frame = frame_el.element_handle().content_frame()
-        assert frame is not None
-        frame.wait_for_selector("canvas", state="visible", timeout=WAIT_MS)
-        _wait_for_laps(frame, lambda: frame_el.screenshot(), 2, tmp_path / "compare-overlay.png",
-                       top=(0.0, 0.35), left_width=0.55)
-        # different laps: the warning, and no better/worse colours
+        # different laps: the warning, no better/worse colours, both laps drawn apart
         page.select_option("#compare-b", ids[2])
         page.click("#compare-btn")
         pw_expect(page.locator("#compare-warning")).to_contain_text(
             "different lever references", timeout=WAIT_MS)
         assert page.locator("#compare-result .delta.worse, #compare-result .delta.better") \
             .count() == 0
+        frame_el = page.locator("#compare-viewer")
+        frame_el.scroll_into_view_if_needed()
+        frame = frame_el.element_handle().content_frame()
+        assert frame is not None
+        frame.wait_for_selector("canvas", state="visible", timeout=WAIT_MS)
+        _wait_for_laps(frame, lambda: frame_el.screenshot(), 2, tmp_path / "compare-overlay.png",
+                       top=(0.0, 0.35), left_width=0.55)
         page.locator("#compare-result").scroll_into_view_if_needed()
         page.screenshot(path=str(tmp_path / "compare-warning.png"))
         print(f"screenshot: {tmp_path / 'compare-warning.png'}")
