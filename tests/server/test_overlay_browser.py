@@ -63,6 +63,8 @@ def service(make_server: Callable[..., ServerProcess]) -> Iterator[tuple[str, in
 
 @pytest.fixture(scope="module")
 def browser() -> Iterator[Browser]:
+    """Headless chromium, as in ``test_dashboard_browser.py`` (its fixture is module-scoped
+    there: a fixture of another test module is not shared)."""
     assert Path(CHROMIUM).exists(), f"{CHROMIUM} is missing: run .ci/install-browser.sh"
     with sync_playwright() as pw:
         browser = pw.chromium.launch(executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS)

@@ -93,20 +93,12 @@ def check_stint(paths: list[Path], rrd: Path, out: str, track: str) -> None:
     assert p_bar.max() > 8.0  # hard stops on the overlay
 
 
+@pytest.mark.parametrize("laps", [2, pytest.param(20, marks=pytest.mark.slow)])
 @pytest.mark.parametrize("track", track_names())
-def test_replay_of_two_laps_prints_the_corner_table_and_overlays_by_distance(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str], track: str
+def test_replay_of_a_stint_prints_the_corner_table_and_overlays_by_distance(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], track: str, laps: int
 ) -> None:
-    paths, rrd, out = replay_stint(tmp_path, capsys, track, 2)
-    check_stint(paths, rrd, out, track)
-
-
-@pytest.mark.slow
-@pytest.mark.parametrize("track", track_names())
-def test_replay_of_a_20_lap_stint_prints_the_corner_table_and_overlays_by_distance(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str], track: str
-) -> None:
-    paths, rrd, out = replay_stint(tmp_path, capsys, track, 20)
+    paths, rrd, out = replay_stint(tmp_path, capsys, track, laps)
     check_stint(paths, rrd, out, track)
 
 
