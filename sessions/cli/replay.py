@@ -188,8 +188,8 @@ def _plan(args: argparse.Namespace) -> list[LapJob]:
             f"no input files found in {' '.join(args.inputs)} (expected *.mcap or *.csv)"
         )
     if args.reference_lap is not None:
-        try:
-            reference_label([p.name for p in inputs], args.reference_lap)
+        try:  # to its file name: an index counts the inputs, not only the laps that ran
+            args.reference_lap = reference_label([p.name for p in inputs], args.reference_lap)
         except CornerError as exc:
             raise common.UsageError(f"--reference-lap: {exc}") from None
     points = expand_grid(grid)
