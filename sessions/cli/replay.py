@@ -512,8 +512,10 @@ def cmd_replay(args: argparse.Namespace) -> int:
     else:
         out_dir = args.out.expanduser().absolute() if args.out is not None else None
         try:
-            print(summary_text(outcomes, elapsed_s, out_dir, reference_lap=args.reference_lap))
-        except CornerError as exc:  # e.g. the reference lap failed to replay
-            _error(exc)
-            return common.EXIT_FAILED
+            text = summary_text(outcomes, elapsed_s, out_dir, reference_lap=args.reference_lap)
+        except CornerError:  # the reference lap failed to replay: the others still compare
+            _error(f"--reference-lap {args.reference_lap} did not replay; "
+                   "the per-corner table compares against the first lap that did")
+            text = summary_text(outcomes, elapsed_s, out_dir)
+        print(text)
     return common.EXIT_OK if all(o.ok for o in outcomes) else common.EXIT_FAILED
