@@ -43,6 +43,8 @@ __all__ = [
     "BatchRunPublic",
     "BatchSummary",
     "BrakingEventPublic",
+    "CornerRowPublic",
+    "CornerTablePublic",
     "ErrorPublic",
     "FailurePublic",
     "GridPointPublic",

@@ -32,10 +32,11 @@ def time_panel_timeline(path: Path) -> str:
     """The timeline the embedded blueprint opens the time panel on."""
     reader = RrdReader(path)
     (entry,) = reader.blueprints()
+    name = "TimePanelBlueprint:timeline"
     for chunk in reader.store(store=entry).stream():
-        if chunk.entity_path == "/time_panel":
-            batch = chunk.to_record_batch()
-            return str(batch.column("TimePanelBlueprint:timeline").to_pylist()[0][0])
+        batch = chunk.to_record_batch()
+        if chunk.entity_path == "/time_panel" and name in batch.schema.names:
+            return str(batch.column(name).to_pylist()[0][0])
     raise AssertionError("the blueprint has no time panel")
 
 
