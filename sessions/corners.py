@@ -26,6 +26,7 @@ __all__ = [
     "CORNER_KPIS",
     "ANTICIPATION_S",
     "LAP_TIME_SPREAD",
+    "ZONE_LEAD_FRACTION",
     "CornerError",
     "CornerRow",
     "CornerTable",
@@ -44,8 +45,13 @@ CORNER_KPIS = ("mse_bar2", "delay_ms", "overshoot_pct", "dead_zone_crossing_ms")
 #: span to stand for its lap time: riders of one class lap within a few per cent.
 LAP_TIME_SPREAD = 0.15
 #: How long before the start of a braking zone (s, at the zone's entry speed) a rider may
-#: already touch the lever for it: an event starting earlier than that belongs to no corner.
+#: already touch the lever for it ...
 ANTICIPATION_S = 1.0
+#: ... or how far, as a fraction of the zone's length, if that is more: a rider braking at
+#: 80 % of the grip-limit deceleration (the softest :class:`bbw.sessions.lapgen.Rider`)
+#: needs 1.25 times the zone, and the ramps and the hand's spread come on top (0.45 seen
+#: over 20-lap stints of every rider on both tracks). Earlier than both: no corner.
+ZONE_LEAD_FRACTION = 0.75
 
 
 class CornerError(SessionsError, ValueError):
@@ -111,7 +117,8 @@ class LapPlacement:
 
     def corner_at(self, distance_m: float) -> str | None:
         """The corner whose braking zone ``distance_m`` lies in, or lies at most
-        :data:`ANTICIPATION_S` of travel before; None if none."""
+        :data:`ANTICIPATION_S` of travel or :data:`ZONE_LEAD_FRACTION` of the zone before
+        (the nearest such zone ahead); None if none."""
         best: tuple[float, str] | None = None
         for zone in self.zones:
             if zone.s_start_m <= distance_m <= zone.s_end_m:
@@ -119,7 +126,9 @@ class LapPlacement:
             ahead_m = zone.s_start_m - distance_m
             if self.lap_length_m is not None and ahead_m < 0:
                 ahead_m += self.lap_length_m  # the zone comes round on the next lap
-            if 0 < ahead_m <= zone.v_entry_mps * ANTICIPATION_S and (
+            lead_m = max(zone.v_entry_mps * ANTICIPATION_S,
+                         ZONE_LEAD_FRACTION * (zone.s_end_m - zone.s_start_m))
+            if 0 < ahead_m <= lead_m and (
                 best is None or ahead_m < best[0]
             ):
                 best = (ahead_m, zone.corner)

@@ -10,6 +10,7 @@ import pytest
 from bbw.sessions.circuit import load_track, speed_profile, track_names
 from bbw.sessions.corners import (
     ANTICIPATION_S,
+    ZONE_LEAD_FRACTION,
     CornerError,
     annotate_events,
     corner_table,
@@ -35,7 +36,7 @@ def test_every_lever_application_lands_in_its_braking_zone(name: str) -> None:
     placed in (or just before) the braking zone it was drawn for."""
     zones = speed_profile(load_track(name)).zones
     for rider in riders():
-        for trace in generate_stint(name, laps=3, rider=rider, seed=41):
+        for trace in generate_stint(name, laps=20, rider=rider, seed=23):
             placement = place_lap(_Lap(trace.t_s, trace.metadata()))
             assert placement is not None
             # without its lap time, a whole lap's span stands for it: one sample of
@@ -56,8 +57,9 @@ def test_every_lever_application_lands_in_its_braking_zone(name: str) -> None:
             # one application per zone, in lap order
             assert corners == [z.corner for z in zones][: len(corners)]
             for row, zone in zip(rows, zones, strict=False):
-                assert zone.s_start_m - zone.v_entry_mps * ANTICIPATION_S - 0.05 \
-                    <= row["distance_m"] <= zone.s_end_m + 0.05
+                lead_m = max(zone.v_entry_mps * ANTICIPATION_S,
+                             ZONE_LEAD_FRACTION * (zone.s_end_m - zone.s_start_m))
+                assert zone.s_start_m - lead_m - 0.05 <= row["distance_m"] <= zone.s_end_m + 0.05
 
 
 def test_the_lap_s_own_distance_wins_and_an_unknown_track_places_nothing() -> None:

@@ -12,6 +12,7 @@ from rerun.chunk import RrdReader
 
 from bbw.sessions.circuit import load_track, speed_profile, track_names
 from bbw.sessions.cli.main import main
+from bbw.sessions.corners import ANTICIPATION_S, ZONE_LEAD_FRACTION
 from bbw.sessions.io.lever import write_lever_mcap
 from bbw.sessions.lapgen import generate_stint, riders
 from tests.sessions.test_rerun_output import blueprint_views, read_store, scalars
@@ -43,7 +44,8 @@ def time_panel_timeline(path: Path) -> str:
 def legend_names(store: dict, view_entity: str) -> list[str]:
     """The legend names of ``/laps/*{view_entity}`` in lap order."""
     names = []
-    for entity in sorted(e for e in store if re.fullmatch(rf"/laps/\d+{view_entity}", e)):
+    entities = [e for e in store if re.fullmatch(rf"/laps/\d+{view_entity}", e)]
+    for entity in sorted(entities, key=lambda e: int(e.split("/")[2])):
         for batch in store[entity]:
             if "SeriesLines:names" in batch.schema.names:
                 names.append(batch.column("SeriesLines:names").to_pylist()[0][0])
@@ -75,7 +77,9 @@ def check_stint(paths: list[Path], rrd: Path, out: str, track: str) -> None:
         at_m, n_laps = float(cells[-6]), int(cells[-5])
         assert n_laps == len(paths)
         # the events start where the track brakes for the corner (or just before)
-        assert zone.s_start_m - zone.v_entry_mps * 1.0 <= at_m <= zone.s_end_m
+        lead_m = max(zone.v_entry_mps * ANTICIPATION_S,
+                     ZONE_LEAD_FRACTION * (zone.s_end_m - zone.s_start_m))
+        assert zone.s_start_m - lead_m <= at_m <= zone.s_end_m
     deltas = rest.split(f"each lap against {names[-1]}")[1].split("\n\n")[0].splitlines()[2:]
     assert [line.split()[0] for line in deltas] == names
     assert "(reference)" in deltas[-1]
