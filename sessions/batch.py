@@ -33,6 +33,7 @@ import numpy as np
 from bbw.core.errors import CoreError
 from bbw.core.params import Params, flatten, with_overrides
 from bbw.core.simulation import PRESSURE_RATE_HZ
+from bbw.sessions.corners import annotate_events, place_lap
 from bbw.sessions.errors import SessionsError, one_line
 from bbw.sessions.io.atomic import write_atomically
 from bbw.sessions.io.lever import LeverReference, read_lever, resample
@@ -110,6 +111,9 @@ class LapJob:
     scenario : str or None
         A built-in scenario (``bbw scenarios``) to run instead of a file; exactly one of
         ``path`` and ``scenario`` is given.
+    channels : dict
+        A channel map (bbw channel -> column): read the file as a logger's channel
+        table (:mod:`bbw.sessions.io.channel_table`); empty for a lever file.
 
     Raises
     ------
@@ -127,6 +131,7 @@ class LapJob:
     salvage: bool = False
     keep_telemetry: bool = False
     scenario: str | None = None
+    channels: Mapping[str, str] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if (self.path is None) == (self.scenario is None):
@@ -197,23 +202,25 @@ def _document(run: RunDocument, source: str) -> LapDocument:
 
 
 @functools.lru_cache(maxsize=LAPS_CACHED)
-def _read_resampled(path: str, salvage: bool, _stamp: tuple[int, int, int]
-                    ) -> tuple[LeverReference, np.ndarray]:
-    ref = read_lever(path, salvage=salvage)
+def _read_resampled(path: str, salvage: bool, channels: tuple[tuple[str, str], ...],
+                    _stamp: tuple[int, int, int]) -> tuple[LeverReference, np.ndarray]:
+    ref = read_lever(path, salvage=salvage, channels=dict(channels) or None)
     _, p_ref_bar = resample(ref, PRESSURE_RATE_HZ)
     p_ref_bar.setflags(write=False)
     return ref, p_ref_bar
 
 
-def _lever(path: str, salvage: bool) -> tuple[LeverReference, np.ndarray]:
+def _lever(path: str, salvage: bool, channels: Mapping[str, str]
+           ) -> tuple[LeverReference, np.ndarray]:
     """The lap and its reference resampled to the pressure-loop rate, read once per
     worker for the grid points of a lap that follow each other (keyed by the file's
     inode, size and mtime, so a changed file is read again; a bad one raises each time)."""
+    channel_map = tuple(sorted(channels.items()))
     try:
         st = os.stat(path)
     except OSError:
-        return _read_resampled.__wrapped__(path, salvage, (0, 0, 0))  # its own reason
-    return _read_resampled(path, salvage, (st.st_ino, st.st_size, st.st_mtime_ns))
+        return _read_resampled.__wrapped__(path, salvage, channel_map, (0, 0, 0))  # its reason
+    return _read_resampled(path, salvage, channel_map, (st.st_ino, st.st_size, st.st_mtime_ns))
 
 
 def _simulate(job: LapJob, overrides: dict[str, Any]) -> tuple[SessionResult, LapDocument]:
@@ -222,11 +229,12 @@ def _simulate(job: LapJob, overrides: dict[str, Any]) -> tuple[SessionResult, La
         result = run_scenario(job.scenario, overrides)
         return result, _document(result.as_json(), job.source)
     assert job.path is not None  # LapJob guarantees one of path and scenario
-    ref, p_ref_bar = _lever(job.path, job.salvage)
+    ref, p_ref_bar = _lever(job.path, job.salvage, job.channels)
     result = run_reference(p_ref_bar, source=ref.source, overrides=overrides)
     document = _document(result.as_json(), job.path)
     document["lap"] = dict(ref.metadata)
     document["salvaged"] = ref.salvaged
+    annotate_events(document["events"], place_lap(ref))
     if ref.measured is not None:
         comparison = compare_measured(result.telemetry, result.events, ref.measured)
         for row, per_event in zip(document["events"], comparison["events"], strict=True):

@@ -22,6 +22,7 @@ checked: their chunk's CRC covers the lost part too).
 from __future__ import annotations
 
 import os
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -29,6 +30,7 @@ from typing import Any
 import numpy as np
 
 from bbw.sessions.errors import LeverFileError, TruncatedFileError
+from bbw.sessions.io.channel_table import read_channel_table
 from bbw.sessions.io.lap_checks import (
     MAX_LAP_S,
     MAX_SAMPLES,
@@ -355,7 +357,11 @@ def _lever_from_mcap(
 
 
 def read_lever(
-    path: PathLike, *, salvage: bool = False, max_lap_s: float = MAX_LAP_S
+    path: PathLike,
+    *,
+    salvage: bool = False,
+    max_lap_s: float = MAX_LAP_S,
+    channels: Mapping[str, str] | None = None,
 ) -> LeverReference:
     """Read and validate a lever-reference file (MCAP or CSV, told by its content).
 
@@ -371,6 +377,9 @@ def read_lever(
     max_lap_s : float, default :data:`MAX_LAP_S`
         Longest lap accepted [s], from the first sample (the service passes
         ``BBW_MAX_LAP_S``); checked while the file is read.
+    channels : mapping of str to str, optional
+        Read the file as a logger's channel table with this channel map
+        (:func:`bbw.sessions.io.channel_table.read_channel_table`) instead.
 
     Returns
     -------
@@ -412,6 +421,10 @@ def read_lever(
         raise LeverFileError(path, f"cannot be read ({exc.strerror or exc})") from exc
     if not raw:
         raise LeverFileError(path, "file is empty")
+    if channels:
+        table = read_channel_table(path, raw, channels)
+        return _reference(path, table.t_s, table.p_ref_bar, limits, table.distance_m,
+                          metadata=table.metadata, measured=table.measured)
     if raw.startswith(MCAP_MAGIC):
         return _lever_from_mcap(path, raw, salvage=salvage, limits=limits)
     if Path(path).suffix.lower() == ".mcap":
