@@ -8,9 +8,12 @@ from collections.abc import Callable
 from pathlib import Path
 
 import httpx
+import numpy as np
 import psutil
 import pytest
 from server_harness import ServerProcess, stopped_cleanly, upload, wait_session, wait_until
+
+from bbw.sessions.io.lever import write_lever_mcap
 
 TOKEN = "s3cret-token"
 ANY_ID = "0" * 32
@@ -108,10 +111,14 @@ def test_foreign_host_names_are_refused(client: httpx.Client) -> None:
 
 
 def test_ids_are_generated_never_paths(
-    server: ServerProcess, client: httpx.Client, lap_files: list[Path]
+    server: ServerProcess, client: httpx.Client, tmp_path: Path
 ) -> None:
+    # content no other test uploads: an identical upload would return the stored lap
+    unique = tmp_path / "unique.mcap"
+    t_s = np.arange(0.0, 2.0, 0.01)
+    write_lever_mcap(unique, t_s, 3.0 + 0.5 * np.sin(t_s))
     target = server.data_dir.parent / "escaped.mcap"
-    lap = upload(client, lap_files[0], name="../../../escaped.mcap").json()
+    lap = upload(client, unique, name="../../../escaped.mcap").json()
     assert re.fullmatch(r"[0-9a-f]{32}", lap["id"])
     assert lap["filename"] == "escaped.mcap"
     assert not target.exists()
