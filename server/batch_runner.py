@@ -51,12 +51,14 @@ _log = logging.getLogger("bbw.batches")
 
 @dataclass(frozen=True)
 class BatchRunSpec:
-    """One queued run of a batch: run ``index`` of the batch, a lap at a grid point."""
+    """One queued run of a batch: run ``index`` of the batch, a lap (stored at
+    ``lap_path``, uploaded as ``lap_name``) at a grid point."""
 
     index: int
     lap_path: str
     grid_point: dict[str, Any]
     out_path: str
+    lap_name: str | None = None
 
 
 @dataclass(frozen=True)
@@ -118,7 +120,7 @@ def batch_main(conn: Connection, spec: BatchSpec) -> None:
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(128 + signal.SIGTERM))
     jobs = [
         LapJob(path=r.lap_path, overrides=dict(spec.overrides), grid_point=dict(r.grid_point),
-               out_path=r.out_path)
+               out_path=r.out_path, name=r.lap_name)
         for r in spec.runs
     ]
     by_out = {r.out_path: r.index for r in spec.runs}

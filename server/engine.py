@@ -32,7 +32,7 @@ from concurrent.futures.process import BrokenProcessPool
 from typing import Any, TypedDict
 
 from bbw.server.batch_runner import BatchProcess, BatchRunSpec, BatchSpec
-from bbw.server.errors import CapacityError, ConflictError, UnavailableError
+from bbw.server.errors import CapacityError, ConflictError, NotFoundError, UnavailableError
 from bbw.server.live import LiveSession
 from bbw.server.monitor import cancel_and_wait
 from bbw.server.records import LapInfo, SessionRow, Status
@@ -186,7 +186,9 @@ class Engine:
             overrides=row.overrides, scenario=row.scenario,
             lap_path=None if lap is None else str(self.store.lap_file(lap.id, lap.format)),
             lap_source=None if lap is None else lap.filename,
+            lap_metadata={} if lap is None else lap.metadata,
             viewer_url=self.viewer.grpc_url() if self.viewer is not None else None,
+            max_lap_s=self.settings.max_lap_s,
         )
 
     def submit_session(self, row: SessionRow) -> None:
@@ -312,6 +314,12 @@ class Engine:
         if batch is not None and batch.batch_id == batch_id:
             batch.terminate(reason)
 
+    def batch_process_alive(self, batch_id: str) -> bool:
+        """True while the process of batch ``batch_id`` runs (a cancelled batch has ended
+        in the store before its process has stopped writing)."""
+        batch = self._batch
+        return batch is not None and batch.batch_id == batch_id and not batch.finished.done()
+
     def _batch_spec(self, batch_id: str) -> BatchSpec:
         batch = self.store.get_batch(batch_id)
         laps = self.store.find_laps(batch.lap_ids)
@@ -322,7 +330,7 @@ class Engine:
             lap = laps[run.lap_id]
             runs.append(BatchRunSpec(
                 index=run.idx, lap_path=str(self.store.lap_file(lap.id, lap.format)),
-                grid_point=run.grid_point,
+                lap_name=lap.filename, grid_point=run.grid_point,
                 out_path=str(self.store.batch_run_file(batch_id, run.idx)),
             ))
         return BatchSpec(runs=runs, overrides=batch.overrides, workers=self.settings.workers,
@@ -331,7 +339,10 @@ class Engine:
     async def _run_batches(self) -> None:
         while True:
             batch_id = await self._batches.get()
-            spec = await asyncio.to_thread(self._batch_spec, batch_id)
+            try:
+                spec = await asyncio.to_thread(self._batch_spec, batch_id)
+            except NotFoundError:  # cancelled while queued, then deleted
+                continue
             if not spec.runs:
                 await asyncio.to_thread(self.store.end_batch, batch_id, Status.DONE)
                 continue

@@ -219,7 +219,8 @@ def live_main(conn: Connection, spec: LiveSpec) -> None:
         result = run.finish()
         if feed is not None:
             feed.end(result.events)  # the sender flushes while the files are written
-        write_session_files(result, Path(spec.out_dir), session_id=spec.session_id)
+        write_session_files(result, Path(spec.out_dir), session_id=spec.session_id,
+                            lap=spec.lap_provenance())
     except EXPECTED_ERRORS as exc:
         child.send(Failed(one_line(exc)))
         return

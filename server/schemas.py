@@ -467,6 +467,15 @@ class SessionLinks(BaseModel):
     recording_rrd: str
 
 
+class LapSource(BaseModel):
+    """The uploaded lap a session or batch replays, named as it was uploaded."""
+
+    id: str
+    filename: str = Field(description="name it was uploaded with")
+    metadata: dict[str, str] = Field(
+        description="its bbw.lap record: track, lap, rider, date where known")
+
+
 class SessionSummary(BaseModel):
     """A session in a list."""
 
@@ -477,6 +486,8 @@ class SessionSummary(BaseModel):
     status: Status
     scenario: str | None = Field(description="scenario name, or null for a lap")
     lap_id: str | None
+    lap: LapSource | None = Field(
+        None, description="the lap replayed; null for a scenario or once the lap is deleted")
     live: bool
     set: dict[str, Any] = Field(description="overrides given with the request")
     overrides: dict[str, Any] = Field(description="overrides in force: defaults + set")
@@ -590,6 +601,8 @@ class BatchSummary(BaseModel):
     id: str
     status: Status
     lap_ids: list[str]
+    laps: list[LapSource] = Field(
+        default_factory=list, description="the laps of lap_ids that are still stored")
     set: dict[str, Any]
     overrides: dict[str, Any]
     grid: dict[str, list[Any]]

@@ -586,19 +586,41 @@ class Store:
             )
 
     def requeue_batch(self, batch_id: str) -> BatchRow:
-        """Queue a batch again; its runs that did not finish go back to ``queued``."""
+        """Queue an ``interrupted`` or ``failed`` batch again; its runs that did not finish
+        go back to ``queued``. :class:`ConflictError` if it is in another status by then
+        (a concurrent resubmit won)."""
+        requeued = self.transition("batches", batch_id, allowed=RESUBMITTABLE_STATUSES,
+                                   to=Status.QUEUED, assign="finished_at = NULL, error = NULL")
+        if requeued:  # this call owns the batch now: nothing else moves its runs
+            with self.write("batches") as db:
+                db.execute(
+                    "UPDATE batch_runs SET status = ?, error = NULL WHERE batch_id = ?"
+                    f" AND status NOT IN ({_ENDED})",
+                    (Status.QUEUED, batch_id),
+                )
+        row = self.get_batch(batch_id)
+        if not requeued:
+            raise ConflictError(
+                f"batch is {row.status}; only interrupted or failed batches are resubmitted"
+            )
+        return row
+
+    def delete_batch(self, batch_id: str) -> None:
+        """Delete a batch that has ended, its runs and its files; :class:`ConflictError`
+        while it is queued or running. The status is checked and the rows deleted in one
+        write transaction, so of a delete and a concurrent resubmit one wins."""
+        self.get_batch(batch_id)
         with self.write("batches") as db:
-            db.execute(
-                "UPDATE batch_runs SET status = ?, error = NULL WHERE batch_id = ?"
-                f" AND status NOT IN ({_ENDED})",
-                (Status.QUEUED, batch_id),
-            )
-            db.execute(
-                "UPDATE batches SET status = ?, finished_at = NULL, error = NULL"
-                " WHERE id = ?",
-                (Status.QUEUED, batch_id),
-            )
-        return self.get_batch(batch_id)
+            row = db.execute("SELECT status FROM batches WHERE id = ?", (batch_id,)).fetchone()
+            gone = row is not None and row[0] not in ACTIVE_STATUSES
+            if gone:
+                db.execute("DELETE FROM batch_runs WHERE batch_id = ?", (batch_id,))
+                db.execute("DELETE FROM batches WHERE id = ?", (batch_id,))
+        if row is None:
+            raise NotFoundError("batch", batch_id)
+        if not gone:
+            raise ConflictError(f"batch {batch_id} is {row[0]}: cancel it or let it end first")
+        shutil.rmtree(self._item("batch", batch_id), ignore_errors=True)
 
     # --- parameter defaults -----------------------------------------------------------
 

@@ -19,7 +19,7 @@ import contextlib
 import logging
 import os
 import signal
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -33,6 +33,7 @@ from bbw.sessions.io.atomic import write_atomically
 from bbw.sessions.io.json_safe import json_safe
 from bbw.sessions.io.lever import MAX_LAP_S, read_lever, resample
 from bbw.sessions.io.mcap_scan import MCAP_MAGIC
+from bbw.sessions.io.telemetry_mcap import lap_record
 from bbw.sessions.runner import ChunkedRun, SessionResult
 from bbw.sessions.scenarios import UnknownScenarioError
 from bbw.sessions.version import package_version
@@ -91,9 +92,12 @@ class SessionSpec:
         Dotted-name parameter overrides in force (stored defaults + the request's).
     scenario : str or None
         A built-in scenario; else ``lap_path`` names the lever file, shown as
-        ``lap_source`` (the name it was uploaded with).
+        ``lap_source`` (the name it was uploaded with), with ``lap_metadata`` (its
+        ``bbw.lap`` record) for the telemetry's provenance.
     viewer_url : str or None
         The viewer's gRPC proxy to stream the run to, if one runs.
+    max_lap_s : float
+        The longest lap read (the service's ``BBW_MAX_LAP_S``).
     """
 
     session_id: str
@@ -102,7 +106,16 @@ class SessionSpec:
     scenario: str | None = None
     lap_path: str | None = None
     lap_source: str | None = None
+    lap_metadata: dict[str, str] = field(default_factory=dict)
     viewer_url: str | None = None
+    max_lap_s: float = MAX_LAP_S
+
+    def lap_provenance(self) -> dict[str, str] | None:
+        """The ``bbw.lap`` record of the session's telemetry; None for a scenario."""
+        if self.lap_path is None:
+            return None
+        return lap_record(self.lap_source or Path(self.lap_path).name, self.lap_metadata,
+                          salvaged=False)
 
     def build(self) -> ChunkedRun:
         """The run, ready to step (the lap file read and resampled to 200 Hz)."""
@@ -110,7 +123,7 @@ class SessionSpec:
             return ChunkedRun.for_scenario(self.scenario, self.overrides)
         if self.lap_path is None:
             raise ValueError(f"session {self.session_id} has neither a scenario nor a lap")
-        ref = read_lever(self.lap_path)
+        ref = read_lever(self.lap_path, max_lap_s=self.max_lap_s)
         _, p_ref_bar = resample(ref, PRESSURE_RATE_HZ)
         return ChunkedRun.for_reference(p_ref_bar, source=self.lap_source or ref.source,
                                         overrides=self.overrides)
@@ -180,9 +193,11 @@ def batch_task(job: LapJob) -> LapOutcome:
 
 
 def write_session_files(
-    result: SessionResult, out_dir: Path, *, session_id: str, version: str | None = None
+    result: SessionResult, out_dir: Path, *, session_id: str, version: str | None = None,
+    lap: dict[str, str] | None = None,
 ) -> None:
-    """``telemetry.mcap``, ``telemetry.csv`` and ``recording.rrd`` of a finished run."""
+    """``telemetry.mcap``, ``telemetry.csv`` and ``recording.rrd`` of a finished run
+    (``lap``: the provenance record of a replayed lap, :meth:`SessionSpec.lap_provenance`)."""
     from bbw.sessions.io.rerun_output import write_rrd
     from bbw.sessions.io.telemetry_mcap import telemetry_csv, write_telemetry_mcap
 
@@ -194,7 +209,7 @@ def write_session_files(
         write_telemetry_mcap(
             path, result.telemetry, result.events, scenario=result.scenario,
             params=flatten(result.params), version=version or package_version(),
-            parameter_changes=changes,
+            parameter_changes=changes, lap=lap,
         )
 
     def csv(path: Path) -> None:
@@ -245,7 +260,8 @@ def run_session_job(spec: SessionSpec) -> SessionOutcome | JobFailure:
         run = spec.build()
         run.step(len(run.inputs))
         result = run.finish()
-        write_session_files(result, Path(spec.out_dir), session_id=spec.session_id)
+        write_session_files(result, Path(spec.out_dir), session_id=spec.session_id,
+                            lap=spec.lap_provenance())
     except EXPECTED_ERRORS as exc:
         return JobFailure(one_line(exc))
     viewer = None

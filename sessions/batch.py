@@ -110,6 +110,9 @@ class LapJob:
     scenario : str or None
         A built-in scenario (``bbw scenarios``) to run instead of a file; exactly one of
         ``path`` and ``scenario`` is given.
+    name : str or None
+        The lap's own name (as uploaded) for the telemetry's ``bbw.lap`` record; the
+        file's name if None.
 
     Raises
     ------
@@ -127,6 +130,7 @@ class LapJob:
     salvage: bool = False
     keep_telemetry: bool = False
     scenario: str | None = None
+    name: str | None = None
 
     def __post_init__(self) -> None:
         if (self.path is None) == (self.scenario is None):
@@ -261,13 +265,17 @@ def run_job(job: LapJob) -> LapOutcome:
         with_overrides(Params(), overrides)  # a bad parameter fails before the file is read
         result, document = _simulate(job, overrides)
         if job.out_path is not None:
-            from bbw.sessions.io.telemetry_mcap import write_telemetry_mcap
+            from bbw.sessions.io.telemetry_mcap import lap_record, write_telemetry_mcap
+
+            lap = None if job.path is None else lap_record(
+                job.name or Path(job.path).name, document.get("lap", {}),
+                salvaged=document.get("salvaged", False))
 
             def write(path: Path) -> None:
                 write_telemetry_mcap(
                     path, result.telemetry, result.events, scenario=result.scenario,
                     params=flatten(result.params), version=package_version(),
-                    parameter_changes=result.parameter_changes,
+                    parameter_changes=result.parameter_changes, lap=lap,
                 )
 
             write_atomically(job.out_path, write)

@@ -9,7 +9,8 @@ and worst KPIs per grid point, the worst braking events, the failures), recomput
 every :data:`SUMMARY_MAX_AGE_S` while runs finish. ``GET /batches/{id}/kpis.parquet`` is
 the per-event KPI table of every ended run; the telemetry MCAP is kept for the runs
 :data:`bbw.sessions.batch_output.DEFAULT_TELEMETRY` chooses. ``POST /batches/{id}/cancel``
-ends a queued or running batch: one request wins, the others get 409.
+ends a queued or running batch: one request wins, the others get 409. ``DELETE
+/batches/{id}`` removes an ended batch with its files.
 """
 
 from __future__ import annotations
@@ -33,11 +34,12 @@ from bbw.server.errors import ConflictError, InvalidInputError, NotFoundError, p
 from bbw.server.records import (
     ACTIVE_STATUSES,
     ENDED_STATUSES,
-    RESUBMITTABLE_STATUSES,
     BatchRow,
     BatchRunRow,
+    LapRow,
     Status,
 )
+from bbw.server.routes.laps import lap_source
 from bbw.server.routes.meta import LAPS_PARAMETER, check_laps, checked_overrides
 from bbw.server.schemas import (
     BatchCreate,
@@ -76,9 +78,13 @@ def _time(value: float | None) -> datetime | None:
     return None if value is None else datetime.fromtimestamp(value, UTC)
 
 
-def _summary_fields(row: BatchRow) -> dict[str, Any]:
+def _summary_fields(row: BatchRow, laps: dict[str, LapRow]) -> dict[str, Any]:
+    """The fields of :class:`BatchSummary`; ``laps`` holds (at least) the batch's laps
+    still stored."""
     return {
-        "id": row.id, "status": row.status, "lap_ids": row.lap_ids, "set": row.request_set,
+        "id": row.id, "status": row.status, "lap_ids": row.lap_ids,
+        "laps": [lap_source(laps[i]) for i in row.lap_ids if i in laps],
+        "set": row.request_set,
         "overrides": row.overrides, "grid": row.grid, "total": row.total, "done": row.done,
         "failed": row.failed, "progress": row.done / row.total if row.total else 1.0,
         "created_at": _time(row.created_at), "started_at": _time(row.started_at),
@@ -158,7 +164,8 @@ def _batch_public(state: AppState, row: BatchRow, offset: int = 0,
         )
         for r in runs
     ]
-    return BatchPublic(**_summary_fields(row), results=results, offset=offset, limit=limit,
+    laps = state.store.find_laps(row.lap_ids)
+    return BatchPublic(**_summary_fields(row, laps), results=results, offset=offset, limit=limit,
                        summary=_reports.get(state, row))
 
 
@@ -230,7 +237,8 @@ async def list_batches(
 ) -> list[BatchSummary]:
     """Batches, newest first, with their progress."""
     rows = state.store.list_batches(limit=limit, offset=offset)
-    return [BatchSummary(**_summary_fields(r)) for r in rows]
+    laps = state.store.find_laps(sorted({i for r in rows for i in r.lap_ids}))
+    return [BatchSummary(**_summary_fields(r, laps)) for r in rows]
 
 
 @router.get("/{batch_id}", response_model=BatchPublic, summary="Show a batch",
@@ -276,15 +284,16 @@ async def cancel_batch(batch_id: str, state: State) -> BatchSummary:
     resubmitted). Of concurrent cancels one wins; the others, and a cancel of a batch
     that has ended, get 409."""
 
-    def cancel() -> BatchRow:
+    def cancel() -> BatchSummary:
         row = state.store.get_batch(batch_id)
         if not state.store.end_batch(batch_id, Status.INTERRUPTED, error=CANCELLED):
             raise ConflictError(f"batch is {state.store.get_batch(batch_id).status}: "
                                 "only a queued or running batch is cancelled")
         state.engine.cancel_batch(batch_id, CANCELLED)
-        return state.store.get_batch(row.id)
+        row = state.store.get_batch(row.id)
+        return BatchSummary(**_summary_fields(row, state.store.find_laps(row.lap_ids)))
 
-    return BatchSummary(**_summary_fields(await run_in_threadpool(cancel)))
+    return await run_in_threadpool(cancel)
 
 
 @router.get("/{batch_id}/runs/{index}/telemetry.mcap", response_class=FileResponse,
@@ -312,12 +321,25 @@ async def run_telemetry(batch_id: str, index: int, state: State) -> FileResponse
              summary="Run the unfinished runs of a batch again",
              responses=error_responses(401, 404, 409, 413))
 async def resubmit_batch(batch_id: str, state: State) -> Any:
-    """Queue an ``interrupted`` or ``failed`` batch again; finished runs are kept."""
-    row = state.store.get_batch(batch_id)
-    if row.status not in RESUBMITTABLE_STATUSES:
-        raise ConflictError(
-            f"batch is {row.status}; only interrupted or failed batches are resubmitted"
-        )
+    """Queue an ``interrupted`` or ``failed`` batch again; finished runs are kept. Of
+    concurrent resubmits one wins; the others, and a resubmit of a batch in another
+    status, get 409."""
     row = await run_in_threadpool(state.store.requeue_batch, batch_id)
     state.engine.submit_batch(batch_id)
     return await run_in_threadpool(_batch_public, state, row)
+
+
+@router.delete("/{batch_id}", status_code=204, summary="Delete a batch",
+               responses=error_responses(401, 404, 409))
+async def delete_batch(batch_id: str, state: State) -> Response:
+    """Delete a batch that has ended, its runs and its files (``batches/<id>/``); 409
+    while it is queued or running, or while the process of a cancelled one still stops."""
+
+    def delete() -> None:
+        state.store.get_batch(batch_id)
+        if state.engine.batch_process_alive(batch_id):
+            raise ConflictError(f"batch {batch_id} is still stopping: try again in a moment")
+        state.store.delete_batch(batch_id)
+
+    await run_in_threadpool(delete)
+    return Response(status_code=204)

@@ -21,11 +21,11 @@ from starlette.concurrency import run_in_threadpool
 from bbw.server.deps import State
 from bbw.server.errors import InvalidInputError, PayloadTooLargeError
 from bbw.server.records import LapRow
-from bbw.server.schemas import LapPublic, Limit, Offset, error_responses, rounded
+from bbw.server.schemas import LapPublic, LapSource, Limit, Offset, error_responses, rounded
 from bbw.server.store import check_id, new_id
 from bbw.server.worker import LapRejected
 
-__all__ = ["lap_public", "router"]
+__all__ = ["lap_public", "lap_source", "router"]
 
 router = APIRouter(prefix="/laps", tags=["laps"], responses=error_responses(422, 503))
 _UNSAFE = re.compile(r"[\x00-\x1f\x7f/\\]")
@@ -36,6 +36,11 @@ def lap_public(row: LapRow) -> LapPublic:
     """The API view of a lap row."""
     return LapPublic(**{**rounded(vars(row)),
                         "created_at": datetime.fromtimestamp(row.created_at, UTC)})
+
+
+def lap_source(row: LapRow) -> LapSource:
+    """The provenance of a lap that a session or batch names."""
+    return LapSource(id=row.id, filename=row.filename, metadata=row.metadata)
 
 
 def _display_name(name: str | None) -> str:

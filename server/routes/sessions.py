@@ -22,11 +22,13 @@ from bbw.server.errors import ConflictError, InvalidInputError, NotFoundError
 from bbw.server.records import (
     ACTIVE_STATUSES,
     RESUBMITTABLE_STATUSES,
+    LapRow,
     SessionFile,
     SessionLabels,
     SessionRow,
     Status,
 )
+from bbw.server.routes.laps import lap_source
 from bbw.server.routes.meta import checked_overrides
 from bbw.server.schemas import (
     Limit,
@@ -68,13 +70,16 @@ def _time(value: float | None) -> datetime | None:
 
 def session_public(
     row: SessionRow, state: AppState, base_url: str, *, detail: bool = True,
-    labels: SessionLabels | None = None,
+    labels: SessionLabels | None = None, laps: dict[str, LapRow] | None = None,
 ) -> SessionPublic | SessionSummary:
     """The API view of a session row (with live progress and viewer links); ``labels``
-    are looked up when not given."""
+    and the session's lap (among ``laps``) are looked up when not given."""
     sid = row.id
     if labels is None:
         labels = state.store.session_labels([sid]).get(sid, SessionLabels())
+    if laps is None:
+        laps = state.store.find_laps([row.lap_id] if row.lap_id else [])
+    lap = laps.get(row.lap_id) if row.lap_id else None
     progress = row.progress_t_s
     handle = state.engine.live_session(sid)
     duration_s = row.duration_s
@@ -84,9 +89,8 @@ def session_public(
         if handle is not None:
             changes = list(handle.parameter_changes)
             duration_s = duration_s if handle.duration_s is None else handle.duration_s
-        if duration_s is None and row.lap_id is not None:
-            lap = state.store.find_laps([row.lap_id]).get(row.lap_id)
-            duration_s = None if lap is None else lap.duration_s
+        if duration_s is None and lap is not None:
+            duration_s = lap.duration_s
     if handle is not None and row.status == Status.RUNNING:
         progress = max(progress or 0.0, handle.t_s)
     viewer = state.viewer
@@ -96,7 +100,8 @@ def session_public(
     fields: dict[str, Any] = {
         "id": sid, "name": labels.name, "tags": list(labels.tags), "notes": labels.notes,
         "status": row.status, "scenario": row.scenario,
-        "lap_id": row.lap_id, "live": row.live, "set": row.request_set,
+        "lap_id": row.lap_id, "lap": None if lap is None else lap_source(lap),
+        "live": row.live, "set": row.request_set,
         "overrides": row.overrides, "created_at": _time(row.created_at),
         "started_at": _time(row.started_at), "finished_at": _time(row.finished_at),
         "progress_t_s": progress, "duration_s": duration_s, "kpis": row.kpis,
@@ -164,8 +169,10 @@ async def list_sessions(
     def render() -> bytes:
         rows = state.store.list_sessions(status=status, limit=limit, offset=offset)
         labels = state.store.session_labels([r.id for r in rows])
+        laps = state.store.find_laps([r.lap_id for r in rows if r.lap_id])
         items = [session_public(r, state, base, detail=False,
-                                labels=labels.get(r.id, SessionLabels())) for r in rows]
+                                labels=labels.get(r.id, SessionLabels()), laps=laps)
+                 for r in rows]
         return _SUMMARIES.dump_json(items)
 
     body = state.cache.get(("sessions", status, limit, offset, base), render, extra=viewer_up)

@@ -50,6 +50,7 @@ from bbw.sessions.io.mcap_scan import MCAP_MAGIC, McapLimitError, McapStream, Me
 from bbw.sessions.io.mcap_writer import ChunkedMcapWriter
 from bbw.sessions.io.telemetry_mcap import (
     FLOAT_FORMAT,
+    LAP_METADATA_NAME,
     TELEMETRY_TOPIC,
     encode_json_rows,
     log_time_ns,
@@ -76,7 +77,6 @@ __all__ = [
 
 LEVER_TOPIC = "/bbw/lever"
 LEVER_SCHEMA_NAME = "bbw.LeverReference"
-LAP_METADATA_NAME = "bbw.lap"
 _CSV_HEADER = CSV_HEADER
 _DISTANCE = DISTANCE
 _KIND_WORDS = {KIND_MISSING: "missing", KIND_NULL: "null", KIND_OTHER: "a string or a boolean"}

@@ -59,6 +59,7 @@ __all__ = [
     "EVENTS_TOPIC",
     "FAULTS_TOPIC",
     "FLOAT_FORMAT",
+    "LAP_METADATA_NAME",
     "PARAMETER_CHANGES_TOPIC",
     "SESSION_METADATA_NAME",
     "TELEMETRY_FIELDS",
@@ -66,6 +67,7 @@ __all__ = [
     "SessionMcapWriter",
     "TelemetryFile",
     "encode_json_rows",
+    "lap_record",
     "log_time_ns",
     "read_telemetry_mcap",
     "telemetry_csv",
@@ -78,8 +80,12 @@ EVENTS_TOPIC = "/bbw/events"
 FAULTS_TOPIC = "/bbw/faults"
 PARAMETER_CHANGES_TOPIC = "/bbw/parameter_changes"
 SESSION_METADATA_NAME = "bbw.session"
+#: Metadata record of a lap's provenance: in a lever file ``track``, ``lap``, ``rider``,
+#: ``date``; in the telemetry of a replay also ``file`` and ``salvaged`` (:func:`lap_record`).
+LAP_METADATA_NAME = "bbw.lap"
 #: The topics of a session file, all JSON-encoded.
 _TOPICS = (TELEMETRY_TOPIC, EVENTS_TOPIC, FAULTS_TOPIC, PARAMETER_CHANGES_TOPIC)
+
 
 def _zone_strings(codes: np.ndarray) -> np.ndarray:
     keys = np.array(sorted(ZONE_NAMES), dtype=np.float64)
@@ -126,11 +132,12 @@ def _dumps(obj: object) -> bytes:
 
 
 def _nan_to_none(value: object) -> object:
-    """Plain Python value for JSON: numpy scalars unwrapped, NaN/inf -> None."""
+    """Plain Python value for JSON: numpy scalars unwrapped, NaN/inf -> None, floats
+    rounded to :data:`FLOAT_FORMAT` like the telemetry (0.205, not 0.20500000000000002)."""
     if isinstance(value, np.generic):
         value = value.item()
-    if isinstance(value, float) and not np.isfinite(value):
-        return None
+    if isinstance(value, float):
+        return float(FLOAT_FORMAT % value) if np.isfinite(value) else None
     return value
 
 
@@ -163,6 +170,14 @@ def _session_metadata(scenario: str, params: dict[str, Any], version: str) -> di
     return {"scenario": str(scenario), "params": params_json, "version": str(version)}
 
 
+def lap_record(file: str, metadata: Mapping[str, str], *, salvaged: bool) -> dict[str, str]:
+    """The ``bbw.lap`` record of a replay's telemetry: the lap's file name (as uploaded),
+    its own ``bbw.lap`` metadata and ``salvaged`` (``"true"`` for the readable prefix of
+    a file broken part-way)."""
+    return {**{str(k): str(v) for k, v in metadata.items()}, "file": str(file),
+            "salvaged": "true" if salvaged else "false"}
+
+
 class SessionMcapWriter:
     """A session telemetry file written as the run goes (docs/design.md §4.4).
 
@@ -176,7 +191,7 @@ class SessionMcapWriter:
     ----------
     path : str or os.PathLike
         File to create (overwritten if it exists).
-    scenario, params, version
+    scenario, params, version, lap
         As for :func:`write_telemetry_mcap`.
 
     Raises
@@ -188,7 +203,7 @@ class SessionMcapWriter:
 
     def __init__(
         self, path: str | os.PathLike[str], *, scenario: str, params: dict[str, Any],
-        version: str,
+        version: str, lap: Mapping[str, str] | None = None,
     ) -> None:
         self.path = path
         try:
@@ -198,6 +213,8 @@ class SessionMcapWriter:
         self._file: IO[bytes] = open(path, "wb")  # noqa: SIM115 - closed by finish/__exit__
         self._writer = ChunkedMcapWriter(self._file)
         self._writer.add_metadata(SESSION_METADATA_NAME, session)
+        if lap is not None:
+            self._writer.add_metadata(LAP_METADATA_NAME, dict(lap))
         self._telemetry_id = self._writer.add_channel(TELEMETRY_TOPIC, telemetry_schema())
         self.rows = 0
 
@@ -261,6 +278,7 @@ def write_telemetry_mcap(
     params: dict[str, Any],
     version: str,
     parameter_changes: Sequence[Mapping[str, Any]] | None = None,
+    lap: Mapping[str, str] | None = None,
 ) -> None:
     """Write a session telemetry MCAP file (docs/design.md §4.4).
 
@@ -281,6 +299,9 @@ def write_telemetry_mcap(
     parameter_changes : sequence of dict, optional
         ``{"t_s", "name", "old", "new"}`` records; written to ``/bbw/parameter_changes``
         when given (even if empty).
+    lap : dict of str to str, optional
+        The provenance of a replayed lap (:func:`lap_record`), stored as the ``bbw.lap``
+        metadata record.
 
     Raises
     ------
@@ -301,7 +322,8 @@ def write_telemetry_mcap(
         raise TelemetryFileError(path, f"cannot write session: {exc}") from exc
     del columns
     faults = fault_intervals(telemetry["t_s"], telemetry["fault"])
-    with SessionMcapWriter(path, scenario=scenario, params=params, version=version) as out:
+    with SessionMcapWriter(path, scenario=scenario, params=params, version=version,
+                           lap=lap) as out:
         out.add_telemetry(telemetry)
         out.finish(events, faults, parameter_changes)
 
@@ -351,6 +373,8 @@ class TelemetryFile:
         The ``{t_s, name, old, new}`` records; empty if the file has none.
     faults : list of dict
         The ``bbw.FaultEvent`` messages; empty if the file has none.
+    lap : dict of str to str
+        The ``bbw.lap`` record of a replay (:func:`lap_record`); empty if there is none.
     """
 
     columns: dict[str, np.ndarray]
@@ -358,6 +382,7 @@ class TelemetryFile:
     session: dict[str, Any]
     parameter_changes: list[dict[str, Any]] = field(default_factory=list)
     faults: list[dict[str, Any]] = field(default_factory=list)
+    lap: dict[str, str] = field(default_factory=dict)
 
     def __len__(self) -> int:
         """Number of telemetry ticks."""
@@ -526,4 +551,5 @@ def read_telemetry_mcap(path: str | os.PathLike[str]) -> TelemetryFile:
         faults=rows[FAULTS_TOPIC],
         session=_session(path, stream),
         parameter_changes=rows[PARAMETER_CHANGES_TOPIC],
+        lap=dict(stream.metadata.get(LAP_METADATA_NAME, {})),
     )
