@@ -52,6 +52,7 @@ __all__ = [
     "Health",
     "KpiStatsPublic",
     "LapPublic",
+    "LapSource",
     "Limit",
     "LiveParameterChange",
     "Offset",

@@ -336,8 +336,8 @@ async def delete_batch(batch_id: str, state: State) -> Response:
     while it is queued or running, or while the process of a cancelled one still stops."""
 
     def delete() -> None:
-        state.store.get_batch(batch_id)
-        if state.engine.batch_process_alive(batch_id):
+        row = state.store.get_batch(batch_id)
+        if row.status not in ACTIVE_STATUSES and state.engine.batch_process_alive(batch_id):
             raise ConflictError(f"batch {batch_id} is still stopping: try again in a moment")
         state.store.delete_batch(batch_id)
 
