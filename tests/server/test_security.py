@@ -108,14 +108,17 @@ def test_foreign_host_names_are_refused(client: httpx.Client) -> None:
 
 
 def test_ids_are_generated_never_paths(
-    server: ServerProcess, client: httpx.Client, lap_files: list[Path]
+    server: ServerProcess, client: httpx.Client, tmp_path: Path
 ) -> None:
-    target = server.data_dir.parent / "escaped.mcap"
-    lap = upload(client, lap_files[0], name="../../../escaped.mcap").json()
+    target = server.data_dir.parent / "escaped.csv"
+    own = tmp_path / "own.csv"  # content no other test uploads (the same content is stored once)
+    own.write_text("t_s,p_ref_bar\n" + "".join(f"{k * 0.01:.2f},{k % 70 * 0.3:.1f}\n"
+                                               for k in range(400)))
+    lap = upload(client, own, name="../../../escaped.csv").json()
     assert re.fullmatch(r"[0-9a-f]{32}", lap["id"])
-    assert lap["filename"] == "escaped.mcap"
+    assert lap["filename"] == "escaped.csv"
     assert not target.exists()
-    assert (server.data_dir / "laps" / f"{lap['id']}.mcap").is_file()
+    assert (server.data_dir / "laps" / f"{lap['id']}.csv").is_file()
     for bad in ("%2E%2E", "..%2F..%2Fbbw.sqlite3", "%2Fetc%2Fpasswd", ANY_ID.upper()):
         assert client.get(f"/laps/{bad}").status_code == 404
         assert client.get(f"/sessions/{bad}/telemetry.csv").status_code == 404
