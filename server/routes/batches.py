@@ -29,6 +29,7 @@ from starlette.concurrency import run_in_threadpool
 from bbw.core.errors import ParameterError
 from bbw.core.params import with_overrides
 from bbw.server.batch_runner import telemetry_link, write_kpi_table
+from bbw.server.batch_schemas import BatchPublic, BatchReportPublic, BatchRunPublic, BatchSummary
 from bbw.server.deps import AppState, State
 from bbw.server.errors import ConflictError, InvalidInputError, NotFoundError, parameter_error
 from bbw.server.records import (
@@ -43,10 +44,6 @@ from bbw.server.routes.laps import lap_source
 from bbw.server.routes.meta import LAPS_PARAMETER, check_laps, checked_overrides
 from bbw.server.schemas import (
     BatchCreate,
-    BatchPublic,
-    BatchReportPublic,
-    BatchRunPublic,
-    BatchSummary,
     Limit,
     Offset,
     check_grid,
