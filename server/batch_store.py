@@ -23,6 +23,8 @@ from bbw.server.records import (
 )
 from bbw.server.store_core import _ACTIVE, _ENDED, StoreCore
 
+__all__ = ["BatchStore"]
+
 #: The counts of a batch's runs that :class:`BatchRow` carries.
 _BATCH_COUNTS = (
     f"(SELECT COUNT(*) FROM batch_runs r WHERE r.batch_id = b.id AND r.status IN ({_ENDED}))"

@@ -30,6 +30,8 @@ from bbw.server.records import (
     sql_list,
 )
 
+__all__ = ["StoreCore"]
+
 _R = TypeVar("_R", SessionRow, LapRow, BatchRow, BatchRunRow)
 _ACTIVE = sql_list(ACTIVE_STATUSES)
 _ENDED = sql_list(ENDED_STATUSES)
