@@ -1,7 +1,9 @@
 """The Python layer around the kernel: inputs, configuration, chunked stepping.
 
-:class:`Simulation` prepares the per-tick inputs once, then advances the compiled kernel
-chunk by chunk (:meth:`Simulation.step`); :func:`simulate` runs a whole input in one call.
+:class:`Simulation` advances the compiled kernel chunk by chunk (:meth:`Simulation.step`),
+deriving each chunk's per-tick arrays (reference in Pa, noise, open-loop current) only for
+that chunk, so a long run holds no more than its inputs; :func:`simulate` runs a whole
+input in one call.
 Parameters may change between chunks (:meth:`Simulation.set_params`): the state is kept,
 gains and model are rebuilt, the change takes effect at the next pressure-loop tick.
 """
@@ -273,6 +275,47 @@ def initial_state(params: Params) -> np.ndarray:
     return state
 
 
+#: Most unit normals drawn at once when a stream skips ahead (bounds the memory of a skip).
+_SKIP_DRAWS = 1 << 16
+
+
+class _NormalStream:
+    """Unit normals of one seeded generator, drawn in order a slice at a time.
+
+    ``draw(start, stop)`` returns the values ``start:stop`` of the sequence the generator
+    would give in one call (numpy's ``Generator.standard_normal`` keeps no buffered
+    value, so drawing in pieces continues the same stream); values before ``start`` not
+    yet drawn are drawn and dropped. Slices must be asked for in increasing order.
+
+    Parameters
+    ----------
+    seed : int or sequence of int
+        Seed of ``numpy.random.default_rng``.
+    skip : int
+        Values drawn and dropped first (the stream starts after them).
+    """
+
+    def __init__(self, seed: int | list[int], skip: int = 0) -> None:
+        self._rng = np.random.default_rng(seed)
+        self._drawn = 0
+        self._skip_to(skip)
+        self._origin = skip
+
+    def _skip_to(self, position: int) -> None:
+        while self._drawn < position:
+            k = min(position - self._drawn, _SKIP_DRAWS)
+            self._rng.standard_normal(k)
+            self._drawn += k
+
+    def draw(self, start: int, stop: int) -> np.ndarray:
+        """Values ``start:stop`` of the stream (``start`` at or after the last ``stop``)."""
+        if start + self._origin < self._drawn:
+            raise SimulationError(f"noise values from {start} were already drawn")
+        self._skip_to(start + self._origin)
+        self._drawn += stop - start
+        return self._rng.standard_normal(stop - start)
+
+
 class Simulation:
     """A closed-loop run that can be advanced chunk by chunk.
 
@@ -287,17 +330,14 @@ class Simulation:
     def __init__(self, params: Params, inputs: Inputs) -> None:
         self.inputs = inputs
         n = len(inputs)
-        self._p_ref_pa = np.ascontiguousarray(inputs.p_ref_bar, dtype=np.float64) * 1e5
-        self._i_ol = (
-            np.zeros(n) if inputs.i_open_loop_a is None else np.asarray(inputs.i_open_loop_a, float)
-        )
-        # unit-variance noise drawn once, scaled by the parameters in force at each step
-        rng = np.random.default_rng(params.scenario.seed)
-        self._unit_noise_p = rng.standard_normal(n)
-        self._unit_noise_x = rng.standard_normal(n * POSITION_SUBSTEPS)
-        # the noise of an injected position-noise fault, drawn when first needed
-        self._fault_noise_seed = params.scenario.seed
-        self._unit_noise_fault: np.ndarray | None = None
+        # unit-variance noise, drawn a chunk at a time and scaled by the parameters in
+        # force at each step: one generator gives the pressure noise of every tick, then
+        # the position noise of every position tick (the streams of a single draw of each)
+        seed = params.scenario.seed
+        self._noise_p = _NormalStream(seed)
+        self._noise_x = _NormalStream(seed, skip=n)
+        # the noise of an injected position-noise fault, drawn only while that is the fault kind
+        self._noise_fault = _NormalStream([seed, 1])
         self.state = initial_state(params)
         self.tick = 0
         self.params = params
@@ -321,15 +361,12 @@ class Simulation:
         self._cfg = cfg
         self._coef = coef
 
-    def _fault_unit_noise(self) -> np.ndarray:
-        """Unit-variance noise per position tick for ``fault.kind=position-noise``
-        (empty for any other fault: the largest array of a run is drawn only if used)."""
+    def _fault_unit_noise(self, sub: slice) -> np.ndarray:
+        """Unit-variance noise of the position ticks ``sub`` for
+        ``fault.kind=position-noise`` (empty for any other fault)."""
         if self.params.fault.kind != "position-noise":
             return np.zeros(0)
-        if self._unit_noise_fault is None:
-            rng = np.random.default_rng([self._fault_noise_seed, 1])
-            self._unit_noise_fault = rng.standard_normal(len(self.inputs) * POSITION_SUBSTEPS)
-        return self._unit_noise_fault
+        return self._noise_fault.draw(sub.start, sub.stop)
 
     @property
     def done(self) -> bool:
@@ -350,10 +387,12 @@ class Simulation:
         a_pa = np.full(n, plant.a_bar_per_mm2 * 1e11) if a is None else np.asarray(a[lo:hi]) * 1e11
         b_pa = np.full(n, plant.b_bar_per_mm * 1e8) if b is None else np.asarray(b[lo:hi]) * 1e8
         sub = slice(lo * POSITION_SUBSTEPS, hi * POSITION_SUBSTEPS)
-        noise_x = self._unit_noise_x[sub] * (plant.position_noise_mm * 1e-3)
+        noise_x = self._noise_x.draw(sub.start, sub.stop) * (plant.position_noise_mm * 1e-3)
+        i_ol = self.inputs.i_open_loop_a
         fault = inject(
-            self.params.fault, np.arange(lo, hi) * PRESSURE_DT_S, self._p_ref_pa[lo:hi],
-            plant.current_limit_a, POSITION_SUBSTEPS, self._fault_unit_noise()[sub],
+            self.params.fault, np.arange(lo, hi) * PRESSURE_DT_S,
+            np.ascontiguousarray(self.inputs.p_ref_bar[lo:hi], dtype=np.float64) * 1e5,
+            plant.current_limit_a, POSITION_SUBSTEPS, self._fault_unit_noise(sub),
         )
         advance(
             self.state,
@@ -361,10 +400,10 @@ class Simulation:
             self._scfg,
             self._coef,
             fault.p_ref_pa,
-            self._i_ol[lo:hi],
+            np.zeros(n) if i_ol is None else np.ascontiguousarray(i_ol[lo:hi]),
             a_pa if fault.map_factor is None else a_pa * fault.map_factor,
             b_pa if fault.map_factor is None else b_pa * fault.map_factor,
-            self._unit_noise_p[lo:hi] * (plant.pressure_noise_bar * 1e5),
+            self._noise_p.draw(lo, hi) * (plant.pressure_noise_bar * 1e5),
             noise_x if fault.x_error_m is None else noise_x + fault.x_error_m,
             fault.p_offset_pa,
             fault.p_stuck,
