@@ -1,4 +1,5 @@
-"""Rows of JSON (or CSV) text from numpy columns: one printf per row, no dicts.
+"""Rows of JSON (or CSV) text from numpy columns: JSON a column at a time (compiled,
+:mod:`bbw.sessions.io.text_columns`), CSV one printf per row; no dicts.
 
 The writers of lever and session files (docs/files.md) encode their messages here;
 floats are written with :data:`FLOAT_FORMAT` (12 significant digits), NaN and
@@ -13,6 +14,15 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+
+from bbw.sessions.io.text_columns import (
+    TextColumn,
+    float_column,
+    int_column,
+    join_rows,
+    literal,
+    text_column,
+)
 
 __all__ = [
     "FLOAT_FORMAT", "ColumnField", "as_fields", "encode_json_rows", "fill_rows", "log_time_ns",
@@ -86,8 +96,28 @@ def as_fields(  # the columns as template fields, and their common length
     return fields, next(iter(lengths.values()))
 
 
+def _json_text(values: np.ndarray) -> TextColumn:
+    """A column's JSON texts: floats by :data:`FLOAT_FORMAT` (``null`` if not finite),
+    integers, ``true``/``false``, quoted strings."""
+    kind = values.dtype.kind
+    if kind == "f":
+        return float_column(values, "null")
+    if kind in "iu":
+        return int_column(values)
+    if kind == "b":
+        choices, index = text_column(["false", "true"]), values.astype(np.intp)
+    elif kind in "UO":  # piecewise-constant labels (zones, faults): texts of the runs
+        starts = np.flatnonzero(np.concatenate([[True], values[1:] != values[:-1]]))
+        unique, run_index = np.unique(values[starts], return_inverse=True)
+        index = np.repeat(run_index.ravel(), np.diff(np.append(starts, len(values))))
+        choices = text_column([json.dumps(v) for v in unique.tolist()])
+    else:
+        raise ValueError(f"cannot encode a column of dtype {values.dtype}")
+    return TextColumn(choices.chars[index.ravel()], choices.lengths[index.ravel()])
+
+
 def encode_json_rows(columns: Mapping[str, np.ndarray]) -> list[bytes]:
-    """One compact JSON object per row of ``columns`` (one printf per row, no dicts).
+    """One compact JSON object per row of ``columns``, encoded a column at a time.
 
     Parameters
     ----------
@@ -99,17 +129,28 @@ def encode_json_rows(columns: Mapping[str, np.ndarray]) -> list[bytes]:
     Returns
     -------
     list of bytes
-        UTF-8 JSON objects with the keys in the order of ``columns``.
+        UTF-8 JSON objects with the keys in the order of ``columns`` (the bytes the
+        printf format gives, see :mod:`bbw.sessions.io.text_columns`).
 
     Raises
     ------
     ValueError
         If there are no columns, their lengths differ, or a dtype cannot be encoded.
     """
-    fields, n_rows = as_fields(columns, null="null", quote=True)
-    keys = [json.dumps(name).replace("%", "%%") for name in columns]
-    template = "{" + ",".join(f"{k}:{f.spec}" for k, f in zip(keys, fields, strict=True)) + "}"
-    return [row.encode() for row in fill_rows(template, fields, n_rows)]
+    arrays = {name: np.asarray(values) for name, values in columns.items()}
+    if not arrays:
+        raise ValueError("no columns to encode")
+    lengths = {name: len(values) for name, values in arrays.items()}
+    if len(set(lengths.values())) > 1:
+        raise ValueError(f"columns have different lengths: {lengths}")
+    n_rows = next(iter(lengths.values()))
+    pieces: list[TextColumn] = []
+    for k, (name, values) in enumerate(arrays.items()):
+        pieces += [literal(("{" if k == 0 else ",") + json.dumps(name) + ":"),
+                   _json_text(values)]
+    data, ends = join_rows([*pieces, literal("}")], n_rows)
+    starts = [0, *ends[:-1].tolist()]
+    return [data[a:b] for a, b in zip(starts, ends.tolist(), strict=True)]
 
 
 def log_time_ns(t_s: np.ndarray) -> np.ndarray:
