@@ -25,7 +25,8 @@ from bbw.sessions.io.text_columns import (
 )
 
 __all__ = [
-    "FLOAT_FORMAT", "ColumnField", "as_fields", "encode_json_rows", "fill_rows", "log_time_ns",
+    "FLOAT_FORMAT", "ColumnField", "as_fields", "encode_json_block", "encode_json_rows",
+    "fill_rows", "log_time_ns",
 ]
 
 #: printf format of floats in files: 12 significant digits (relative error <= 5e-12,
@@ -116,7 +117,7 @@ def _json_text(values: np.ndarray) -> TextColumn:
     return TextColumn(choices.chars[index.ravel()], choices.lengths[index.ravel()])
 
 
-def encode_json_rows(columns: Mapping[str, np.ndarray]) -> list[bytes]:
+def encode_json_block(columns: Mapping[str, np.ndarray]) -> tuple[bytes, np.ndarray]:
     """One compact JSON object per row of ``columns``, encoded a column at a time.
 
     Parameters
@@ -128,9 +129,11 @@ def encode_json_rows(columns: Mapping[str, np.ndarray]) -> list[bytes]:
 
     Returns
     -------
-    list of bytes
-        UTF-8 JSON objects with the keys in the order of ``columns`` (the bytes the
-        printf format gives, see :mod:`bbw.sessions.io.text_columns`).
+    data : bytes
+        The UTF-8 JSON objects end to end, with the keys in the order of ``columns``
+        (the bytes the printf format gives, see :mod:`bbw.sessions.io.text_columns`).
+    ends : ndarray of int64
+        Where each row's object ends in ``data``.
 
     Raises
     ------
@@ -143,12 +146,16 @@ def encode_json_rows(columns: Mapping[str, np.ndarray]) -> list[bytes]:
     lengths = {name: len(values) for name, values in arrays.items()}
     if len(set(lengths.values())) > 1:
         raise ValueError(f"columns have different lengths: {lengths}")
-    n_rows = next(iter(lengths.values()))
     pieces: list[TextColumn] = []
     for k, (name, values) in enumerate(arrays.items()):
         pieces += [literal(("{" if k == 0 else ",") + json.dumps(name) + ":"),
                    _json_text(values)]
-    data, ends = join_rows([*pieces, literal("}")], n_rows)
+    return join_rows([*pieces, literal("}")], next(iter(lengths.values())))
+
+
+def encode_json_rows(columns: Mapping[str, np.ndarray]) -> list[bytes]:
+    """:func:`encode_json_block` as one bytes object per row."""
+    data, ends = encode_json_block(columns)
     starts = [0, *ends[:-1].tolist()]
     return [data[a:b] for a, b in zip(starts, ends.tolist(), strict=True)]
 

@@ -65,7 +65,8 @@ class _Pending:
 
     channel: np.ndarray
     sequence: np.ndarray
-    payloads: list[bytes]
+    data: bytes
+    lengths: np.ndarray
     t_ns: np.ndarray
 
 
@@ -135,7 +136,16 @@ class ChunkedMcapWriter:
     def add_messages(self, channel_id: int, payloads: list[bytes], t_ns: np.ndarray) -> None:
         """Queue messages of one channel (log time = publish time = ``t_ns``; sequence
         numbers continue the channel's); full chunks are written."""
-        self._queue(np.full(len(payloads), channel_id), payloads, np.asarray(t_ns))
+        lengths = np.fromiter(map(len, payloads), dtype=np.int64, count=len(payloads))
+        self._queue(np.full(len(payloads), channel_id), b"".join(payloads), lengths,
+                    np.asarray(t_ns))
+
+    def add_block(self, channel_id: int, data: bytes, ends: np.ndarray,
+                  t_ns: np.ndarray) -> None:
+        """:meth:`add_messages` of payloads given as one buffer: message ``k`` is
+        ``data[ends[k - 1]:ends[k]]``."""
+        lengths = np.diff(np.asarray(ends, dtype=np.int64), prepend=0)
+        self._queue(np.full(len(lengths), channel_id), data, lengths, np.asarray(t_ns))
 
     def add_merged(self, streams: Sequence[tuple[int, list[bytes], np.ndarray]]) -> None:
         """Messages of several channels ``(channel_id, payloads, t_ns)``, written merged
@@ -144,14 +154,19 @@ class ChunkedMcapWriter:
         t_ns = np.concatenate([np.asarray(t, dtype=np.int64) for _, _, t in streams])
         payloads = [p for _, rows, _ in streams for p in rows]
         order = np.lexsort((np.arange(len(t_ns)), t_ns))
-        self._queue(channel[order], [payloads[k] for k in order.tolist()], t_ns[order])
+        merged = [payloads[k] for k in order.tolist()]
+        self._queue(channel[order], b"".join(merged),
+                    np.fromiter(map(len, merged), dtype=np.int64, count=len(merged)),
+                    t_ns[order])
 
-    def _queue(self, channel: np.ndarray, payloads: list[bytes], t_ns: np.ndarray) -> None:
-        n = len(payloads)
+    def _queue(self, channel: np.ndarray, data: bytes, lengths: np.ndarray,
+               t_ns: np.ndarray) -> None:
+        n = len(lengths)
         if n == 0:
             return
         t_ns = t_ns.astype(np.int64)
-        sizes = np.fromiter(map(len, payloads), dtype=np.int64, count=n) + _MESSAGE_HEADER.itemsize
+        sizes = lengths + _MESSAGE_HEADER.itemsize
+        ends = np.cumsum(lengths)
         sequence = np.empty(n, dtype=np.int64)
         for c in np.unique(channel).tolist():
             mine = channel == c
@@ -167,8 +182,10 @@ class ChunkedMcapWriter:
         begin = 0
         for cut in [*np.unique(cuts[cuts < n]).tolist(), n]:
             part = slice(begin, cut)
-            self._pending.append(_Pending(channel[part], sequence[part], payloads[begin:cut],
-                                          t_ns[part]))
+            first_byte = int(ends[begin - 1]) if begin else 0
+            self._pending.append(_Pending(channel[part], sequence[part],
+                                          data[first_byte:int(ends[cut - 1])],
+                                          lengths[part], t_ns[part]))
             self._pending_bytes += int(sizes[part].sum())
             if self._pending_bytes >= self._chunk_size:
                 self.flush()
@@ -182,7 +199,8 @@ class ChunkedMcapWriter:
         data, starts = _message_block(
             np.concatenate([p.channel for p in pending]),
             np.concatenate([p.sequence for p in pending]),
-            [row for p in pending for row in p.payloads],
+            b"".join(p.data for p in pending),
+            np.concatenate([p.lengths for p in pending]),
             times := np.concatenate([p.t_ns for p in pending]),
         )
         ids = np.concatenate([p.channel for p in pending])
@@ -252,11 +270,12 @@ class ChunkedMcapWriter:
 
 
 def _message_block(
-    channel: np.ndarray, sequence: np.ndarray, payloads: list[bytes], t_ns: np.ndarray
+    channel: np.ndarray, sequence: np.ndarray, payloads: bytes, lengths: np.ndarray,
+    t_ns: np.ndarray,
 ) -> tuple[bytes, np.ndarray]:
-    """Message records as one bytes object, and the offset where each starts."""
-    n = len(payloads)
-    lengths = np.fromiter(map(len, payloads), dtype=np.int64, count=n)
+    """Message records as one bytes object, and the offset where each starts
+    (``payloads``: the messages' data end to end, ``lengths`` bytes each)."""
+    n = len(lengths)
     header = np.zeros(n, dtype=_MESSAGE_HEADER)
     header["opcode"] = Opcode.MESSAGE
     header["length"] = lengths + (_MESSAGE_HEADER.itemsize - 9)
@@ -271,7 +290,7 @@ def _message_block(
     header_at = (starts[:, None] + np.arange(_MESSAGE_HEADER.itemsize)).ravel()
     is_payload[header_at] = False
     out[header_at] = header.view(np.uint8)
-    out[is_payload] = np.frombuffer(b"".join(payloads), dtype=np.uint8)
+    out[is_payload] = np.frombuffer(payloads, dtype=np.uint8)
     return out.tobytes(), starts
 
 

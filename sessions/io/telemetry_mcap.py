@@ -38,6 +38,7 @@ from bbw.sessions.errors import TelemetryFileError
 from bbw.sessions.io.json_rows import (
     FLOAT_FORMAT,
     as_fields,
+    encode_json_block,
     encode_json_rows,
     fill_rows,
     log_time_ns,
@@ -206,12 +207,12 @@ class SessionMcapWriter:
         if len(telemetry) == 0:
             return
         try:
-            rows = encode_json_rows(_file_columns(telemetry))
+            data, ends = encode_json_block(_file_columns(telemetry))
             t_ns = log_time_ns(telemetry["t_s"])
         except (ValueError, TypeError) as exc:
             raise TelemetryFileError(self.path, f"cannot write session: {exc}") from exc
-        self._writer.add_messages(self._telemetry_id, rows, t_ns)
-        self.rows += len(rows)
+        self._writer.add_block(self._telemetry_id, data, ends, t_ns)
+        self.rows += len(ends)
 
     def finish(
         self,

@@ -33,6 +33,8 @@ _INT_WIDTH = 20
 _TIE_MARGIN = 1e-3
 #: Magnitudes handled by the compiled path (10**k stays a normal float for them).
 _MIN_ABS, _MAX_ABS = 1e-280, 1e280
+#: 10.0**k for k = 0..300 (exact to k = 22, the nearest float beyond: within the margin)
+_POW10 = np.array([10.0**k for k in range(301)])
 
 
 @dataclass(frozen=True)
@@ -96,7 +98,7 @@ def _format_floats(v: np.ndarray, chars: np.ndarray, lengths: np.ndarray,
         e = int(math.floor(math.log10(a)))
         for _ in range(2):
             k = 11 - e
-            scaled = a * 10.0**k if k >= 0 else a / 10.0 ** (-k)
+            scaled = a * _POW10[k] if k >= 0 else a / _POW10[-k]
             if scaled >= 1e12:
                 e += 1
             elif scaled < 1e11:
@@ -104,7 +106,7 @@ def _format_floats(v: np.ndarray, chars: np.ndarray, lengths: np.ndarray,
             else:
                 break
         k = 11 - e
-        scaled = a * 10.0**k if k >= 0 else a / 10.0 ** (-k)
+        scaled = a * _POW10[k] if k >= 0 else a / _POW10[-k]
         if not (1e11 <= scaled < 1e12) or abs(scaled - math.floor(scaled) - 0.5) <= _TIE_MARGIN:
             slow[i] = True
             continue
