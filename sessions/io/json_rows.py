@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from bbw.sessions.io.text_columns import (
+    FLOAT_FORMAT,
     TextColumn,
     float_column,
     int_column,
@@ -29,9 +30,6 @@ __all__ = [
     "fill_rows", "log_time_ns",
 ]
 
-#: printf format of floats in files: 12 significant digits (relative error <= 5e-12,
-#: far below any sensor or model resolution; twice as fast to write as ``repr``).
-FLOAT_FORMAT = "%.12g"
 
 
 @dataclass(frozen=True)

@@ -19,9 +19,14 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-__all__ = ["TextColumn", "float_column", "int_column", "join_rows", "literal", "text_column"]
+__all__ = [
+    "FLOAT_FORMAT", "TextColumn", "float_column", "int_column", "join_rows", "literal",
+    "text_column",
+]
 
-_PRINTF = "%.12g"
+#: printf format of floats in files: 12 significant digits (relative error <= 5e-12,
+#: far below any sensor or model resolution).
+FLOAT_FORMAT = "%.12g"
 #: Width of the text of a float: sign, "0.000" and 12 digits, or 12 digits, a point and
 #: an exponent "e-308".
 _FLOAT_WIDTH = 24
@@ -199,7 +204,7 @@ def float_column(values: np.ndarray, null: str) -> TextColumn:
     _format_floats(v, chars, lengths, slow)
     rows = np.flatnonzero(slow)
     if rows.size:
-        texts = [_PRINTF % x if math.isfinite(x) else null for x in v[rows].tolist()]
+        texts = [FLOAT_FORMAT % x if math.isfinite(x) else null for x in v[rows].tolist()]
         other = text_column(texts)
         if other.chars.shape[1] > _FLOAT_WIDTH:
             chars = np.pad(chars, ((0, 0), (0, other.chars.shape[1] - _FLOAT_WIDTH)))
