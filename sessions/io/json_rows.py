@@ -82,17 +82,22 @@ def fill_rows(template: str, fields: list[ColumnField], n_rows: int) -> list[str
     return [template % row for row in zip(*value_lists, strict=True)]
 
 
-def as_fields(  # the columns as template fields, and their common length
-    columns: Mapping[str, np.ndarray], *, null: str, quote: bool
-) -> tuple[list[ColumnField], int]:
+def _arrays(columns: Mapping[str, np.ndarray]) -> tuple[dict[str, np.ndarray], int]:
+    """The columns as arrays, and their common length."""
     arrays = {name: np.asarray(values) for name, values in columns.items()}
     if not arrays:
         raise ValueError("no columns to encode")
     lengths = {name: len(values) for name, values in arrays.items()}
     if len(set(lengths.values())) > 1:
         raise ValueError(f"columns have different lengths: {lengths}")
-    fields = [_field(a, null=null, quote=quote) for a in arrays.values()]
-    return fields, next(iter(lengths.values()))
+    return arrays, next(iter(lengths.values()))
+
+
+def as_fields(  # the columns as template fields, and their common length
+    columns: Mapping[str, np.ndarray], *, null: str, quote: bool
+) -> tuple[list[ColumnField], int]:
+    arrays, n_rows = _arrays(columns)
+    return [_field(a, null=null, quote=quote) for a in arrays.values()], n_rows
 
 
 def _json_text(values: np.ndarray) -> TextColumn:
@@ -138,17 +143,12 @@ def encode_json_block(columns: Mapping[str, np.ndarray]) -> tuple[bytes, np.ndar
     ValueError
         If there are no columns, their lengths differ, or a dtype cannot be encoded.
     """
-    arrays = {name: np.asarray(values) for name, values in columns.items()}
-    if not arrays:
-        raise ValueError("no columns to encode")
-    lengths = {name: len(values) for name, values in arrays.items()}
-    if len(set(lengths.values())) > 1:
-        raise ValueError(f"columns have different lengths: {lengths}")
+    arrays, n_rows = _arrays(columns)
     pieces: list[TextColumn] = []
     for k, (name, values) in enumerate(arrays.items()):
         pieces += [literal(("{" if k == 0 else ",") + json.dumps(name) + ":"),
                    _json_text(values)]
-    return join_rows([*pieces, literal("}")], next(iter(lengths.values())))
+    return join_rows([*pieces, literal("}")], n_rows)
 
 
 def encode_json_rows(columns: Mapping[str, np.ndarray]) -> list[bytes]:
