@@ -1,4 +1,5 @@
-"""Rows of JSON (or CSV) text from numpy columns: one printf per row, no dicts.
+"""Rows of JSON (or CSV) text from numpy columns: JSON a column at a time (compiled,
+:mod:`bbw.sessions.io.text_columns`), CSV one printf per row; no dicts.
 
 The writers of lever and session files (docs/files.md) encode their messages here;
 floats are written with :data:`FLOAT_FORMAT` (12 significant digits), NaN and
@@ -14,13 +15,21 @@ from typing import Any
 
 import numpy as np
 
+from bbw.sessions.io.text_columns import (
+    FLOAT_FORMAT,
+    TextColumn,
+    float_column,
+    int_column,
+    join_rows,
+    literal,
+    text_column,
+)
+
 __all__ = [
-    "FLOAT_FORMAT", "ColumnField", "as_fields", "encode_json_rows", "fill_rows", "log_time_ns",
+    "FLOAT_FORMAT", "ColumnField", "as_fields", "encode_json_block", "encode_json_rows",
+    "fill_rows", "log_time_ns",
 ]
 
-#: printf format of floats in files: 12 significant digits (relative error <= 5e-12,
-#: far below any sensor or model resolution; twice as fast to write as ``repr``).
-FLOAT_FORMAT = "%.12g"
 
 
 @dataclass(frozen=True)
@@ -73,21 +82,46 @@ def fill_rows(template: str, fields: list[ColumnField], n_rows: int) -> list[str
     return [template % row for row in zip(*value_lists, strict=True)]
 
 
-def as_fields(  # the columns as template fields, and their common length
-    columns: Mapping[str, np.ndarray], *, null: str, quote: bool
-) -> tuple[list[ColumnField], int]:
+def _arrays(columns: Mapping[str, np.ndarray]) -> tuple[dict[str, np.ndarray], int]:
+    """The columns as arrays, and their common length."""
     arrays = {name: np.asarray(values) for name, values in columns.items()}
     if not arrays:
         raise ValueError("no columns to encode")
     lengths = {name: len(values) for name, values in arrays.items()}
     if len(set(lengths.values())) > 1:
         raise ValueError(f"columns have different lengths: {lengths}")
-    fields = [_field(a, null=null, quote=quote) for a in arrays.values()]
-    return fields, next(iter(lengths.values()))
+    return arrays, next(iter(lengths.values()))
 
 
-def encode_json_rows(columns: Mapping[str, np.ndarray]) -> list[bytes]:
-    """One compact JSON object per row of ``columns`` (one printf per row, no dicts).
+def as_fields(  # the columns as template fields, and their common length
+    columns: Mapping[str, np.ndarray], *, null: str, quote: bool
+) -> tuple[list[ColumnField], int]:
+    arrays, n_rows = _arrays(columns)
+    return [_field(a, null=null, quote=quote) for a in arrays.values()], n_rows
+
+
+def _json_text(values: np.ndarray) -> TextColumn:
+    """A column's JSON texts: floats by :data:`FLOAT_FORMAT` (``null`` if not finite),
+    integers, ``true``/``false``, quoted strings."""
+    kind = values.dtype.kind
+    if kind == "f":
+        return float_column(values, "null")
+    if kind in "iu":
+        return int_column(values)
+    if kind == "b":
+        choices, index = text_column(["false", "true"]), values.astype(np.intp)
+    elif kind in "UO":  # piecewise-constant labels (zones, faults): texts of the runs
+        starts = np.flatnonzero(np.concatenate([[True], values[1:] != values[:-1]]))
+        unique, run_index = np.unique(values[starts], return_inverse=True)
+        index = np.repeat(run_index.ravel(), np.diff(np.append(starts, len(values))))
+        choices = text_column([json.dumps(v) for v in unique.tolist()])
+    else:
+        raise ValueError(f"cannot encode a column of dtype {values.dtype}")
+    return TextColumn(choices.chars[index.ravel()], choices.lengths[index.ravel()])
+
+
+def encode_json_block(columns: Mapping[str, np.ndarray]) -> tuple[bytes, np.ndarray]:
+    """One compact JSON object per row of ``columns``, encoded a column at a time.
 
     Parameters
     ----------
@@ -98,18 +132,30 @@ def encode_json_rows(columns: Mapping[str, np.ndarray]) -> list[bytes]:
 
     Returns
     -------
-    list of bytes
-        UTF-8 JSON objects with the keys in the order of ``columns``.
+    data : bytes
+        The UTF-8 JSON objects end to end, with the keys in the order of ``columns``
+        (the bytes the printf format gives, see :mod:`bbw.sessions.io.text_columns`).
+    ends : ndarray of int64
+        Where each row's object ends in ``data``.
 
     Raises
     ------
     ValueError
         If there are no columns, their lengths differ, or a dtype cannot be encoded.
     """
-    fields, n_rows = as_fields(columns, null="null", quote=True)
-    keys = [json.dumps(name).replace("%", "%%") for name in columns]
-    template = "{" + ",".join(f"{k}:{f.spec}" for k, f in zip(keys, fields, strict=True)) + "}"
-    return [row.encode() for row in fill_rows(template, fields, n_rows)]
+    arrays, n_rows = _arrays(columns)
+    pieces: list[TextColumn] = []
+    for k, (name, values) in enumerate(arrays.items()):
+        pieces += [literal(("{" if k == 0 else ",") + json.dumps(name) + ":"),
+                   _json_text(values)]
+    return join_rows([*pieces, literal("}")], n_rows)
+
+
+def encode_json_rows(columns: Mapping[str, np.ndarray]) -> list[bytes]:
+    """:func:`encode_json_block` as one bytes object per row."""
+    data, ends = encode_json_block(columns)
+    starts = [0, *ends[:-1].tolist()]
+    return [data[a:b] for a, b in zip(starts, ends.tolist(), strict=True)]
 
 
 def log_time_ns(t_s: np.ndarray) -> np.ndarray:
