@@ -17,8 +17,16 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from bbw.core.kernel_state import S_CONFIDENCE, S_P_EVENT_START, KernelConfig
+from bbw.core.kernel_state import S_CONFIDENCE, S_MAP_EVENT_START, S_P_EVENT_START, KernelConfig
 from bbw.core.supervisor import COMPARE_TRAVEL_MM
+
+#: Softening of the estimate over one event (at COMPARE_TRAVEL_MM) beyond which the
+#: next event starts from the estimates of the last one's start: more than wear or
+#: temperature change the map in one event, less than the knock-off's 1.4x travel.
+KNOCK_OFF_SOFTENING = 0.2
+#: Confidence the estimates at the last event's start must have had to be restored (a
+#: first event softens the model's prior, which is no knock-off).
+KNOCK_OFF_TRUST = 0.5
 
 __all__ = ["begin_event_caution", "caution_factor", "correction_scale", "gain_confidence"]
 
@@ -30,12 +38,29 @@ def begin_event_caution(state: np.ndarray, cfg: KernelConfig, rls: np.ndarray) -
     confidence in proportion, so that this event is planned against a stiffer map.
     ``rls`` is the estimator's slots of ``state``."""
     d = COMPARE_TRAVEL_MM
+    last = state[S_MAP_EVENT_START : S_MAP_EVENT_START + 3]
     p_now = rls[0] * d + rls[1] * d * d
     p_start = state[S_P_EVENT_START]
+    restored = False
     if p_start > p_now > 0.0:
         drop = 1.0 - p_now / p_start
-        state[S_CONFIDENCE] *= 1.0 - min(drop / cfg.caution_softening, 1.0)
+        if drop > KNOCK_OFF_SOFTENING and last[2] >= KNOCK_OFF_TRUST:
+            # a knock-off: the earned estimates from before it are back, re-learnt quickly
+            # should the softer map stay
+            rls[0] = last[0]
+            rls[1] = last[1]
+            rls[2] = cfg.est_information0
+            rls[3] = 0.0
+            rls[4] = cfg.est_information0
+            p_now = p_start
+            restored = True
+        else:
+            state[S_CONFIDENCE] *= 1.0 - min(drop / cfg.caution_softening, 1.0)
     state[S_P_EVENT_START] = p_now
+    last[0] = rls[0]
+    last[1] = rls[1]
+    # restored estimates are not restored twice: a softening that stays is accepted
+    last[2] = 0.0 if restored else state[S_CONFIDENCE]
 
 
 @njit(cache=True, inline="always")

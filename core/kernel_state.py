@@ -74,6 +74,7 @@ S_SUP = _state.slot(SUP_STATE_SIZE)  # bbw.core.supervisor's state
 S_SAT_FRAC = _state.slot()  # fraction of the last pressure tick's position ticks saturated
 S_CONFIDENCE = _state.slot()  # estimator's confidence in [0, 1] (0: plan on the cautious map)
 S_P_EVENT_START = _state.slot()  # estimated pressure at COMPARE_TRAVEL_MM as the event began, bar
+S_MAP_EVENT_START = _state.slot(3)  # b, a and the confidence as the last event began (caution)
 S_LAG = _state.slot(LAG_STATE_SIZE)  # on-line lag estimate (bbw.core.lag_estimate)
 S_LAG_S = S_LAG + LAG_S  # the lag estimate T_i the controller uses in place of T_i*, s
 S_PLAY_EST = _state.slot(PLAY_STATE_SIZE)  # on-line play estimate (bbw.core.play_estimate)
