@@ -8,8 +8,11 @@ plans, inverts and feeds forward with a map ``caution_stiffness`` times the esti
 (a first contact against a stiffer map than expected does not over-brake), relaxing
 to the estimate itself as the confidence grows; the correction PI's bandwidth rises
 with it from ``corr_caution_ratio`` of its own. At the start of a braking event the
-confidence is cut in proportion to how much the estimate softened during the last one
-(a knock-off the estimator followed, which the next application undoes).
+confidence is cut in proportion to how much the estimate softened during the last one;
+when it softened by more than :data:`KNOCK_OFF_SOFTENING` from estimates the
+estimator had earned (a knock-off it followed, which the next application undoes), the
+event starts from those estimates instead, with the information of a fresh start so
+that a softening that stays is re-learnt within the rise (and accepted the next time).
 """
 
 from __future__ import annotations
@@ -21,22 +24,30 @@ from bbw.core.kernel_state import S_CONFIDENCE, S_MAP_EVENT_START, S_P_EVENT_STA
 from bbw.core.supervisor import COMPARE_TRAVEL_MM
 
 #: Softening of the estimate over one event (at COMPARE_TRAVEL_MM) beyond which the
-#: next event starts from the estimates of the last one's start: more than wear or
-#: temperature change the map in one event, less than the knock-off's 1.4x travel.
+#: next event starts from the estimates of the last one's start. The knock-off's 1.4x
+#: travel softens the nominal map there by 42 %; the map drift and wear of a stint are
+#: gradual (docs/design.md), a few per cent per event at most.
 KNOCK_OFF_SOFTENING = 0.2
 #: Confidence the estimates at the last event's start must have had to be restored (a
 #: first event softens the model's prior, which is no knock-off).
 KNOCK_OFF_TRUST = 0.5
 
-__all__ = ["begin_event_caution", "caution_factor", "correction_scale", "gain_confidence"]
+__all__ = [
+    "KNOCK_OFF_SOFTENING",
+    "KNOCK_OFF_TRUST",
+    "begin_event_caution",
+    "caution_factor",
+    "correction_scale",
+    "gain_confidence",
+]
 
 
 @njit(cache=True)
 def begin_event_caution(state: np.ndarray, cfg: KernelConfig, rls: np.ndarray) -> None:
-    """At the start of a braking event: if the estimate softened during the last one
-    (a knock-off the estimator followed, which the next application undoes), lose
-    confidence in proportion, so that this event is planned against a stiffer map.
-    ``rls`` is the estimator's slots of ``state``."""
+    """At the start of a braking event: if the estimate softened during the last one,
+    lose confidence in proportion, so that this event is planned against a stiffer map;
+    after a knock-off (module docstring) restore the estimates of the last event's start
+    instead. ``rls`` is the estimator's slots of ``state``."""
     d = COMPARE_TRAVEL_MM
     last = state[S_MAP_EVENT_START : S_MAP_EVENT_START + 3]
     p_now = rls[0] * d + rls[1] * d * d

@@ -15,7 +15,8 @@ from bbw.core.play_estimate import compensated_play_m
 from bbw.core.simulation import Simulation
 from bbw.sessions.runner import run_scenario
 from bbw.sessions.scenarios import get_scenario
-from bbw.sessions.worst_case import sweep_figures
+from bbw.sessions.uncertainty import U, campaign_plants
+from bbw.sessions.worst_case import run_figures, sweep_figures
 
 _ENCODER_2UM = {"plant.position_noise_mm": 0.002, "plant.position_quantum_mm": 0.001}
 
@@ -156,3 +157,18 @@ def test_a_hold_does_not_read_as_play() -> None:
     sim = Simulation(params, inputs)
     sim.run()
     assert sim.state[S_PLAY_M] == params.controller.model.hysteresis_mm * 1e-3
+
+
+def _u_plant(index: int) -> dict[str, float]:
+    """Plant ``index`` of the README's campaign over U (seed 0, 300 draws)."""
+    plant = campaign_plants(U, 300, 0)[index]
+    return plant.overrides(U, Params().plant)
+
+
+def test_the_event_after_a_knock_off_starts_from_the_earned_map() -> None:
+    # U's plant #216 (T_i 9.7 ms, b x0.52, K_damp x1.9, 8.6 A): the event after the
+    # knock-off began on the map softened by it and overshot 7.2 % (the knock-off's own
+    # 3.3 %); it now begins on the estimates the knock-off event began with
+    figures = run_figures("knock-off", _u_plant(216))
+    assert figures["knock_off_excess_pct"] <= 5.0
+
