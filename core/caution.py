@@ -25,8 +25,8 @@ from bbw.core.supervisor import COMPARE_TRAVEL_MM
 
 #: Softening of the estimate over one event (at COMPARE_TRAVEL_MM) beyond which the
 #: next event starts from the estimates of the last one's start. The knock-off's 1.4x
-#: travel softens the nominal map there by 42 %; the map drift and wear of a stint are
-#: gradual (docs/design.md), a few per cent per event at most.
+#: travel softens the nominal map there by 42 %; a stint's heating (bbw.core.map_drift:
+#: 1.5 K per bar s, 1e-3 travel per K) softens it by about 2.5 % over a 10 bar, 1 s event.
 KNOCK_OFF_SOFTENING = 0.2
 #: Confidence the estimates at the last event's start must have had to be restored (a
 #: first event softens the model's prior, which is no knock-off).
