@@ -8,8 +8,11 @@ plans, inverts and feeds forward with a map ``caution_stiffness`` times the esti
 (a first contact against a stiffer map than expected does not over-brake), relaxing
 to the estimate itself as the confidence grows; the correction PI's bandwidth rises
 with it from ``corr_caution_ratio`` of its own. At the start of a braking event the
-confidence is cut in proportion to how much the estimate softened during the last one
-(a knock-off the estimator followed, which the next application undoes).
+confidence is cut in proportion to how much the estimate softened during the last one;
+when it softened by more than :data:`KNOCK_OFF_SOFTENING` from estimates the
+estimator had earned (a knock-off it followed, which the next application undoes), the
+event starts from those estimates instead, with the information of a fresh start so
+that a softening that stays is re-learnt within the rise (and accepted the next time).
 """
 
 from __future__ import annotations
@@ -17,25 +20,58 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from bbw.core.kernel_state import S_CONFIDENCE, S_P_EVENT_START, KernelConfig
+from bbw.core.kernel_state import S_CONFIDENCE, S_MAP_EVENT_START, S_P_EVENT_START, KernelConfig
 from bbw.core.supervisor import COMPARE_TRAVEL_MM
 
-__all__ = ["begin_event_caution", "caution_factor", "correction_scale", "gain_confidence"]
+#: Softening of the estimate over one event (at COMPARE_TRAVEL_MM) beyond which the
+#: next event starts from the estimates of the last one's start. The knock-off's 1.4x
+#: travel softens the nominal map there by 42 %; a stint's heating (bbw.core.map_drift:
+#: 1.5 K per bar s, 1e-3 travel per K) softens it by about 2.5 % over a 10 bar, 1 s event.
+KNOCK_OFF_SOFTENING = 0.2
+#: Confidence the estimates at the last event's start must have had to be restored (a
+#: first event softens the model's prior, which is no knock-off).
+KNOCK_OFF_TRUST = 0.5
+
+__all__ = [
+    "KNOCK_OFF_SOFTENING",
+    "KNOCK_OFF_TRUST",
+    "begin_event_caution",
+    "caution_factor",
+    "correction_scale",
+    "gain_confidence",
+]
 
 
 @njit(cache=True)
 def begin_event_caution(state: np.ndarray, cfg: KernelConfig, rls: np.ndarray) -> None:
-    """At the start of a braking event: if the estimate softened during the last one
-    (a knock-off the estimator followed, which the next application undoes), lose
-    confidence in proportion, so that this event is planned against a stiffer map.
-    ``rls`` is the estimator's slots of ``state``."""
+    """At the start of a braking event: if the estimate softened during the last one,
+    lose confidence in proportion, so that this event is planned against a stiffer map;
+    after a knock-off (module docstring) restore the estimates of the last event's start
+    instead. ``rls`` is the estimator's slots of ``state``."""
     d = COMPARE_TRAVEL_MM
+    last = state[S_MAP_EVENT_START : S_MAP_EVENT_START + 3]
     p_now = rls[0] * d + rls[1] * d * d
     p_start = state[S_P_EVENT_START]
+    restored = False
     if p_start > p_now > 0.0:
         drop = 1.0 - p_now / p_start
-        state[S_CONFIDENCE] *= 1.0 - min(drop / cfg.caution_softening, 1.0)
+        if drop > KNOCK_OFF_SOFTENING and last[2] >= KNOCK_OFF_TRUST:
+            # a knock-off: the earned estimates from before it are back, re-learnt quickly
+            # should the softer map stay
+            rls[0] = last[0]
+            rls[1] = last[1]
+            rls[2] = cfg.est_information0
+            rls[3] = 0.0
+            rls[4] = cfg.est_information0
+            p_now = p_start
+            restored = True
+        else:
+            state[S_CONFIDENCE] *= 1.0 - min(drop / cfg.caution_softening, 1.0)
     state[S_P_EVENT_START] = p_now
+    last[0] = rls[0]
+    last[1] = rls[1]
+    # restored estimates are not restored twice: a softening that stays is accepted
+    last[2] = 0.0 if restored else state[S_CONFIDENCE]
 
 
 @njit(cache=True, inline="always")
