@@ -214,7 +214,7 @@ class BatchProcess:
             error = self._start(child_conn)
             if error is not None:
                 status = Status.INTERRUPTED if self._stop_reason is not None else Status.FAILED
-                self.store.end_batch(self.batch_id, status, error=error)
+                self.store.end_batch(self.batch_id, status, error=error, only_running=True)
                 return
             status, error = self._receive()
             self.process.join(timeout=30.0)
@@ -227,7 +227,7 @@ class BatchProcess:
             except OSError as exc:  # GET .../kpis.parquet writes it again
                 _log.warning("batch %s: the KPI table could not be written: %s",
                              self.batch_id, one_line(exc))
-            self.store.end_batch(self.batch_id, status, error=error)
+            self.store.end_batch(self.batch_id, status, error=error, only_running=True)
         finally:
             self._conn.close()
             self.store.release_connection()  # this thread ends here
@@ -256,7 +256,8 @@ class BatchProcess:
             self._stop_reason = reason  # if it has not started yet, it will not
             running = self.process.is_alive()
         if running:
-            self.store.end_batch(self.batch_id, Status.INTERRUPTED, error=reason)
+            self.store.end_batch(self.batch_id, Status.INTERRUPTED, error=reason,
+                                 only_running=True)
             self.process.terminate()
 
 

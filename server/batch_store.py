@@ -117,16 +117,20 @@ class BatchStore(StoreCore):
                 (Status.RUNNING, time.time(), batch_id),
             )
 
-    def end_batch(self, batch_id: str, status: Status, *, error: str | None = None) -> bool:
+    def end_batch(self, batch_id: str, status: Status, *, error: str | None = None,
+                  only_running: bool = False) -> bool:
         """End a batch that is still queued or running (the first end wins).
 
         Runs that did not finish are marked ``interrupted`` with ``error`` as their
-        reason. Returns False if the batch had already ended.
+        reason. Returns False if the batch had already ended. ``only_running``: end it
+        only if it is ``running`` (the batch's own process ending: a batch cancelled and
+        then resubmitted is ``queued`` again, and its old process must not end that).
         """
+        ending = Status.RUNNING.value if only_running else None
         with self.write("batches") as db:
             changed = db.execute(
                 "UPDATE batches SET status = ?, finished_at = ?, error = ? WHERE id = ?"
-                f" AND status IN ({_ACTIVE})",
+                + (f" AND status = '{ending}'" if ending else f" AND status IN ({_ACTIVE})"),
                 (status, time.time(), error, batch_id),
             ).rowcount
             if changed:

@@ -44,6 +44,7 @@ from bbw.server.worker import (
     LapRejected,
     LiveSpec,
     SessionSpec,
+    init_lap_worker,
     init_worker,
     inspect_lap,
     run_session_job,
@@ -113,7 +114,7 @@ class Engine:
         """Start the pools (all their processes) and the batch queue."""
         watch_me()  # every worker exits when this process does, even after a SIGKILL
         pool = self._pool = WorkerPool(self.settings.workers, self._ctx, initializer=init_worker)
-        laps = self._lap_pool = WorkerPool(LAP_WORKERS, self._ctx, initializer=init_worker)
+        laps = self._lap_pool = WorkerPool(LAP_WORKERS, self._ctx, initializer=init_lap_worker)
         warm = [asyncio.wrap_future(p.submit(warm_up)) for p in (pool, laps)
                 for _ in range(p.workers)]
         await asyncio.wait_for(asyncio.gather(*warm), 120.0)

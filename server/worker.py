@@ -16,6 +16,7 @@ every pool runs in each of its workers, and which :func:`init_worker` starts too
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import logging
 import os
 import signal
@@ -44,11 +45,13 @@ __all__ = [
     "WATCH_ENV",
     "WORKER_NICE",
     "JobFailure",
+    "LAP_WORKER_NAME",
     "LapRejected",
     "LiveSpec",
     "SessionSpec",
     "batch_task",
     "exit_reason",
+    "init_lap_worker",
     "init_worker",
     "inspect_lap",
     "load_kernel",
@@ -162,6 +165,21 @@ def init_worker() -> None:
     with contextlib.suppress(OSError):  # not permitted on some systems
         os.nice(WORKER_NICE)
     start_parent_watchdog()
+
+
+#: Process name (``comm``, as ``ps`` and ``top`` show it) of the lap-check worker, which
+#: tells it from the session workers that share its forkserver.
+LAP_WORKER_NAME = "bbw-lap-check"
+#: ``prctl`` option that sets the calling thread's name (Linux).
+_PR_SET_NAME = 15
+
+
+def init_lap_worker() -> None:
+    """Pool initializer of the lap-check pool: :func:`init_worker`, and the process named
+    :data:`LAP_WORKER_NAME` (Linux; elsewhere it keeps its name)."""
+    init_worker()
+    with contextlib.suppress(OSError, AttributeError):
+        ctypes.CDLL(None).prctl(_PR_SET_NAME, LAP_WORKER_NAME.encode(), 0, 0, 0)
 
 
 def load_kernel() -> None:

@@ -36,6 +36,7 @@ from server_harness import (
     wait_until,
 )
 
+from bbw.server.worker import LAP_WORKER_NAME
 from bbw.sessions.circuit import load_track
 from bbw.sessions.io.lever import write_lever_mcap
 from bbw.sessions.lapgen import generate_stint, riders
@@ -88,8 +89,10 @@ def _batch_workers(server: ServerProcess) -> list[psutil.Process]:
 
 def _session_workers(server: ServerProcess) -> list[psutil.Process]:
     """Processes of the session pool, when no live session or batch runs: the children of
-    the server's forkserver (a batch process would have children of its own)."""
-    return [p for p in _forkserver(server).children() if not p.children()]
+    the server's forkserver (a batch process would have children of its own), less the
+    lap-check worker (named by its initializer)."""
+    return [p for p in _forkserver(server).children()
+            if not p.children() and p.name() != LAP_WORKER_NAME]
 
 
 def _kill(proc: psutil.Process) -> None:
