@@ -15,7 +15,15 @@ from typing import Any
 import httpx
 import numpy as np
 import pytest
-from server_harness import PYTHON, WINDOW_S, ServerProcess, free_port, server_env
+from server_harness import (
+    CHROMIUM,
+    CHROMIUM_ARGS,
+    PYTHON,
+    WINDOW_S,
+    ServerProcess,
+    free_port,
+    server_env,
+)
 
 from bbw.sessions.circuit import load_track
 from bbw.sessions.io.lever import write_lever_csv, write_lever_mcap
@@ -107,3 +115,18 @@ def full_lap_files(tmp_path_factory: pytest.TempPathFactory) -> list[Path]:
     return paths
 
 
+
+
+@pytest.fixture(scope="module")
+def browser() -> Iterator[Any]:
+    """Headless Debian chromium through playwright (``.ci/install-browser.sh``), one per
+    test module: the browser tests of the dashboard, the replay overlay and compare."""
+    from playwright.sync_api import sync_playwright
+
+    assert Path(CHROMIUM).exists(), f"{CHROMIUM} is missing: run .ci/install-browser.sh"
+    with sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS)
+        try:
+            yield browser
+        finally:
+            browser.close()

@@ -258,3 +258,17 @@ def check_session_files(folder: Path, session_id: str, duration_s: float) -> Non
 def partial_files(data_dir: Path) -> list[Path]:
     """Files being written (``.<name>.<pid>.<hex>.tmp``) under sessions/ and batches/."""
     return [p for sub in ("sessions", "batches") for p in (data_dir / sub).glob("*/.*.tmp")]
+
+
+#: Debian's chromium, which the browser tests drive headless (``.ci/install-browser.sh``).
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = [
+    "--no-sandbox",
+    "--use-gl=angle",
+    "--use-angle=swiftshader",
+    "--enable-unsafe-swiftshader",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+]

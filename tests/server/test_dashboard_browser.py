@@ -30,24 +30,13 @@ from typing import Any
 
 import numpy as np
 import pytest
-from playwright.sync_api import Browser, Page, sync_playwright
+from playwright.sync_api import Browser, Page
 from playwright.sync_api import expect as pw_expect
-from server_harness import ServerProcess
+from server_harness import CHROMIUM, ServerProcess
 
 from bbw.sessions.io.lever import write_lever_mcap
 from bbw.sessions.lapgen import generate_lap, get_rider, riders
 
-CHROMIUM = "/usr/bin/chromium"
-CHROMIUM_ARGS = [
-    "--no-sandbox",
-    "--use-gl=angle",
-    "--use-angle=swiftshader",
-    "--enable-unsafe-swiftshader",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--no-first-run",
-]
 REPO = Path(__file__).resolve().parents[2]
 WAIT_MS = 60_000  # the longest any single wait may take
 VIEWPORT = {"width": 1400, "height": 900}
@@ -132,15 +121,6 @@ def service(make_server: Callable[..., ServerProcess]) -> str:
     print(f"server log: {server.log_path}")
     return server.base_url
 
-
-@pytest.fixture(scope="module")
-def browser() -> Iterator[Browser]:
-    with sync_playwright() as pw:
-        browser = pw.chromium.launch(executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS)
-        try:
-            yield browser
-        finally:
-            browser.close()
 
 
 @pytest.fixture(scope="module")

@@ -25,12 +25,10 @@ from typing import Any
 import httpx
 import numpy as np
 import pytest
-from playwright.sync_api import Browser, Frame, Page, sync_playwright
+from playwright.sync_api import Browser, Frame, Page
 from playwright.sync_api import expect as pw_expect
 from server_harness import ServerProcess, upload, wait_session
 from test_dashboard_browser import (
-    CHROMIUM,
-    CHROMIUM_ARGS,
     VIEWPORT,
     WAIT_MS,
     _get_json,
@@ -59,19 +57,6 @@ def service(make_server: Callable[..., ServerProcess]) -> Iterator[tuple[str, in
         time.sleep(0.5)
         health = _get_json(f"{server.base_url}/health")
     yield server.base_url, int(health["viewer"]["web_port"])
-
-
-@pytest.fixture(scope="module")
-def browser() -> Iterator[Browser]:
-    """Headless chromium, as in ``test_dashboard_browser.py`` (its fixture is module-scoped
-    there: a fixture of another test module is not shared)."""
-    assert Path(CHROMIUM).exists(), f"{CHROMIUM} is missing: run .ci/install-browser.sh"
-    with sync_playwright() as pw:
-        browser = pw.chromium.launch(executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS)
-        try:
-            yield browser
-        finally:
-            browser.close()
 
 
 class _CorsHandler(http.server.SimpleHTTPRequestHandler):
