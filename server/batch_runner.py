@@ -242,7 +242,9 @@ class BatchProcess:
                 return Status.FAILED, None
             match message:
                 case RunFinished(index, result):
-                    self.store.set_run_result(self.batch_id, index, result)
+                    with self._lock:  # once stopped, its runs may be queued again
+                        if self._stop_reason is None:
+                            self.store.set_run_result(self.batch_id, index, result)
                 case BatchDone():
                     return Status.DONE, None
                 case BatchFailed(reason):

@@ -141,15 +141,21 @@ class BatchStore(StoreCore):
                 )
         return bool(changed)
 
-    def set_run_result(self, batch_id: str, index: int, result: RunResult) -> None:
-        """The outcome of one run of a batch."""
+    def set_run_result(self, batch_id: str, index: int, result: RunResult) -> bool:
+        """The outcome of one run of a batch, if that run is still queued or running.
+
+        A run the batch's end has already marked ``interrupted`` keeps that status: a
+        result still in the pipe when a batch is cancelled is dropped, so a cancelled
+        batch's count stops at the cancel. Returns True if the result was stored.
+        """
         with self.write("batches") as db:
-            db.execute(
+            changed = db.execute(
                 "UPDATE batch_runs SET status = ?, kpis = ?, events = ?, error = ?,"
-                " finished_at = ? WHERE batch_id = ? AND idx = ?",
+                f" finished_at = ? WHERE batch_id = ? AND idx = ? AND status IN ({_ACTIVE})",
                 (Status.DONE if result["ok"] else Status.FAILED, dumps(result["kpis"]),
                  dumps(result["events"]), result["error"], time.time(), batch_id, int(index)),
-            )
+            ).rowcount
+        return bool(changed)
 
     def requeue_batch(self, batch_id: str) -> BatchRow:
         """Queue an ``interrupted`` or ``failed`` batch again; its runs that did not finish
