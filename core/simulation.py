@@ -2,8 +2,9 @@
 
 :class:`Simulation` advances the compiled kernel chunk by chunk (:meth:`Simulation.step`),
 deriving each chunk's per-tick arrays (reference in Pa, noise, open-loop current) only for
-that chunk, so a long run holds no more than its inputs; :func:`simulate` runs a whole
-input in one call.
+that chunk; :func:`simulate` runs a whole input in one call. The inputs are either held
+whole (:class:`Inputs`) or produced block by block as the run asks for them
+(:class:`InputStream`): a long run then holds one block and one chunk.
 Parameters may change between chunks (:meth:`Simulation.set_params`): the state is kept,
 gains and model are rebuilt, the change takes effect at the next pressure-loop tick.
 """
@@ -11,6 +12,7 @@ gains and model are rebuilt, the change takes effect at the next pressure-loop t
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -44,6 +46,8 @@ from bbw.core.telemetry import COLUMN_INDEX, COLUMNS, ZONE_DEAD, Telemetry
 
 __all__ = [
     "PRESSURE_RATE_HZ",
+    "InputSource",
+    "InputStream",
     "Inputs",
     "Simulation",
     "kernel_config",
@@ -106,6 +110,111 @@ class Inputs:
     def duration_s(self) -> float:
         """Length of the run, s."""
         return len(self) * PRESSURE_DT_S
+
+    @property
+    def open_loop(self) -> bool:
+        """Whether an open-loop current drives the plant (``i_open_loop_a`` given)."""
+        return self.i_open_loop_a is not None
+
+    def window(self, start: int, stop: int) -> Inputs:
+        """The inputs of ticks ``start:stop`` (``self`` when that is all of them)."""
+        if (start, stop) == (0, len(self)):
+            return self
+        return Inputs(self.p_ref_bar[start:stop],
+                      *(None if v is None else v[start:stop] for v in self.optional_arrays()))
+
+    def optional_arrays(self) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray | None]:
+        """``a_true_bar_per_mm2``, ``b_true_bar_per_mm``, ``i_open_loop_a``."""
+        return self.a_true_bar_per_mm2, self.b_true_bar_per_mm, self.i_open_loop_a
+
+    @staticmethod
+    def joined(parts: list[Inputs]) -> Inputs:
+        """Consecutive inputs (all with the same optional arrays) as one."""
+        optional = zip(*(part.optional_arrays() for part in parts), strict=True)
+        return Inputs(np.concatenate([part.p_ref_bar for part in parts]),
+                      *(None if v[0] is None else np.concatenate(v) for v in optional))
+
+
+class InputStream:
+    """The inputs of a run produced block by block as the run advances.
+
+    :meth:`window` pulls blocks from ``blocks()`` only as far as the ticks it is asked
+    for and drops those it has passed, so a run of any length holds about one block. The
+    windows of a run come in order; asking for ticks already passed starts ``blocks()``
+    again from the beginning (a second run of the same stream).
+
+    Parameters
+    ----------
+    n_ticks : int
+        Ticks of the whole run (the blocks' lengths add up to it).
+    blocks : callable
+        ``blocks()`` iterates the consecutive blocks (:class:`Inputs`, each checked when it
+        is built), all with the same optional arrays.
+    open_loop : bool
+        Whether the blocks carry an open-loop current (:attr:`Inputs.open_loop`).
+    """
+
+    def __init__(
+        self, n_ticks: int, blocks: Callable[[], Iterable[Inputs]], *, open_loop: bool = False
+    ) -> None:
+        if n_ticks <= 0:
+            raise SimulationError(f"n_ticks={n_ticks}: nothing to simulate")
+        self._n = n_ticks
+        self._blocks = blocks
+        self.open_loop = open_loop
+        self._restart()
+
+    def _restart(self) -> None:
+        self._iter: Iterator[Inputs] = iter(self._blocks())
+        self._pending: list[Inputs] = []  # blocks not yet passed, in order
+        self._start = 0  # tick of the first pending block's first value
+        self._end = 0  # ticks pulled so far
+        self._given: list[bool] | None = None  # which optional arrays the blocks have
+
+    def _pull(self) -> None:
+        block = next(self._iter, None)
+        if block is None:
+            raise SimulationError(f"the input blocks end at tick {self._end} of {self._n}")
+        given = [v is not None for v in block.optional_arrays()]
+        self._given = self._given or given
+        if given != self._given or block.open_loop != self.open_loop:
+            raise SimulationError(f"the input block at tick {self._end} has other arrays")
+        self._pending.append(block)
+        self._end += len(block)
+        if self._end > self._n:
+            raise SimulationError(f"the input blocks run past the {self._n} ticks of the run")
+
+    def __len__(self) -> int:
+        return self._n
+
+    @property
+    def duration_s(self) -> float:
+        """Length of the run, s."""
+        return self._n * PRESSURE_DT_S
+
+    def window(self, start: int, stop: int) -> Inputs:
+        """The inputs of ticks ``start:stop``, ``0 <= start < stop <= len(self)``."""
+        if not 0 <= start < stop <= self._n:
+            raise SimulationError(f"ticks {start}:{stop} are not in the run's 0:{self._n}")
+        if start < self._start:
+            self._restart()
+        while self._end < stop:
+            self._pull()
+        while self._start + len(self._pending[0]) <= start:  # passed: dropped
+            self._start += len(self._pending.pop(0))
+        if self._start + len(self._pending[0]) >= stop:  # within one block
+            return self._pending[0].window(start - self._start, stop - self._start)
+        parts, at = [], self._start
+        for block in self._pending:
+            lo, hi = max(start - at, 0), min(stop - at, len(block))
+            if lo < hi:
+                parts.append(block.window(lo, hi))
+            at += len(block)
+        return Inputs.joined(parts)
+
+
+#: The inputs a :class:`Simulation` runs on: held whole or produced block by block.
+InputSource = Inputs | InputStream
 
 
 def kernel_config(params: Params) -> tuple[KernelConfig, np.ndarray]:
@@ -323,11 +432,11 @@ class Simulation:
     ----------
     params : Params
         The parameter tree.
-    inputs : Inputs
+    inputs : Inputs or InputStream
         Reference and plant-map schedules, one value per pressure-loop tick.
     """
 
-    def __init__(self, params: Params, inputs: Inputs) -> None:
+    def __init__(self, params: Params, inputs: InputSource) -> None:
         self.inputs = inputs
         n = len(inputs)
         # unit-variance noise, drawn a chunk at a time and scaled by the parameters in
@@ -350,7 +459,7 @@ class Simulation:
         ``controller.model.b_bar_per_mm``) re-seeds the estimates with it.
         """
         cfg, coef = kernel_config(params)
-        if self.inputs.i_open_loop_a is not None:
+        if self.inputs.open_loop:
             cfg = cfg._replace(open_loop=1.0)
         self._scfg = supervisor_config(params)
         old, new = self.params.controller.model, params.controller.model
@@ -381,17 +490,19 @@ class Simulation:
         hi = min(lo + n_ticks, len(self.inputs))
         n = hi - lo
         out = np.empty((n, len(COLUMNS)))
+        if n == 0:
+            return Telemetry(out)
+        inputs = self.inputs.window(lo, hi)
         plant = self.params.plant
-        a = self.inputs.a_true_bar_per_mm2
-        b = self.inputs.b_true_bar_per_mm
-        a_pa = np.full(n, plant.a_bar_per_mm2 * 1e11) if a is None else np.asarray(a[lo:hi]) * 1e11
-        b_pa = np.full(n, plant.b_bar_per_mm * 1e8) if b is None else np.asarray(b[lo:hi]) * 1e8
+        a, b = inputs.a_true_bar_per_mm2, inputs.b_true_bar_per_mm
+        a_pa = np.full(n, plant.a_bar_per_mm2 * 1e11) if a is None else a * 1e11
+        b_pa = np.full(n, plant.b_bar_per_mm * 1e8) if b is None else b * 1e8
         sub = slice(lo * POSITION_SUBSTEPS, hi * POSITION_SUBSTEPS)
         noise_x = self._noise_x.draw(sub.start, sub.stop) * (plant.position_noise_mm * 1e-3)
-        i_ol = self.inputs.i_open_loop_a
+        i_ol = inputs.i_open_loop_a
         fault = inject(
             self.params.fault, np.arange(lo, hi) * PRESSURE_DT_S,
-            np.ascontiguousarray(self.inputs.p_ref_bar[lo:hi], dtype=np.float64) * 1e5,
+            np.ascontiguousarray(inputs.p_ref_bar, dtype=np.float64) * 1e5,
             plant.current_limit_a, POSITION_SUBSTEPS, self._fault_unit_noise(sub),
         )
         advance(
@@ -400,7 +511,7 @@ class Simulation:
             self._scfg,
             self._coef,
             fault.p_ref_pa,
-            np.zeros(n) if i_ol is None else np.ascontiguousarray(i_ol[lo:hi]),
+            np.zeros(n) if i_ol is None else np.ascontiguousarray(i_ol),
             a_pa if fault.map_factor is None else a_pa * fault.map_factor,
             b_pa if fault.map_factor is None else b_pa * fault.map_factor,
             self._noise_p.draw(lo, hi) * (plant.pressure_noise_bar * 1e5),
@@ -419,6 +530,6 @@ class Simulation:
         return self.step(len(self.inputs) - self.tick)
 
 
-def simulate(params: Params, inputs: Inputs) -> Telemetry:
+def simulate(params: Params, inputs: InputSource) -> Telemetry:
     """Run ``inputs`` through the closed loop in one call."""
     return Simulation(params, inputs).run()

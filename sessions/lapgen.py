@@ -20,6 +20,7 @@ and ``p_ref_bar`` is exactly 0. All randomness comes from the ``rng`` passed in.
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
 from dataclasses import dataclass, replace
 from typing import Any, NamedTuple
 
@@ -45,8 +46,11 @@ __all__ = [
     "generate_lap",
     "generate_stint",
     "get_rider",
+    "iter_stint",
+    "lap_sample_times_s",
     "profile_at",
     "riders",
+    "stint_lap_times_s",
 ]
 
 #: Lever pressure of a nominal full-grip stop (the bike's ``brake_decel_mps2``), bar.
@@ -261,15 +265,13 @@ def generate_lap(
     limits = limits or BikeLimits()
     profile = speed_profile(track, limits)
     bar_per_mps2 = HARD_PEAK_NOMINAL_BAR / limits.brake_decel_mps2
-    # A harder braker laps a little quicker; the rest is lap-to-lap spread.
-    spread = float(np.clip(rng.normal(0.0, 0.004), -0.01, 0.01))
-    scale = 1.0 + 0.1 * (1.0 - rider.brake_gain) + spread
+    scale = _lap_time_scale(rider, rng)
     lap_time_s = profile.lap_time_s * scale
     plans = [_plan(zone, scale, rider, rng, bar_per_mps2) for zone in profile.zones]
     plans = _separate(sorted(plans, key=lambda p: p.t_start_s), lap_time_s)
 
-    n = int(round(lap_time_s * rate_hz))
-    t_s = np.arange(n) / rate_hz
+    t_s = lap_sample_times_s(lap_time_s, rate_hz)
+    n = len(t_s)
     p_ref_bar = np.zeros(n)
     beta = math.exp(-2.0 * math.pi * _NOISE_CUTOFF_HZ / rate_hz)
     noise = lfilter([1.0 - beta], [1.0, -beta], rng.standard_normal(n))
@@ -287,6 +289,18 @@ def generate_lap(
         t_s, p_ref_bar, events, float(lap_time_s), track.name, lap_index, rider.name,
         distance_m, speed_m_per_s,
     )
+
+
+def _lap_time_scale(rider: Rider, rng: np.random.Generator) -> float:
+    """The lap's time over the profile's, the first draw of a lap from its ``rng``: a
+    harder braker laps a little quicker; the rest is lap-to-lap spread."""
+    spread = float(np.clip(rng.normal(0.0, 0.004), -0.01, 0.01))
+    return 1.0 + 0.1 * (1.0 - rider.brake_gain) + spread
+
+
+def lap_sample_times_s(lap_time_s: float, rate_hz: float) -> np.ndarray:
+    """Sample times (s) of a lap trace of ``lap_time_s`` at ``rate_hz``: ``LapTrace.t_s``."""
+    return np.arange(int(round(lap_time_s * rate_hz))) / rate_hz
 
 
 def profile_at(
@@ -314,7 +328,8 @@ def generate_stint(
     rate_hz: float = 500.0,
     limits: BikeLimits | None = None,
 ) -> list[LapTrace]:
-    """Consecutive flying laps of one rider, reproducible from ``seed``.
+    """Consecutive flying laps of one rider, reproducible from ``seed``: the laps of
+    :func:`iter_stint` in a list.
 
     Parameters
     ----------
@@ -336,13 +351,44 @@ def generate_stint(
     -------
     list of LapTrace
     """
-    if not (isinstance(laps, int) and laps >= 1):
-        raise LapGenError(f"laps={laps!r} must be a positive integer")
+    return list(iter_stint(track, laps=laps, rider=rider, seed=seed, rate_hz=rate_hz,
+                           limits=limits))
+
+
+def iter_stint(
+    track: Track | str,
+    *,
+    laps: int,
+    rider: Rider,
+    seed: int,
+    rate_hz: float = 500.0,
+    limits: BikeLimits | None = None,
+) -> Iterator[LapTrace]:
+    """The laps of :func:`generate_stint`, each generated when it is asked for (a long
+    stint holds one lap at a time). The arguments are checked at the call."""
+    rngs = _stint_rngs(laps, seed)
     if isinstance(track, str):
         track = load_track(track)
-    rngs = [np.random.default_rng(c) for c in np.random.SeedSequence(seed).spawn(laps)]
     options: dict[str, Any] = {"rider": rider, "rate_hz": rate_hz, "limits": limits}
-    return [generate_lap(track, lap_index=k, rng=g, **options) for k, g in enumerate(rngs)]
+    return (generate_lap(track, lap_index=k, rng=g, **options) for k, g in enumerate(rngs))
+
+
+def stint_lap_times_s(
+    track: Track | str, *, laps: int, rider: Rider, seed: int, limits: BikeLimits | None = None
+) -> list[float]:
+    """Lap times (s) of the laps :func:`generate_stint` gives, without generating them."""
+    rngs = _stint_rngs(laps, seed)
+    if isinstance(track, str):
+        track = load_track(track)
+    lap_time_s = speed_profile(track, limits or BikeLimits()).lap_time_s
+    return [float(lap_time_s * _lap_time_scale(rider, g)) for g in rngs]
+
+
+def _stint_rngs(laps: int, seed: int) -> list[np.random.Generator]:
+    """The generators of a stint's laps: lap ``k`` draws from the ``k``-th child seed."""
+    if not (isinstance(laps, int) and laps >= 1):
+        raise LapGenError(f"laps={laps!r} must be a positive integer")
+    return [np.random.default_rng(c) for c in np.random.SeedSequence(seed).spawn(laps)]
 
 
 def _plan(

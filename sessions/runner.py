@@ -5,7 +5,8 @@
 it, stream each chunk and change parameters between chunks. :class:`StreamingRun` does
 the same without keeping the telemetry: its KPIs, braking events and fault intervals
 are computed chunk by chunk (from a buffer of the braking event in progress), so a run
-of any length (``bbw run stint --mcap``) holds only its inputs and one chunk.
+of any length (``bbw run stint --mcap``) holds only one chunk and the inputs of about
+a lap (:class:`bbw.core.simulation.InputStream`).
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ import numpy as np
 
 from bbw.core.metrics import braking_events
 from bbw.core.params import Params, flatten, with_overrides
-from bbw.core.simulation import PRESSURE_RATE_HZ, Inputs, Simulation
+from bbw.core.simulation import PRESSURE_RATE_HZ, Inputs, InputSource, Simulation
 from bbw.core.supervisor import FaultInterval, fault_intervals, fault_label
 from bbw.core.telemetry import COLUMN_INDEX, BrakingEvent, Telemetry
 from bbw.sessions.scenarios import Scenario, get_scenario
@@ -124,14 +125,14 @@ def _finish(
     name: str,
     params: Params,
     telemetry: Telemetry,
-    inputs: Inputs,
+    inputs: InputSource,
     changes: list[ParameterChange],
 ) -> SessionResult:
     events = braking_events(telemetry)
     kpis = summary_kpis(telemetry, events)
     if not name.startswith("replay:"):
         if len(telemetry) == len(inputs):
-            kpis.update(get_scenario(name).kpis(telemetry, inputs))
+            kpis.update(_scenario_kpis(get_scenario(name), telemetry, inputs))
         else:  # stopped early: the scenario's windows were not all simulated
             kpis["scenario_kpis"] = (
                 f"not computed: the run stopped at {len(telemetry) / PRESSURE_RATE_HZ:g} s"
@@ -149,11 +150,11 @@ class ChunkedRun:
         Scenario name or ``"replay:<source>"``.
     params : Params
         Parameters the run starts with.
-    inputs : Inputs
+    inputs : Inputs or InputStream
         Per-tick inputs.
     """
 
-    def __init__(self, name: str, params: Params, inputs: Inputs) -> None:
+    def __init__(self, name: str, params: Params, inputs: InputSource) -> None:
         self.name = name
         self.start_params = params
         self.inputs = inputs
@@ -350,6 +351,14 @@ def _has_whole_run_kpis(scenario: Scenario) -> bool:
     return scenario.kpis is not default
 
 
+def _scenario_kpis(scenario: Scenario, telemetry: Telemetry, inputs: InputSource) -> dict[str, Any]:
+    """The scenario's own KPIs of a whole run (none without such KPIs: a stint's inputs,
+    streamed, are not built again for them)."""
+    if not _has_whole_run_kpis(scenario):
+        return {}
+    return scenario.kpis(telemetry, inputs.window(0, len(inputs)))
+
+
 class StreamingRun:
     """A scenario run chunk by chunk that keeps no telemetry (see the module docstring).
 
@@ -395,7 +404,7 @@ class StreamingRun:
         if self._parts is not None:
             telemetry = Telemetry.concatenate(self._parts)
             if len(telemetry) == len(self.inputs):
-                kpis.update(self._scenario.kpis(telemetry, self.inputs))
+                kpis.update(_scenario_kpis(self._scenario, telemetry, self.inputs))
         return StreamedResult(self.name, self.start_params, events, kpis, faults)
 
 
@@ -403,7 +412,7 @@ def stream_to_mcap(
     name: str, overrides: dict[str, Any] | None, path: str | os.PathLike[str]
 ) -> StreamedResult:
     """Run scenario ``name`` and write its telemetry MCAP (docs/design.md §4.4) chunk by
-    chunk as the kernel advances: memory stays that of the inputs and one chunk."""
+    chunk as the kernel advances: memory stays that of one chunk and its inputs."""
     from bbw.sessions.io.telemetry_mcap import SessionMcapWriter
 
     run = StreamingRun(name, overrides)

@@ -2,27 +2,31 @@
 scenario-specific KPIs.
 
 Each scenario turns the parameter tree into :class:`bbw.core.simulation.Inputs` (one value
-per 200 Hz tick) and knows which figures describe its run (:meth:`Scenario.kpis`).
+per 200 Hz tick; ``stint``: an :class:`bbw.core.simulation.InputStream` built lap by lap as
+the run advances) and knows which figures describe its run (:meth:`Scenario.kpis`).
 """
 
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from bbw.core.map_drift import dilated_map, stint_dilation
+from bbw.core.map_drift import StintDrift, dilated_map
 from bbw.core.metrics import FrequencyResponse, frequency_response, step_metrics
 from bbw.core.params import FAULT_KINDS, Params
-from bbw.core.simulation import PRESSURE_RATE_HZ, Inputs
+from bbw.core.simulation import PRESSURE_RATE_HZ, Inputs, InputSource, InputStream
 from bbw.core.telemetry import Telemetry
+
+if TYPE_CHECKING:
+    from bbw.sessions.lapgen import LapTrace
 
 __all__ = [
     "SCENARIOS", "Scenario", "UnknownScenarioError", "get_scenario", "scenario_names",
-    "sweep_response",
+    "stint_dilations", "sweep_response",
 ]
 
 _DT_S = 1.0 / PRESSURE_RATE_HZ
@@ -50,12 +54,13 @@ class Scenario:
         ``build(params) -> (params, inputs)``; may adjust the parameters the scenario
         is defined with (e.g. wrong initial estimates for ``adaptation``).
     kpis : callable
-        ``kpis(telemetry, inputs) -> dict`` of scenario-specific figures.
+        ``kpis(telemetry, inputs) -> dict`` of scenario-specific figures (of the whole
+        inputs: a scenario with such figures builds :class:`Inputs`).
     """
 
     name: str
     description: str
-    build: Callable[[Params], tuple[Params, Inputs]]
+    build: Callable[[Params], tuple[Params, InputSource]]
     kpis: Callable[[Telemetry, Inputs], dict[str, Any]] = field(default=lambda tel, inp: {})
 
 
@@ -313,20 +318,81 @@ def _kpis_ramp(tel: Telemetry, inputs: Inputs) -> dict[str, Any]:
 
 
 def _build_lap(params: Params) -> tuple[Params, Inputs]:
-    p, _ = _laps_reference(params, laps=1)
-    return params, Inputs(p)
+    (trace,) = _laps(params, laps=1)
+    return params, Inputs(_lap_reference_bar(trace))
 
 
-def _build_stint(params: Params) -> tuple[Params, Inputs]:
-    """``scenario.laps`` laps with temperature drift, pad wear and random knock-offs."""
-    p, windows = _laps_reference(params, laps=params.scenario.laps)
-    dilation, _ = stint_dilation(p, _DT_S)
-    rng = np.random.default_rng(params.scenario.seed + 7919)
-    for start, stop in windows:
-        if rng.random() < 0.05:
-            dilation[max(start - 20, 0) : stop + 20] *= 1.25
-    a, b = dilated_map(params.plant.a_bar_per_mm2, params.plant.b_bar_per_mm, dilation)
-    return params, Inputs(p, a_true_bar_per_mm2=a, b_true_bar_per_mm=b)
+#: A knock-off: probability per braking event of a stint, travel multiplier, and the ticks
+#: it starts before the event and lasts after it.
+_KNOCK_OFF_CHANCE = 0.05
+_KNOCK_OFF_DILATION = 1.25
+_KNOCK_OFF_MARGIN_TICKS = 20
+
+
+def _build_stint(params: Params) -> tuple[Params, InputStream]:
+    """``scenario.laps`` laps with temperature drift, pad wear and random knock-offs,
+    generated lap by lap as the run advances (the run holds two laps of inputs)."""
+    from bbw.sessions.circuit import load_track
+    from bbw.sessions.lapgen import lap_sample_times_s, riders, stint_lap_times_s
+
+    scenario = params.scenario
+    lap_times_s = stint_lap_times_s(
+        load_track(scenario.track), laps=scenario.laps, rider=riders()[0], seed=scenario.seed
+    )
+    n_ticks = sum(len(_lap_grid_s(lap_sample_times_s(t, _LAP_RATE_HZ)[-1])) for t in lap_times_s)
+    return params, InputStream(n_ticks, lambda: _stint_blocks(params))
+
+
+def _stint_blocks(params: Params) -> Iterator[Inputs]:
+    """The stint's inputs, one lap per block."""
+    plant = params.plant
+    laps = (_lap_reference_bar(trace) for trace in _laps(params, laps=params.scenario.laps))
+    for p_ref_bar, dilation in stint_dilations(laps, seed=params.scenario.seed):
+        a, b = dilated_map(plant.a_bar_per_mm2, plant.b_bar_per_mm, dilation)
+        yield Inputs(p_ref_bar, a_true_bar_per_mm2=a, b_true_bar_per_mm=b)
+
+
+def stint_dilations(
+    laps: Iterable[np.ndarray], *, seed: int
+) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+    """``(p_ref_bar, dilation)`` of each lap of a stint: the drift of the map with the
+    brakes' temperature and wear (:class:`bbw.core.map_drift.StintDrift`) and random
+    knock-offs (each braking event, drawn in order from one generator of ``seed``, has a
+    knock-off with probability ``_KNOCK_OFF_CHANCE``: the travel grows by
+    ``_KNOCK_OFF_DILATION`` from ``_KNOCK_OFF_MARGIN_TICKS`` before the event to as many
+    after it).
+
+    ``laps`` are the lap references (bar per pressure-loop tick), each starting and ending
+    with the lever released (as ``bbw.sessions.lapgen`` makes them: no braking event spans
+    two laps) and longer than the margin. The values are those of the whole stint's
+    reference taken at once, bit for bit: a knock-off whose margin crosses the line
+    multiplies the lap before or after in the order of the draws, so a lap is given once
+    the next one has been drawn.
+    """
+    drift = StintDrift(_DT_S)
+    knock_rng = np.random.default_rng(seed + 7919)
+    held: tuple[np.ndarray, np.ndarray] | None = None  # the lap before, not yet given
+    reaching: list[int] = []  # ends of the knock-offs reaching past the lap before
+    start = 0  # tick of this lap's first value
+    for p in laps:
+        dilation, _ = drift.advance(p)
+        for hi in reaching:
+            dilation[: hi - start] *= _KNOCK_OFF_DILATION
+        reaching = []
+        for k0, k1 in _event_windows(p):
+            if knock_rng.random() < _KNOCK_OFF_CHANCE:
+                lo = max(start + k0 - _KNOCK_OFF_MARGIN_TICKS, 0)
+                hi = start + k1 + _KNOCK_OFF_MARGIN_TICKS
+                if held is not None and lo < start:
+                    held[1][lo - start :] *= _KNOCK_OFF_DILATION
+                dilation[max(lo - start, 0) : hi - start] *= _KNOCK_OFF_DILATION
+                if hi > start + len(p):
+                    reaching.append(hi)
+        if held is not None:
+            yield held
+        held, start = (p, dilation), start + len(p)
+    if held is not None:
+        yield held
 
 
 # --- fault-* (reliability) ---------------------------------------------------------------
@@ -391,18 +457,27 @@ def _kpis_fault(tel: Telemetry, inputs: Inputs) -> dict[str, Any]:
     }
 
 
-def _laps_reference(params: Params, *, laps: int) -> tuple[np.ndarray, list[tuple[int, int]]]:
-    from bbw.sessions.circuit import load_track
-    from bbw.sessions.lapgen import generate_stint, riders
+#: Sample rate of the synthetic lap traces the lap scenarios resample, Hz.
+_LAP_RATE_HZ = 500.0
 
-    track = load_track(params.scenario.track)
-    traces = generate_stint(track, laps=laps, rider=riders()[0], seed=params.scenario.seed)
-    parts = []
-    for trace in traces:
-        grid = np.arange(0.0, trace.t_s[-1], _DT_S)
-        parts.append(np.maximum(np.interp(grid, trace.t_s, trace.p_ref_bar), 0.0))
-    p = np.concatenate(parts)
-    return p, _event_windows(p)
+
+def _laps(params: Params, *, laps: int) -> Iterator[LapTrace]:
+    """The synthetic laps of ``scenario.track``, generated one at a time."""
+    from bbw.sessions.circuit import load_track
+    from bbw.sessions.lapgen import iter_stint, riders
+
+    return iter_stint(load_track(params.scenario.track), laps=laps, rider=riders()[0],
+                      seed=params.scenario.seed, rate_hz=_LAP_RATE_HZ)
+
+
+def _lap_grid_s(trace_end_s: float) -> np.ndarray:
+    """Pressure-loop tick times of a lap whose trace's last sample is at ``trace_end_s``."""
+    return np.arange(0.0, trace_end_s, _DT_S)
+
+
+def _lap_reference_bar(trace: LapTrace) -> np.ndarray:
+    """A lap trace's lever reference at the pressure-loop ticks, bar."""
+    return np.maximum(np.interp(_lap_grid_s(trace.t_s[-1]), trace.t_s, trace.p_ref_bar), 0.0)
 
 
 SCENARIOS: dict[str, Scenario] = {
