@@ -1,10 +1,11 @@
 """An MCAP writer that builds each chunk's bytes in bulk: zstd chunks with their CRC,
 message indexes, chunk indexes, a summary (schemas, channels, statistics, chunk and
 metadata indexes, summary offsets) and the data-section and summary CRCs, laid out as
-the MCAP specification says. The Message records of a chunk are assembled with numpy
-from the encoded payloads and their times (one call per chunk, not per message); the
-few other records are serialised with the ``mcap`` package's record classes. Chunks go
-to the file as soon as they are full, so a long run is written in constant memory.
+the MCAP specification says. The Message records of a chunk are assembled in one
+compiled pass from the encoded payloads and their times (one call per chunk, not per
+message); the few other records are serialised with the ``mcap`` package's record
+classes. Chunks go to the file as soon as they are full, so a long run is written in
+constant memory.
 """
 
 from __future__ import annotations
@@ -35,6 +36,7 @@ from mcap.records import (
     Statistics,
     SummaryOffset,
 )
+from numba import njit
 
 from bbw.sessions.io.mcap_scan import MCAP_MAGIC
 from bbw.sessions.version import package_version
@@ -272,9 +274,9 @@ class ChunkedMcapWriter:
 def _message_block(
     channel: np.ndarray, sequence: np.ndarray, payloads: bytes, lengths: np.ndarray,
     t_ns: np.ndarray,
-) -> tuple[bytes, np.ndarray]:
-    """Message records as one bytes object, and the offset where each starts
-    (``payloads``: the messages' data end to end, ``lengths`` bytes each)."""
+) -> tuple[memoryview, np.ndarray]:
+    """Message records as one buffer, and the offset where each starts (``payloads``: the
+    messages' data end to end, ``lengths`` bytes each)."""
     n = len(lengths)
     header = np.zeros(n, dtype=_MESSAGE_HEADER)
     header["opcode"] = Opcode.MESSAGE
@@ -286,12 +288,26 @@ def _message_block(
     sizes = lengths + _MESSAGE_HEADER.itemsize
     starts = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
     out = np.empty(int(sizes.sum()), dtype=np.uint8)
-    is_payload = np.ones(len(out), dtype=bool)
-    header_at = (starts[:, None] + np.arange(_MESSAGE_HEADER.itemsize)).ravel()
-    is_payload[header_at] = False
-    out[header_at] = header.view(np.uint8)
-    out[is_payload] = np.frombuffer(payloads, dtype=np.uint8)
-    return out.tobytes(), starts
+    _interleave(header.view(np.uint8).reshape(n, _MESSAGE_HEADER.itemsize),
+                np.frombuffer(payloads, dtype=np.uint8), np.asarray(lengths, dtype=np.int64),
+                out)
+    return out.data, starts
+
+
+@njit(cache=True)
+def _interleave(headers: np.ndarray, payloads: np.ndarray, lengths: np.ndarray,
+                out: np.ndarray) -> None:  # pragma: no cover - compiled
+    """Each message's header row, then its ``lengths[i]`` payload bytes, into ``out``."""
+    at, src = 0, 0
+    width = headers.shape[1]
+    for i in range(headers.shape[0]):
+        for j in range(width):
+            out[at + j] = headers[i, j]
+        at += width
+        for j in range(lengths[i]):
+            out[at + j] = payloads[src + j]
+        at += lengths[i]
+        src += lengths[i]
 
 
 def _message_index(channel_id: int, t_ns: np.ndarray, offsets: np.ndarray) -> bytes:
