@@ -20,6 +20,13 @@ Ours is measured end to end: ``bbw run stint --set scenario.laps=N`` in a fresh 
 (wall time, imports and numba cache load included), and the same ``main([...])`` in
 this process (warm, what a long-running worker pays), without and with ``--mcap``.
 Target (issue 12): ours >= 1x the reference's real-time factor.
+
+``--breakdown`` adds where the time goes: in a fresh process, the imports of ``bbw``'s
+command line and the first kernel call (the numba cache load); in this process, a
+profile (cProfile, which inflates the Python parts a little) of each warm run split into
+the kernel, the stint's inputs (laps, drift, map), the rest of ``Simulation.step`` (the
+chunk's inputs, noise and fault arrays), the KPIs and events, the telemetry MCAP and
+the argument parsing.
 """
 
 from __future__ import annotations
@@ -113,17 +120,78 @@ def time_ours(laps: int, folder: Path) -> dict[str, Any]:
     return out
 
 
+_STARTUP_CHILD = """
+import time
+start = time.perf_counter()
+import numpy as np
+from bbw.sessions.cli.main import main
+from bbw.core.params import Params
+from bbw.core.simulation import Inputs, simulate
+imported = time.perf_counter()
+simulate(Params(), Inputs(np.zeros(2)))
+print(imported - start, time.perf_counter() - imported)
+"""
+
+#: The parts of a profiled run: (label, file, function) whose cumulative times are
+#: reported; ``Simulation.step`` less the kernel and the stint's inputs it calls.
+_PARTS = (
+    ("kernel (advance)", "core/kernel.py", "advance"),
+    ("stint inputs (laps, drift, map)", "core/simulation.py", "_pull"),
+    ("Simulation.step: chunk inputs, noise, faults", "core/simulation.py", "step"),
+    ("KPIs and events, whole run", "sessions/runner.py", "_finish"),
+    ("KPIs and events, chunk by chunk", "sessions/runner.py", "add"),
+    ("telemetry MCAP", "sessions/io/telemetry_mcap.py", "add_telemetry"),
+    ("argument parsing", "sessions/cli/main.py", "build_parser"),
+)
+
+
+def breakdown(laps: int, folder: Path) -> dict[str, Any]:
+    """Where the time of ``bbw run stint`` goes (see the module docstring), s."""
+    import cProfile
+    import pstats
+
+    from bbw.sessions.cli.main import main
+
+    proc = subprocess.run([sys.executable, "-c", _STARTUP_CHILD], check=True,
+                          capture_output=True, text=True, cwd=ROOT)
+    import_s, first_call_s = map(float, proc.stdout.split())
+    out: dict[str, Any] = {"fresh_process": {"imports_s": import_s,
+                                             "first_kernel_call_s": first_call_s}}
+    argv = ["run", "stint", "--set", f"scenario.laps={laps}", "--json"]
+    for label, extra in (("run", []), ("run_mcap", ["--mcap", str(folder / "stint.mcap")])):
+        with contextlib.redirect_stdout(io.StringIO()):
+            main(argv + extra)  # warm
+            profile = cProfile.Profile()
+            start = time.perf_counter()
+            profile.runcall(main, argv + extra)
+            total = time.perf_counter() - start
+        stats = pstats.Stats(profile).stats
+        cumulative = {name: 0.0 for name, _, _ in _PARTS}
+        for (filename, _, function), (_, _, _, ct, _) in stats.items():
+            for name, file, func in _PARTS:
+                if filename.endswith(file) and function == func:
+                    cumulative[name] += ct
+        cumulative["Simulation.step: chunk inputs, noise, faults"] -= (
+            cumulative["kernel (advance)"] + cumulative["stint inputs (laps, drift, map)"])
+        parts = {name: t for name, t in cumulative.items() if t > 0}
+        parts["rest"] = total - sum(parts.values())
+        out[label] = {"total_s": total, "parts_s": parts}
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--laps", type=int, default=10)
     ap.add_argument("--json", action="store_true")
+    ap.add_argument("--breakdown", action="store_true", help="also where the time goes")
     args = ap.parse_args(argv)
     ref = time_reference(args.laps)
     with tempfile.TemporaryDirectory(prefix="bbw-bench-stint-") as tmp:
         ours = time_ours(args.laps, Path(tmp))
+        parts = breakdown(args.laps, Path(tmp)) if args.breakdown else None
     sim_s = ref["sim_s"]
     report = {"laps": args.laps, "load_average": os.getloadavg(), "reference": ref,
-              "ours": ours}
+              "ours": ours, "breakdown": parts}
     for key in ("process_s", "in_process_s", "process_mcap_s", "in_process_mcap_s"):
         ours[key.replace("_s", "_x_real_time")] = sim_s / ours[key]
         ours[key.replace("_s", "_vs_reference")] = sim_s / ours[key] / ref["x_real_time"]
@@ -143,6 +211,14 @@ def main(argv: list[str] | None = None) -> int:
     print(f"  KPIs: reference mse {ref['mse_bar2']:.4g} bar^2, max |i| "
           f"{ref['max_abs_current_a']:.4g} A; ours mse {ours['kpis']['mse_bar2']:.4g} bar^2,"
           f" max |i| {ours['kpis']['max_abs_current_a']:.4g} A")
+    if parts is not None:
+        fresh = parts["fresh_process"]
+        print(f"  fresh process: imports {fresh['imports_s']:.2f} s, first kernel call"
+              f" (numba cache load) {fresh['first_kernel_call_s']:.2f} s")
+        for label, title in (("run", "bbw run stint"), ("run_mcap", "bbw run stint --mcap")):
+            print(f"  {title}, in process, profiled: {parts[label]['total_s']:.2f} s")
+            for name, t in parts[label]["parts_s"].items():
+                print(f"    {name:46} {t:6.2f} s")
     return 0
 
 
