@@ -45,8 +45,9 @@ from bbw.core.rates import POSITION_SUBSTEPS as _POSITION_TICKS
 from bbw.core.rates import PRESSURE_DT_S
 
 __all__ = [
-    "DEFAULT_SECTOR", "Certificate", "StabilityError",
-    "certificate", "check_sector", "circle_distance", "continuous_certificate",
+    "DEFAULT_SECTOR", "Certificate", "LoopFamily", "StabilityError",
+    "certificate", "certify_families", "check_sector", "circle_distance",
+    "continuous_certificate", "loop_families",
     "inner_position_loop", "largest_certified_lag_s", "largest_certified_sector",
     "pressure_loop_tf", "psi", "sampled_certificate", "sampled_loop",
     "sector_bounds", "spread_plants",
@@ -254,7 +255,7 @@ class Certificate:
 
 
 @dataclass
-class _LoopFamily:
+class LoopFamily:
     """The linear part at one plant: ``L`` for any ``k3`` (only the PI depends on it)
     at each working point ``j``; ``mats[j]`` is ``H``'s ``(A, B, C)`` (sampled)."""
 
@@ -274,6 +275,18 @@ class _LoopFamily:
         weights = (c @ vecs)[0] * np.linalg.solve(vecs, b)[:, 0]
         return np.asarray((weights[None, :] / (z[:, None] - vals[None, :])).sum(axis=1))
 
+    def _grid_h(self) -> list[np.ndarray]:
+        """``H`` on the family's grid at every working point (computed once)."""
+        if not self.h_resp:
+            self.h_resp = [self._h(i, self.w_rad_per_s) for i in range(len(self.slopes))]
+        return self.h_resp
+
+    def with_gain(self, kp_rad_per_s: float) -> LoopFamily:
+        """The same linear part with the PI gain ``k_p`` (``H`` shared, not recomputed)."""
+        if self.mode == "sampled":
+            self._grid_h()
+        return dataclasses.replace(self, kp=kp_rad_per_s)
+
     def response(self, j: int, k3: float, w: np.ndarray | None = None) -> np.ndarray:
         """``L`` at ``w`` (default the family's grid), working point ``j``."""
         t_star = k3 * self.lag
@@ -281,9 +294,7 @@ class _LoopFamily:
             s = 1j * (self.w_rad_per_s if w is None else w)
             return self.kp * (1 + t_star * s) / (s * (1 + self.lag * s))
         if w is None:
-            if not self.h_resp:
-                self.h_resp = [self._h(i, self.w_rad_per_s) for i in range(len(self.slopes))]
-            h, w = self.h_resp[j], self.w_rad_per_s
+            h, w = self._grid_h()[j], self.w_rad_per_s
         else:
             h = self._h(j, w)
         br, dr = _pi(self.kp, t_star)
@@ -331,15 +342,17 @@ def spread_plants(
     return tuple(out)
 
 
-def _families(
+def loop_families(
     params: Params, mode: str, *, hold: str = "interpolate", lag_s: float | None = None,
     plants: Sequence[PlantParams] | None = None, slopes: Sequence[float] | None = None,
-) -> list[_LoopFamily]:
+) -> list[LoopFamily]:
+    """The linear part of :func:`certificate` (same arguments) at each plant, with
+    ``k_p = 2 pi controller.pressure_bandwidth_hz`` (:meth:`LoopFamily.with_gain` another)."""
     plants = tuple(plants) if plants else (params.plant,)
     kp = _kp(params)
     if mode == "continuous":
         w = np.logspace(-2, 6, 4000)
-        return [_LoopFamily("continuous", w, (float("nan"),), [], kp,
+        return [LoopFamily("continuous", w, (float("nan"),), [], kp,
                             p.pressure_lag_s if lag_s is None else lag_s, p.damping_n_s_per_m)
                 for p in plants]
     if mode != "sampled":
@@ -351,7 +364,7 @@ def _families(
     for p in plants:
         sl = tuple(slopes) if slopes is not None else _sampled_slopes(p)
         mats = [_lifted_plant(p, ctrl, s, hold) for s in sl]
-        out.append(_LoopFamily("sampled", w, sl, mats, kp, p.pressure_lag_s, p.damping_n_s_per_m))
+        out.append(LoopFamily("sampled", w, sl, mats, kp, p.pressure_lag_s, p.damping_n_s_per_m))
     return out
 
 
@@ -360,10 +373,14 @@ def _grid(lo: float, hi: float, n: int) -> np.ndarray:
     return np.unique(np.concatenate([g, [1.0]] if lo < 1.0 < hi else [g]))
 
 
-def _certify(
-    families: Sequence[_LoopFamily], sector: tuple[float, float], *, n_k3: int, hold: str
+def certify_families(
+    families: Sequence[LoopFamily], sector: tuple[float, float], *, n_k3: int, hold: str,
+    k3_range: tuple[float, float] | None = None,
 ) -> Certificate:
+    """The circle criterion over ``families`` for ``k1, k2`` in ``sector`` and ``k3`` in
+    ``k3_range`` (default ``sector``), ``n_k3`` grid points of it; ``hold`` is a label."""
     lo, hi = sector
+    k3_lo, k3_hi = k3_range or sector
     # the disc of (k1, k2) has the diameter [-k2, -k1]: those of a smaller mismatch lie
     # inside the one of (hi, lo), so outside that one is outside all, and closest to it
     k1, k2 = hi, lo
@@ -372,7 +389,7 @@ def _certify(
     stable = True
     for fam in families:
         for j in range(len(fam.slopes)):
-            for k3 in _grid(lo, hi, n_k3):
+            for k3 in _grid(k3_lo, k3_hi, n_k3):
                 stable &= fam.stable(j, k3, bounds[0])
                 dist = circle_distance(fam.response(j, k3), *bounds)
                 k = int(np.argmin(dist))
@@ -437,9 +454,10 @@ def certificate(
     sec = check_sector(sector)
     if lag_s is not None and not (lag_s > 0):
         raise StabilityError(f"lag_s={lag_s} must be positive")
-    fams = _families(params, mode, hold=hold, lag_s=lag_s, plants=plants, slopes=slopes_bar_per_mm)
+    fams = loop_families(params, mode, hold=hold, lag_s=lag_s, plants=plants,
+                         slopes=slopes_bar_per_mm)
     n = n_k3 if n_k3 is not None else (25 if mode == "continuous" else 15)
-    return _certify(fams, sec, n_k3=n, hold=hold if mode == "sampled" else "")
+    return certify_families(fams, sec, n_k3=n, hold=hold if mode == "sampled" else "")
 
 
 def continuous_certificate(params: Params | None = None,
@@ -468,11 +486,11 @@ def largest_certified_sector(
     params = params or Params()
     if not (k_max > 1):
         raise StabilityError(f"k_max={k_max} must be above 1")
-    fams = _families(params, mode, hold=hold, plants=plants)
+    fams = loop_families(params, mode, hold=hold, plants=plants)
     n, label = (25, "") if mode == "continuous" else (15, hold)
 
     def cert(k: float) -> Certificate:
-        return _certify(fams, (1 / k, k), n_k3=n, hold=label)
+        return certify_families(fams, (1 / k, k), n_k3=n, hold=label)
 
     top = cert(k_max)
     if top.certified:

@@ -3,6 +3,8 @@ the robustness campaign (``bbw analyze robustness``, :mod:`bbw.sessions.cli.robu
 
 ``bbw analyze stability [--mode continuous|sampled] [--sector LO HI] [--monte-carlo N]
 [--hold interpolate|zoh] [--seed N] [--set NAME=VALUE]... [--json]``
+``bbw analyze stability --mode sampled --scheduled [--sector LO HI] [--hold ...] [--set ...]
+[--json]``
 
     The circle-criterion certificate for ``k1, k2, k3`` in ``[LO, HI]`` (default the
     paper's ``[0.25, 4]``), the largest certified symmetric sector ``[1/k, k]``, and with
@@ -10,6 +12,14 @@ the robustness campaign (``bbw analyze robustness``, :mod:`bbw.sessions.cli.robu
     runs with spreads of ``T_i``, ``K_damp`` and the play) against the sector certified
     over those spreads. ``--json`` prints ``{"mode", "sector", "certified", "margin",
     "largest_certified_sector", "where", ..., "monte_carlo"}``.
+
+    ``--scheduled``: the certificate of the pressure loop's schedule on the estimator's
+    confidence (:mod:`bbw.core.analysis.stability_schedule`) for the prior sector
+    ``[LO, HI]``: a table of the levels (confidence, the ``k`` interval the estimator cannot
+    exclude, the bandwidth, the widest interval certified there, holds), and the largest
+    prior sector ``[1/K, K]`` every level holds for. Exit 1 when a level does not hold.
+    ``--json`` prints ``{"mode", "prior", "certified", "margin", "levels": [...],
+    "largest_certified_prior"}``.
 
 ``bbw analyze identify [ramp|frf-position|frf-pressure|design|all] [--from FILE.mcap]
 [--seed N] [--set NAME=VALUE]... [--json]``
@@ -33,6 +43,7 @@ from pathlib import Path
 from typing import Any
 
 import bbw.core.analysis.stability as stab
+import bbw.core.analysis.stability_schedule as sched
 import bbw.sessions.cli.faults as faults_cli
 import bbw.sessions.cli.identify as identify_cli
 import bbw.sessions.cli.robustness as robustness_cli
@@ -42,7 +53,7 @@ from bbw.core.params import Params
 from bbw.sessions.cli import common
 from bbw.sessions.io.json_safe import dumps
 
-__all__ = ["add_parser", "cmd_stability", "stability_document"]
+__all__ = ["add_parser", "cmd_stability", "scheduled_document", "stability_document"]
 
 #: Spreads of the Monte-Carlo runs (and of the sector they are checked against).
 MC_LAG_SPREAD = (0.8, 1.25)
@@ -66,11 +77,15 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="analyze_command", required=True)
 
     s = sub.add_parser("stability", help="circle-criterion certificate (Proposition 1)")
-    s.add_argument("--mode", default="continuous", metavar="continuous|sampled",
-                   help="continuous: eq. (20) as in the paper; sampled: the loop as it runs "
-                        "(200 Hz PI, hold, inner position loop)")
+    s.add_argument("--mode", metavar="continuous|sampled",
+                   help="continuous (default): eq. (20) as in the paper; sampled: the loop as "
+                        "it runs (200 Hz PI, hold, inner position loop)")
     s.add_argument("--sector", nargs=2, metavar=("LO", "HI"),
-                   help="range of the mismatch factors k1, k2, k3 (default 0.25 4)")
+                   help="range of the mismatch factors k1, k2, k3 (default 0.25 4); with "
+                        "--scheduled the model's mismatch before any estimator update")
+    s.add_argument("--scheduled", action="store_true",
+                   help="sampled mode: certify every level of the pressure loop's schedule "
+                        "on the estimator's confidence (exit 1 if one fails)")
     s.add_argument("--monte-carlo", default="0", metavar="N",
                    help="cross-check by simulation: the grid plus N random runs (default 0)")
     s.add_argument("--hold", default="interpolate", metavar="interpolate|zoh",
@@ -213,20 +228,68 @@ def _stability_text(doc: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def scheduled_document(
+    params: Params, *, prior: tuple[float, float] = stab.DEFAULT_SECTOR,
+    hold: str = "interpolate",
+) -> dict[str, Any]:
+    """Everything ``bbw analyze stability --scheduled`` reports, as a JSON-ready dict."""
+    cert = sched.scheduled_certificate(params, prior, hold=hold, widest=True)
+    largest, _ = sched.largest_scheduled_sector(params, hold=hold)
+    return {"mode": "sampled", "hold": hold, **cert.as_dict(),
+            "largest_certified_prior": list(largest)}
+
+
+def _scheduled_text(doc: dict[str, Any]) -> str:
+    rows = [("confidence", "caution", "k it cannot exclude", "bandwidth", "certified there",
+             "margin", "holds")]
+    for lv in doc["levels"]:
+        widest = lv["certified_interval"]
+        rows.append((f"{lv['confidence']:.2f}", f"{lv['caution']:.3g}",
+                     _fmt_sector(lv["k_interval"]), f"{lv['bandwidth_hz']:.3g} Hz",
+                     "none" if widest is None else _fmt_sector(widest),
+                     f"{lv['margin']:.3g}", "yes" if lv["holds"] else "NO"))
+    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
+    prior = _fmt_sector(doc["prior"])
+    lines = [
+        f"scheduled sampled-data certificate (hold: {doc['hold']}): model off the plant by "
+        f"{prior} before any update, the fit of the data by at most "
+        f"{100 * doc['residual']:.3g} %; lag factor k3 over {prior} at every level",
+        *("  ".join(c.rjust(w) for c, w in zip(r, widths, strict=True)) for r in rows),
+        f"prior {prior}: "
+        + ("CERTIFIED at every level" if doc["certified"] else "NOT certified")
+        + f" (worst margin {doc['margin']:.4g} at confidence {doc['worst_confidence']:.2f})",
+        f"largest prior sector certified at every level: "
+        f"{_fmt_sector(doc['largest_certified_prior'])}",
+    ]
+    return "\n".join(lines)
+
+
 def cmd_stability(args: argparse.Namespace) -> int:
     """``bbw analyze stability``."""
     try:
-        if args.mode not in ("continuous", "sampled"):
-            raise common.UsageError(f"--mode {args.mode!r}: expected continuous or sampled")
+        mode = args.mode or ("sampled" if args.scheduled else "continuous")
+        if mode not in ("continuous", "sampled"):
+            raise common.UsageError(f"--mode {mode!r}: expected continuous or sampled")
         if args.hold not in ("interpolate", "zoh"):
             raise common.UsageError(f"--hold {args.hold!r}: expected interpolate or zoh")
         sector = _sector_arg(args.sector)
         runs = common.parse_int("--monte-carlo", args.monte_carlo)
         seed = common.parse_int("--seed", args.seed)
+        if args.scheduled and mode != "sampled":
+            raise common.UsageError("--scheduled certifies the sampled-data loop: "
+                                    "use it with --mode sampled")
+        if args.scheduled and runs:
+            raise common.UsageError("--scheduled has no --monte-carlo cross-check")
         params = identify_cli.params_from(args.set)
-        doc = stability_document(params, mode=args.mode, sector=sector,
-                                 monte_carlo_runs=runs, hold=args.hold, seed=seed)
+        if args.scheduled:
+            doc = scheduled_document(params, prior=sector, hold=args.hold)
+        else:
+            doc = stability_document(params, mode=mode, sector=sector,
+                                     monte_carlo_runs=runs, hold=args.hold, seed=seed)
     except (common.UsageError, ParameterError, stab.StabilityError) as exc:
         return identify_cli.usage(str(exc))
-    print(dumps(doc) if args.json else _stability_text(doc))
-    return common.EXIT_OK
+    if not args.scheduled:
+        print(dumps(doc) if args.json else _stability_text(doc))
+        return common.EXIT_OK
+    print(dumps(doc) if args.json else _scheduled_text(doc))
+    return common.EXIT_OK if doc["certified"] else common.EXIT_FAILED
