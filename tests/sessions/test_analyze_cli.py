@@ -125,7 +125,42 @@ def test_stability_text_output_names_the_verdict(capsys):
     assert "CERTIFIED" in out and "largest certified symmetric sector" in out
 
 
+def test_stability_scheduled_certifies_the_papers_sector(capsys):
+    """``--scheduled``: one row per confidence level; the tuned schedule holds at every
+    level of [0.25, 4] (exit 0), and the largest prior it certifies holds that sector."""
+    doc = run_json(["analyze", "stability", "--mode", "sampled", "--scheduled"], capsys)
+    assert doc["mode"] == "sampled" and doc["prior"] == [0.25, 4.0]
+    assert doc["certified"] is True and doc["margin"] > 0
+    levels = doc["levels"]
+    assert [lv["confidence"] for lv in levels] == [j / 20 for j in range(21)]
+    first, last = levels[0], levels[-1]
+    assert first["k_interval"] == pytest.approx([0.5, 8.0])
+    assert first["bandwidth_hz"] == pytest.approx(5.0)
+    assert last["bandwidth_hz"] == pytest.approx(8.0)
+    for lv in levels:
+        assert lv["holds"] is True
+        lo, hi = lv["certified_interval"]
+        assert lo <= lv["k_interval"][0] and lv["k_interval"][1] <= hi
+    lo, hi = doc["largest_certified_prior"]
+    assert lo <= 0.25 and hi >= 4.0
+
+
+@pytest.mark.slow
+def test_stability_scheduled_exits_1_when_a_level_fails(capsys):
+    """8 Hz from zero confidence on: the first level of [0.25, 4] fails, the table says
+    which (about 15 s of CPU)."""
+    argv = ["analyze", "stability", "--scheduled",
+            "--set", "controller.cautious_correction_bandwidth_hz=8"]
+    assert bbw(argv) == 1
+    out = capsys.readouterr().out
+    assert "NOT certified" in out
+    row = next(line for line in out.splitlines() if line.strip().startswith("0.00"))
+    assert row.split()[-1] == "NO"
+
+
 @pytest.mark.parametrize("argv,phrase", [
+    (["--scheduled", "--mode", "continuous"], "--mode sampled"),
+    (["--scheduled", "--monte-carlo", "3"], "no --monte-carlo"),
     (["--sector", "4", "1"], "LO < HI"),
     (["--sector", "2", "2"], "LO < HI"),
     (["--sector", "-1", "4"], "positive"),
