@@ -16,7 +16,7 @@ estimate that gives each update the weight ``r`` of what is left. The estimate i
 as that mix, ``w * model + (1 - w) * fit`` with ``w = 1 - c``: the model is off the plant
 by a factor in the prior sector ``[lo, hi]`` (the paper's ``[0.25, 4]``: ``a* / a`` and
 ``b* / b`` independently), and the fit of the measured data by at most ``residual``
-(:data:`RESIDUAL_MISMATCH`), so that
+(:data:`RESIDUAL_MISMATCH`, measured), so that
 
     estimate / plant  in  [w lo + (1 - w)(1 - residual),  w hi + (1 - w)(1 + residual)].
 
@@ -26,7 +26,12 @@ the whole prior to the stiff side of the plant (``[0.5, 8]`` for ``[0.25, 4]`` a
 caution of 2), where ``psi``'s slope, the loop gain, is at most 2 instead of 4. The lag
 factor ``k3 = T_i*/T_i`` is not the map estimator's to narrow (the PI's zero sits on the
 model's lag): it ranges over the prior sector at every level, as every ``k_i`` does in
-the paper's Proposition 1.
+the paper's Proposition 1. This reading of the confidence is a premise, checked on the
+kernel (``tests/core/test_stability_schedule.py``): over the map corners of U on ``step``
+and ``sharp-braking`` the loop's mismatch stays inside the interval of its confidence at
+every tick; a map that changes under a confident estimator (``knock-off``) leaves it until
+the supervisor resets the confidence, and so does an estimate that overshoots while it
+learns from a start far off (``adaptation``: 0.34 against 0.62 at confidence 0.19).
 
 **What is certified.** Each level is certified as a frozen loop: the circle criterion at
 that level's PI gain over that level's ``k1, k2`` and ``k3``. A loop whose gain moves
@@ -76,9 +81,12 @@ __all__ = [
 #: Confidence levels checked: steps of 0.05 (the kernel's confidence moves by at most
 #: ``confidence_rate`` = 0.1 of what is missing per update).
 DEFAULT_CONFIDENCES = tuple(j / 20 for j in range(21))
-#: How far the fit of the measured data may be off the plant's map (a and b, each): the
-#: adaptation target of the tuned preset (within 5 % by the end of the second event).
-RESIDUAL_MISMATCH = 0.05
+#: How far the fit of the measured data may be off the plant's map (a and b, each). The
+#: loop's mismatch measured at full confidence, the slope of the estimated map over the
+#: plant's between 0.5 and 40 bar, spans 0.886-1.204 over the nine map corners of U on
+#: ``step`` and ``sharp-braking`` (the a/b split of one event's data is loose: a and b
+#: alone are off by up to 14 % and 81 %): rounded out to 25 %.
+RESIDUAL_MISMATCH = 0.25
 #: Grid points of ``k3`` per certificate (ends and 1 included), as in sampled mode.
 _N_K3 = 15
 

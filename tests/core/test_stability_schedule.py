@@ -1,10 +1,12 @@
 """The sampled-data certificate of the pressure loop's schedule on the estimator's confidence.
 
 Measured at the defaults (tuned preset: caution 2 at zero confidence, correction PI from
-5 Hz to 8 Hz; prior [0.25, 4], residual 5 %), for the report:
+5 Hz to 8 Hz; prior [0.25, 4], residual 25 %), for the report:
 
-    every level of [0.25, 4] holds; worst margin 0.0174 at confidence 0 (k in [0.5, 8],
-    k3 = 4, 30.5 Hz, slope 18 bar/mm); largest prior certified at every level [0.245, 4.08]
+    every level of [0.25, 4] holds; worst margin 0.0146 at confidence 1 (8 Hz, k in
+    [0.75, 1.25]), 0.0174 at confidence 0 (5 Hz, k in [0.5, 8], k3 = 4, 30.5 Hz, slope
+    18 bar/mm); largest prior certified at every level [0.245, 4.08]; residual 30 %: the
+    confident level fails
     no caution and 8 Hz throughout: [0.4, 2.5] fails at confidence 0 (margin -0.14)
     8 Hz at zero confidence: [0.25, 4] fails there (k in [0.5, 8], margin -0.27)
     no caution (stiffness 1): [0.25, 4] fails at confidence 0 (k in [0.25, 4] at 5 Hz)
@@ -20,6 +22,7 @@ from __future__ import annotations
 import math
 import re
 
+import numpy as np
 import pytest
 
 from bbw.core.analysis.stability import StabilityError, certify_families, loop_families
@@ -31,7 +34,10 @@ from bbw.core.analysis.stability_schedule import (
     scheduled_certificate,
     unexcluded_interval,
 )
+from bbw.core.kernel_state import S_CONFIDENCE, S_RLS
 from bbw.core.params import Params, with_overrides
+from bbw.core.simulation import Simulation
+from bbw.sessions.scenarios import get_scenario
 
 ISSUE_SECTOR = (0.4, 2.5)
 PAPER_SECTOR = (0.25, 4.0)
@@ -81,15 +87,15 @@ def test_the_schedule_certifies_the_papers_sector(paper_schedule):
     first, last = cert.levels[0], cert.levels[-1]
     assert first.k_interval == pytest.approx((0.5, 8.0))
     assert first.bandwidth_hz == pytest.approx(5.0) and last.bandwidth_hz == pytest.approx(8.0)
-    assert last.k_interval == pytest.approx((0.95, 1.05))
-    assert cert.worst_confidence == 0.0
+    assert last.k_interval == pytest.approx((0.75, 1.25))
+    assert cert.worst_confidence in (0.0, 1.0)  # the two ends bind, 0.0146 and 0.0174
     assert all(lv.lag_interval == PAPER_SECTOR for lv in cert.levels)
 
 
 def test_the_schedule_certifies_the_issue_sector_with_room():
     cert = scheduled_certificate(Params(), ISSUE_SECTOR)
     assert cert.certified
-    assert cert.margin > 0.05
+    assert cert.margin > 0.1
 
 
 def test_an_unscheduled_loop_fails_the_issue_sector():
@@ -166,3 +172,54 @@ def test_a_levels_widest_certified_interval_is_its_edge():
 def test_bad_questions_are_refused(kwargs, phrase):
     with pytest.raises(StabilityError, match=re.escape(phrase)):
         scheduled_certificate(Params(), **kwargs)
+
+
+# --- the premise, on the kernel ----------------------------------------------------------
+
+
+def _loop_mismatch(scenario: str, a_factor: float, b_factor: float):
+    """Per tick of ``scenario`` on a plant with its map scaled: the confidence, and the
+    loop's mismatch between 0.5 and 40 bar, the slope of the map the kernel inverts
+    (caution times the estimate) over the plant's at the same travel, lowest and highest."""
+    base = with_overrides(Params(), {"plant.a_bar_per_mm2": 2.0 * a_factor,
+                                     "plant.b_bar_per_mm": 2.0 * b_factor})
+    params, inputs = get_scenario(scenario).build(base)
+    sim = Simulation(params, inputs)
+    a_true = inputs.a_true_bar_per_mm2
+    b_true = inputs.b_true_bar_per_mm
+    rows = []
+    while not sim.done:
+        k = sim.tick
+        a = params.plant.a_bar_per_mm2 if a_true is None else a_true[k]
+        b = params.plant.b_bar_per_mm if b_true is None else b_true[k]
+        sim.step(1)
+        b_hat, a_hat = sim.state[S_RLS], sim.state[S_RLS + 1]
+        c = min(float(sim.state[S_CONFIDENCE]), 1.0)
+        caution, _ = schedule_at(params, c)
+        d = np.array([2 * p / (b + math.sqrt(b * b + 4 * a * p)) for p in (0.5, 40.0)])
+        d = np.linspace(d[0], d[1], 40)
+        ratio = caution * (2 * a_hat * d + b_hat) / (2 * a * d + b)
+        rows.append((c, caution, float(ratio.min()), float(ratio.max())))
+    return rows
+
+
+@pytest.mark.slow
+def test_the_kernels_mismatch_stays_inside_the_interval_of_its_confidence():
+    """The premise of the schedule's certificate, on the kernel (about 10 s): over the
+    nine map corners of U (a, b x0.5-2, the model nominal, so inside the prior) on ``step``
+    and ``sharp-braking``, at every tick, the loop's mismatch over the operative range lies
+    in caution(c) times the interval the estimator cannot exclude at its confidence c
+    (the confidence reaches 1). A knock-off is where the premise ends: the map changes
+    under a confident estimator, and the mismatch leaves the interval (2.7 against 1.25)."""
+    reached = 0.0
+    for scenario in ("step", "sharp-braking"):
+        for fa in (0.5, 1.0, 2.0):
+            for fb in (0.5, 1.0, 2.0):
+                for c, caution, lo, hi in _loop_mismatch(scenario, fa, fb):
+                    e_lo, e_hi = unexcluded_interval(c, PAPER_SECTOR)
+                    assert caution * e_lo <= lo and hi <= caution * e_hi, (scenario, fa, fb, c)
+                    reached = max(reached, c)
+    assert reached > 0.99
+    knock_off = _loop_mismatch("knock-off", 0.5, 2.0)
+    assert any(hi > 1.5 * caution * unexcluded_interval(c, PAPER_SECTOR)[1]
+               for c, caution, _, hi in knock_off)
