@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -46,7 +46,7 @@ from bbw.core.rates import PRESSURE_DT_S
 
 __all__ = [
     "DEFAULT_SECTOR", "Certificate", "LoopFamily", "StabilityError",
-    "certificate", "certify_families", "check_sector", "circle_distance",
+    "bisect_log", "certificate", "certify_families", "check_sector", "circle_distance",
     "continuous_certificate", "loop_families",
     "inner_position_loop", "largest_certified_lag_s", "largest_certified_sector",
     "pressure_loop_tf", "psi", "sampled_certificate", "sampled_loop",
@@ -517,9 +517,14 @@ def largest_certified_lag_s(
     def ok(lag: float) -> bool:
         return certificate(params, sec, mode="continuous", lag_s=lag).certified
 
-    lo, hi = 1e-4, lag_max_s
-    if not ok(lo):
+    if not ok(1e-4):
         return 0.0
+    return bisect_log(ok, 1e-4, lag_max_s, rel_tol)
+
+
+def bisect_log(ok: Callable[[float], bool], lo: float, hi: float, rel_tol: float) -> float:
+    """The largest ``x`` in ``[lo, hi]`` with ``ok(x)``, to ``rel_tol``, by bisection on
+    ``log x`` (``ok`` monotone, true at ``lo``)."""
     if ok(hi):
         return hi
     while hi / lo > 1 + rel_tol:

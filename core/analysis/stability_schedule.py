@@ -48,7 +48,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -58,6 +58,7 @@ from bbw.core.analysis.stability import (
     Certificate,
     LoopFamily,
     StabilityError,
+    bisect_log,
     certify_families,
     check_sector,
     loop_families,
@@ -241,9 +242,9 @@ def _widest(
                                 k3_range=level.lag_interval).certified
 
     if level.holds:
-        r = _largest_true(ok, rho, rho * 4, rel_tol)
+        r = bisect_log(ok, rho, rho * 4, rel_tol)
     elif ok(1.0 + 1e-3):
-        r = _largest_true(ok, 1.0 + 1e-3, rho, rel_tol)
+        r = bisect_log(ok, 1.0 + 1e-3, rho, rel_tol)
     else:
         return None
     return (g / r, g * r)
@@ -304,17 +305,6 @@ def scheduled_certificate(
         for level in cert.levels))
 
 
-def _largest_true(ok: Callable[[float], bool], lo: float, hi: float, rel_tol: float) -> float:
-    """The largest ``x`` in ``[lo, hi]`` with ``ok(x)``, by bisection on ``log x``
-    (``ok`` monotone, true at ``lo``)."""
-    if ok(hi):
-        return hi
-    while hi / lo > 1 + rel_tol:
-        mid = math.sqrt(lo * hi)
-        lo, hi = (mid, hi) if ok(mid) else (lo, mid)
-    return lo
-
-
 def largest_scheduled_sector(
     params: Params | None = None,
     *,
@@ -345,5 +335,5 @@ def largest_scheduled_sector(
     k_lo = 1.0 + 1e-3
     if not ok(k_lo):
         return (1.0, 1.0), None
-    k = _largest_true(ok, k_lo, k_max, rel_tol)
+    k = bisect_log(ok, k_lo, k_max, rel_tol)
     return (1 / k, k), found[k]
