@@ -125,9 +125,11 @@ def test_stability_text_output_names_the_verdict(capsys):
     assert "CERTIFIED" in out and "largest certified symmetric sector" in out
 
 
+@pytest.mark.slow
 def test_stability_scheduled_certifies_the_papers_sector(capsys):
     """``--scheduled``: one row per confidence level; the tuned schedule holds at every
-    level of [0.25, 4] (exit 0), and the largest prior it certifies holds that sector."""
+    level of [0.25, 4] (exit 0), and the largest prior it certifies holds that sector
+    (about 15 s of CPU: the widest interval of every level, then the largest prior)."""
     doc = run_json(["analyze", "stability", "--mode", "sampled", "--scheduled"], capsys)
     assert doc["mode"] == "sampled" and doc["prior"] == [0.25, 4.0]
     assert doc["certified"] is True and doc["margin"] > 0
