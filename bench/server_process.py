@@ -24,9 +24,12 @@ def free_port() -> int:
         return int(sock.getsockname()[1])
 
 
-def start_server(data_dir: Path, env_extra: dict[str, str]) -> tuple[subprocess.Popen[bytes], str]:
+def start_server(
+    data_dir: Path, env_extra: dict[str, str], *, python: str = sys.executable
+) -> tuple[subprocess.Popen[bytes], str]:
     """Start the server on ``data_dir`` with the ``BBW_*`` settings of ``env_extra`` (the
     caller's own ``BBW_*`` variables are dropped); its process and base URL once healthy.
+    ``python`` runs it (another virtualenv's interpreter runs that checkout's bbw).
 
     Its log goes to ``data_dir.parent / "server.log"``.
     """
@@ -35,7 +38,7 @@ def start_server(data_dir: Path, env_extra: dict[str, str]) -> tuple[subprocess.
     env.update(BBW_DATA_DIR=str(data_dir), **env_extra)
     log = open(data_dir.parent / "server.log", "ab")  # noqa: SIM115 - the server keeps it
     proc = subprocess.Popen(
-        [sys.executable, "-m", "uvicorn", "bbw.server.app:create_app", "--factory", "--host",
+        [python, "-m", "uvicorn", "bbw.server.app:create_app", "--factory", "--host",
          "127.0.0.1", "--port", str(port), "--log-level", "warning"],
         cwd=ROOT, env=env, stdout=log, stderr=log,
     )

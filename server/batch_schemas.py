@@ -9,7 +9,7 @@ from typing import Any
 from pydantic import BaseModel, Field
 
 from bbw.server.records import Status
-from bbw.server.schemas import LapSource
+from bbw.server.schemas import CornerRowPublic, CornerTablePublic, LapSource
 
 __all__ = [
     "BatchPublic",
@@ -43,29 +43,6 @@ class KpiStatsPublic(BaseModel):
     mean: float | None
     worst: float | None = Field(description="largest value: for every KPI, larger is worse")
     worst_source: str | None = Field(description="the lap that gave the worst value")
-
-
-class CornerRowPublic(BaseModel):
-    """One corner across the laps (:class:`bbw.sessions.corners.CornerRowJson`)."""
-
-    corner: str = Field(description='the corner braked for, e.g. "T1 Faro"')
-    distance_m: float | None = Field(description="mean start of its events [m]")
-    laps: int = Field(ge=0, description="laps with a value here")
-    mean: float | None
-    worst: float | None
-    worst_lap: str | None
-    reference: float | None = Field(description="the reference lap's value")
-    per_lap: dict[str, float | None] = Field(description="lap -> the worst event's value")
-    delta: dict[str, float | None] = Field(description="lap -> value minus the reference's")
-
-
-class CornerTablePublic(BaseModel):
-    """The per-corner table of a grid point (:func:`bbw.sessions.corners.corner_table`)."""
-
-    kpi: str = Field(description="the event KPI compared (larger is worse)")
-    reference_lap: str | None = Field(description="the lap the deltas are taken against")
-    laps: list[str]
-    corners: list[CornerRowPublic] = Field(description="in lap order")
 
 
 class GridPointPublic(BaseModel):

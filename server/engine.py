@@ -44,6 +44,7 @@ from bbw.server.worker import (
     LapRejected,
     LiveSpec,
     SessionSpec,
+    TableImport,
     init_lap_worker,
     init_worker,
     inspect_lap,
@@ -279,8 +280,12 @@ class Engine:
 
     # --- laps -------------------------------------------------------------------------
 
-    async def inspect_lap(self, path: str) -> LapInfo | LapRejected:
-        """Check an uploaded lap file in a worker (never on the event loop).
+    async def inspect_lap(
+        self, path: str, table: TableImport | None = None
+    ) -> LapInfo | LapRejected:
+        """Check an uploaded lap file in a worker (never on the event loop); ``table``
+        reads it as a channel table and writes it converted
+        (:func:`bbw.server.worker.inspect_lap`).
 
         Raises
         ------
@@ -291,7 +296,7 @@ class Engine:
             # submit in a thread: the pool may start (or replace) a worker process then,
             # which waits on the forkserver (0.26 s on the loop, measured under load)
             future = await asyncio.to_thread(
-                self._lap_workers().submit, inspect_lap, path, self.settings.max_lap_s
+                self._lap_workers().submit, inspect_lap, path, self.settings.max_lap_s, table
             )
             return await asyncio.wrap_future(future)
         except BrokenProcessPool:

@@ -221,11 +221,13 @@ def live_main(conn: Connection, spec: LiveSpec) -> None:
             feed.end(result.events)  # the sender flushes while the files are written
         write_session_files(result, Path(spec.out_dir), session_id=spec.session_id,
                             lap=spec.lap_provenance())
+        placement = spec.placement()
     except EXPECTED_ERRORS as exc:
         child.send(Failed(one_line(exc)))
         return
     viewer = None if feed is None else feed.close()
-    child.send(Finished(outcome_of(result, viewer=viewer, stopped=child.stopped)))
+    child.send(Finished(outcome_of(result, viewer=viewer, stopped=child.stopped,
+                                   placement=placement)))
 
 
 # --------------------------------------------------------------------------- parent

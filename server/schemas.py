@@ -42,6 +42,8 @@ __all__ = [
     "NOT_LIVE_SETTABLE",
     "BatchCreate",
     "BrakingEventPublic",
+    "CornerRowPublic",
+    "CornerTablePublic",
     "ErrorPublic",
     "Health",
     "LapPublic",
@@ -443,6 +445,36 @@ class BrakingEventPublic(BaseModel):
     dead_zone_crossing_ms: float | None = Field(None, description="dead-zone crossing [ms]")
     overshoot_pct: float | None = Field(None, description="overshoot [%]")
     delay_ms: float | None = Field(None, description="delay [ms]")
+    distance_m: float | None = Field(
+        None, description="distance along the lap at the start [m]; null when the lap "
+        "cannot be placed on its track (a scenario, a lap without distance or known track)")
+    corner: str | None = Field(
+        None, description='the corner braked for, e.g. "T1 Faro"; null outside every '
+        "braking zone or when the lap cannot be placed")
+
+
+class CornerRowPublic(BaseModel):
+    """One corner across the laps (:class:`bbw.sessions.corners.CornerRowJson`)."""
+
+    corner: str = Field(description='the corner braked for, e.g. "T1 Faro"')
+    distance_m: float | None = Field(description="mean start of its events [m]")
+    laps: int = Field(ge=0, description="laps with a value here")
+    mean: float | None
+    worst: float | None
+    worst_lap: str | None
+    reference: float | None = Field(description="the reference lap's value")
+    per_lap: dict[str, float | None] = Field(description="lap -> the worst event's value")
+    delta: dict[str, float | None] = Field(description="lap -> value minus the reference's")
+
+
+class CornerTablePublic(BaseModel):
+    """The per-corner table of a batch grid point or of a session
+    (:func:`bbw.sessions.corners.corner_table`)."""
+
+    kpi: str = Field(description="the event KPI compared (larger is worse)")
+    reference_lap: str | None = Field(description="the lap the deltas are taken against")
+    laps: list[str]
+    corners: list[CornerRowPublic] = Field(description="in lap order")
 
 
 class ParameterChangePublic(BaseModel):
@@ -509,6 +541,9 @@ class SessionPublic(SessionSummary):
         description="braking events: [] until the run is done; null if it failed")
     parameter_changes: list[ParameterChangePublic] | None = Field(
         description="parameter changes so far (live sessions); null if it failed")
+    corners: CornerTablePublic | None = Field(
+        None, description="the events' mse_bar2 per corner of the track; null when no "
+        "event has a corner")
 
 
 class LapPublic(BaseModel):

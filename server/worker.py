@@ -29,10 +29,11 @@ from bbw.core.params import flatten
 from bbw.core.simulation import PRESSURE_RATE_HZ
 from bbw.server.records import LapInfo, SessionFile, SessionOutcome, ViewerReport
 from bbw.sessions.batch import LapJob, LapOutcome, run_job
+from bbw.sessions.corners import LapPlacement, annotate_events, place_lap
 from bbw.sessions.errors import SessionsError, TruncatedFileError, one_line
 from bbw.sessions.io.atomic import write_atomically
 from bbw.sessions.io.json_safe import json_safe
-from bbw.sessions.io.lever import MAX_LAP_S, read_lever, resample
+from bbw.sessions.io.lever import MAX_LAP_S, read_lever, resample, write_lever_mcap
 from bbw.sessions.io.mcap_scan import MCAP_MAGIC
 from bbw.sessions.io.telemetry_mcap import lap_record
 from bbw.sessions.runner import ChunkedRun, SessionResult
@@ -48,6 +49,7 @@ __all__ = [
     "LAP_WORKER_NAME",
     "LapRejected",
     "LiveSpec",
+    "TableImport",
     "SessionSpec",
     "batch_task",
     "exit_reason",
@@ -120,6 +122,13 @@ class SessionSpec:
         return lap_record(self.lap_source or Path(self.lap_path).name, self.lap_metadata,
                           salvaged=False)
 
+    def placement(self) -> LapPlacement | None:
+        """The session's lap placed on its track (its own distance, or the track its
+        metadata names); None for a scenario or a lap that cannot be placed."""
+        if self.lap_path is None:
+            return None
+        return place_lap(read_lever(self.lap_path, max_lap_s=self.max_lap_s))
+
     def build(self) -> ChunkedRun:
         """The run, ready to step (the lap file read and resampled to 200 Hz)."""
         if self.scenario is not None:
@@ -154,6 +163,25 @@ class LapRejected:
 
     error: str
     truncated: bool
+
+
+@dataclass(frozen=True)
+class TableImport:
+    """An upload to read as a logger's channel table and store converted.
+
+    Attributes
+    ----------
+    channels, units : dict of str to str
+        The channel map and the unit overrides
+        (:func:`bbw.sessions.io.channel_table.parse_channel_map`, ``parse_unit_map``).
+    converted_path : str
+        Where to write the lap as a lever MCAP in bbw's units (its measured channels,
+        distance and metadata rows with it).
+    """
+
+    channels: dict[str, str]
+    units: dict[str, str]
+    converted_path: str
 
 
 def init_worker() -> None:
@@ -259,12 +287,17 @@ def stream_to_viewer(result: SessionResult, *, session_id: str, url: str) -> Vie
 
 
 def outcome_of(
-    result: SessionResult, *, viewer: ViewerReport | None = None, stopped: bool = False
+    result: SessionResult, *, viewer: ViewerReport | None = None, stopped: bool = False,
+    placement: LapPlacement | None = None,
 ) -> SessionOutcome:
-    """What the parent stores of a finished run (strict JSON: NaN -> None)."""
+    """What the parent stores of a finished run (strict JSON: NaN -> None), its events
+    with ``distance_m`` and ``corner`` at their start from ``placement`` (None for both
+    without one: :func:`bbw.sessions.corners.annotate_events`)."""
     document = result.as_json()
+    events: list[dict[str, Any]] = [dict(e) for e in document["events"]]
+    annotate_events(events, placement)
     return SessionOutcome(
-        kpis=json_safe(document["kpis"]), events=json_safe(document["events"]),
+        kpis=json_safe(document["kpis"]), events=json_safe(events),
         parameter_changes=json_safe(document["parameter_changes"]),
         duration_s=float(len(result.telemetry) / PRESSURE_RATE_HZ), viewer=viewer,
         stopped=stopped,
@@ -280,24 +313,35 @@ def run_session_job(spec: SessionSpec) -> SessionOutcome | JobFailure:
         result = run.finish()
         write_session_files(result, Path(spec.out_dir), session_id=spec.session_id,
                             lap=spec.lap_provenance())
+        placement = spec.placement()
     except EXPECTED_ERRORS as exc:
         return JobFailure(one_line(exc))
     viewer = None
     if spec.viewer_url:
         viewer = stream_to_viewer(result, session_id=spec.session_id, url=spec.viewer_url)
-    return outcome_of(result, viewer=viewer)
+    return outcome_of(result, viewer=viewer, placement=placement)
 
 
-def inspect_lap(path: str, max_lap_s: float = MAX_LAP_S) -> LapInfo | LapRejected:
-    """Read and validate an uploaded lever reference (at most ``max_lap_s`` long)."""
+def inspect_lap(
+    path: str, max_lap_s: float = MAX_LAP_S, table: TableImport | None = None
+) -> LapInfo | LapRejected:
+    """Read and validate an uploaded lever reference (at most ``max_lap_s`` long); with
+    ``table``, read it as a channel table and write it converted."""
     init_worker()
     try:
-        ref = read_lever(path, max_lap_s=max_lap_s)
+        if table is None:
+            ref = read_lever(path, max_lap_s=max_lap_s)
+        else:
+            ref = read_lever(path, max_lap_s=max_lap_s, channels=table.channels,
+                             units=table.units)
+            write_lever_mcap(table.converted_path, ref.t_s, ref.p_ref_bar,
+                             metadata=ref.metadata, measured=ref.measured,
+                             distance_m=ref.distance_m)
     except TruncatedFileError as exc:
         return LapRejected(exc.reason, truncated=True)
     except SessionsError as exc:
         return LapRejected(getattr(exc, "reason", one_line(exc)), truncated=False)
-    with open(path, "rb") as file:
+    with open(path if table is None else table.converted_path, "rb") as file:
         is_mcap = file.read(len(MCAP_MAGIC)) == MCAP_MAGIC
     return LapInfo(
         format="mcap" if is_mcap else "csv", samples=len(ref), duration_s=ref.duration_s,

@@ -31,6 +31,7 @@ from bbw.server.records import (
 from bbw.server.routes.laps import lap_source
 from bbw.server.routes.meta import checked_overrides
 from bbw.server.schemas import (
+    CornerTablePublic,
     Limit,
     LiveParameterChange,
     Offset,
@@ -46,6 +47,7 @@ from bbw.server.schemas import (
     rounded,
 )
 from bbw.server.store import check_id
+from bbw.sessions.corners import corner_table
 from bbw.sessions.runner import ParameterChange
 
 __all__ = ["router", "session_public"]
@@ -116,7 +118,17 @@ def session_public(
     fields = rounded(fields)
     if not detail:
         return SessionSummary(**fields)
-    return SessionPublic(**fields, events=rounded(events), parameter_changes=rounded(changes))
+    label = lap.filename if lap is not None else str(row.scenario or sid)
+    return SessionPublic(**fields, events=rounded(events), parameter_changes=rounded(changes),
+                         corners=_corners(label, events))
+
+
+def _corners(label: str, events: list[dict[str, Any]] | None) -> CornerTablePublic | None:
+    """The per-corner table of the session's events (one lap, labelled ``label``); None
+    when no event has a corner."""
+    if not events or not any(event.get("corner") for event in events):
+        return None
+    return CornerTablePublic(**rounded(dict(corner_table([(label, events)]).as_json())))
 
 
 @router.post("", status_code=202, response_model=SessionPublic, summary="Submit a session",

@@ -8,7 +8,8 @@ A channel map names the columns: ``{"p_ref_bar": "Brake Press F", "t_s": "Time"}
 (``t_s`` defaults to a column named ``Time``, ``t`` or ``t_s``). The names row is the
 first row that holds every mapped name. Each mapped channel is converted to bbw's unit
 from the unit of its column (:data:`UNITS`); a column without a unit is taken to be in
-bbw's unit already.
+bbw's unit already; a unit map (:func:`parse_unit_map`, ``{"p_ref_bar": "psi"}``) gives the
+unit of a channel instead of the units row, for a table without one.
 
 Channels: ``p_ref_bar`` (required) is the lever request; ``p_bar``, ``x_mm`` and ``i_a``
 are measured channels (they go to the measured-vs-simulated comparison of a replay);
@@ -35,6 +36,7 @@ __all__ = [
     "UNITS",
     "ChannelTable",
     "parse_channel_map",
+    "parse_unit_map",
     "read_channel_table",
 ]
 
@@ -117,6 +119,32 @@ def parse_channel_map(items: list[str] | Mapping[str, str]) -> dict[str, str]:
     return channels
 
 
+def parse_unit_map(items: list[str], channels: Mapping[str, str]) -> dict[str, str]:
+    """``["p_ref_bar=psi"]`` -> ``{"p_ref_bar": "psi"}``: the unit of mapped channels,
+    overriding the units row.
+
+    Raises ``ValueError`` naming the item for a malformed item, a channel that is not in
+    ``channels`` (the channel map, ``t_s`` always allowed), a unit given twice or a unit
+    that is not one of the channel's (:data:`UNITS`).
+    """
+    units: dict[str, str] = {}
+    for item in items:
+        name, sep, unit = (part.strip() for part in item.partition("="))
+        if not sep or not name or not unit:
+            raise ValueError(f"unit {item!r}: expected NAME=UNIT, e.g. p_ref_bar=psi")
+        if name not in channels and name != "t_s":
+            mapped = ", ".join(["t_s", *(c for c in channels if c != "t_s")])
+            raise ValueError(f"unit {item!r}: {name} is not a mapped channel ({mapped})")
+        if name in units:
+            raise ValueError(f"unit of {name} is given twice")
+        known = UNITS.get(name, {})
+        if unit.casefold() not in known:
+            raise ValueError(f"unit {item!r}: {unit!r} is not a unit of {name} "
+                             f"(known units: {', '.join(known) or 'none'})")
+        units[name] = unit
+    return units
+
+
 def _split(text: str, sep: str) -> list[list[str]]:
     lines = [line for line in text.splitlines() if line.strip()]
     return [[cell.strip() for cell in row] for row in csv.reader(lines, delimiter=sep)]
@@ -184,7 +212,10 @@ def _factor(path: PathLike, channel: str, column: str, unit: str) -> float:
     return factors[unit.casefold()]
 
 
-def read_channel_table(path: PathLike, raw: bytes, channels: Mapping[str, str]) -> ChannelTable:
+def read_channel_table(
+    path: PathLike, raw: bytes, channels: Mapping[str, str],
+    units: Mapping[str, str] | None = None,
+) -> ChannelTable:
     """Read the mapped channels of a logger export (see the module).
 
     Parameters
@@ -195,6 +226,9 @@ def read_channel_table(path: PathLike, raw: bytes, channels: Mapping[str, str]) 
         Its content (UTF-8, a BOM allowed, or Latin-1).
     channels : mapping of str to str
         bbw channel -> column name (:func:`parse_channel_map`), ``p_ref_bar`` required.
+    units : mapping of str to str, optional
+        bbw channel -> unit of its column (:func:`parse_unit_map`), in place of the
+        units row.
 
     Raises
     ------
@@ -214,8 +248,10 @@ def read_channel_table(path: PathLike, raw: bytes, channels: Mapping[str, str]) 
     units_row = body[0] if body and not _is_numeric_row(body[0], decimal_comma) else None
     if units_row is not None:
         body = body[1:]
+    given = dict(units or {})
     factors = {
-        ch: _factor(path, ch, mapping[ch], units_row[k] if units_row and k < len(units_row) else "")
+        ch: _factor(path, ch, mapping[ch], given[ch] if ch in given
+                    else units_row[k] if units_row and k < len(units_row) else "")
         for ch, k in index.items()
     }
     data = np.full((len(body), len(index)), np.nan)

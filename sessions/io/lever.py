@@ -362,6 +362,7 @@ def read_lever(
     salvage: bool = False,
     max_lap_s: float = MAX_LAP_S,
     channels: Mapping[str, str] | None = None,
+    units: Mapping[str, str] | None = None,
 ) -> LeverReference:
     """Read and validate a lever-reference file (MCAP or CSV, told by its content).
 
@@ -380,6 +381,8 @@ def read_lever(
     channels : mapping of str to str, optional
         Read the file as a logger's channel table with this channel map
         (:func:`bbw.sessions.io.channel_table.read_channel_table`) instead.
+    units : mapping of str to str, optional
+        With ``channels``: the unit of some of them, in place of the table's units row.
 
     Returns
     -------
@@ -422,7 +425,7 @@ def read_lever(
     if not raw:
         raise LeverFileError(path, "file is empty")
     if channels:
-        table = read_channel_table(path, raw, channels)
+        table = read_channel_table(path, raw, channels, units)
         return _reference(path, table.t_s, table.p_ref_bar, limits, table.distance_m,
                           metadata=table.metadata, measured=table.measured)
     if raw.startswith(MCAP_MAGIC):
