@@ -13,9 +13,10 @@ from __future__ import annotations
 import gc
 import logging
 from collections.abc import AsyncIterator
-from contextlib import asynccontextmanager
+from contextlib import asynccontextmanager, suppress
 
 from fastapi import FastAPI
+from starlette.routing import NoMatchFound
 
 from bbw.server.deps import AppState, ResponseCache
 from bbw.server.docs import install_docs, local_swagger_dir
@@ -64,6 +65,17 @@ def _freeze_heap() -> None:
     gc.freeze()
 
 
+def _build_routes(app: FastAPI) -> None:
+    """Build every route's request and response models now, not on its first request.
+
+    FastAPI builds the routes of an included router when the first request reaches it:
+    on the event loop, 0.2-0.6 s under load (the first ``POST /laps`` of a server, seen
+    by ``bench/api.py``). Looking up a route name that none has walks them all.
+    """
+    with suppress(NoMatchFound):
+        app.url_path_for("bbw: build every route")
+
+
 def create_app(settings: Settings | None = None) -> FastAPI:
     """The API, configured by ``settings`` (default: :func:`get_settings`).
 
@@ -99,6 +111,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         monitor = LoopLagMonitor()
         try:
             await engine.start()
+            _build_routes(app)
             _freeze_heap()
             monitor.start()
             app.state.bbw = AppState(
