@@ -83,7 +83,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        store = Store(settings.data_dir)
+        store = Store(settings.data_dir, busy_timeout_s=settings.db_busy_timeout_s)
         recovered = store.recover()
         if any(recovered.values()):
             _log.warning("marked interrupted after the last run: %s", recovered)

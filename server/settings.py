@@ -15,7 +15,10 @@ from typing import Annotated, Any
 from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
-__all__ = ["Settings", "get_settings"]
+__all__ = ["DB_BUSY_TIMEOUT_S", "Settings", "get_settings"]
+
+#: How long a write waits for the database held by another process, by default [s].
+DB_BUSY_TIMEOUT_S = 5.0
 
 
 def _default_workers() -> int:
@@ -60,6 +63,9 @@ class Settings(BaseSettings):
         HTTP limits of ``bbw serve`` (:mod:`bbw.server.protocol`): the longest wait for a
         request's headers, for the next request on an idle connection, and the most
         connections open at once (more get 503 and are closed).
+    db_busy_timeout_s
+        How long a write waits for the database while another process holds it [s];
+        then the request is refused with 503 "the database is busy".
     """
 
     model_config = SettingsConfigDict(env_prefix="BBW_", extra="ignore")
@@ -91,6 +97,8 @@ class Settings(BaseSettings):
     keep_alive_s: float = Field(5.0, gt=0, le=600, description="idle keep-alive [s]")
     max_connections: int = Field(4096, ge=16, le=1_000_000,
                                  description="connections open at once")
+    db_busy_timeout_s: float = Field(DB_BUSY_TIMEOUT_S, gt=0, le=600,
+                                     description="wait for a database held elsewhere [s]")
 
     @field_validator("cors_origins", mode="before")
     @classmethod

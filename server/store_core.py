@@ -4,6 +4,8 @@ transition (:class:`StoreCore`); :class:`bbw.server.store.Store` builds on it.""
 
 from __future__ import annotations
 
+import errno
+import os
 import sqlite3
 import threading
 from collections.abc import Iterator, Sequence
@@ -29,6 +31,7 @@ from bbw.server.records import (
     Status,
     sql_list,
 )
+from bbw.server.settings import DB_BUSY_TIMEOUT_S
 
 __all__ = ["StoreCore"]
 
@@ -51,13 +54,22 @@ class StoreCore:
     ----------
     data_dir : Path
         Created if missing.
+    busy_timeout_s : float
+        How long a statement waits for a lock another process holds on the database
+        before it fails with "database is locked" [s].
     """
 
-    def __init__(self, data_dir: Path) -> None:
+    def __init__(self, data_dir: Path, *, busy_timeout_s: float = DB_BUSY_TIMEOUT_S) -> None:
         self.data_dir = Path(data_dir).resolve()
+        self.busy_timeout_s = float(busy_timeout_s)
         for sub in (*_FOLDERS.values(), _TMP):
             (self.data_dir / sub).mkdir(parents=True, exist_ok=True)
         self.db_path = self.data_dir / "bbw.sqlite3"
+        #: What every write needs to be able to write (the database files once they exist).
+        self._must_write = (
+            self.data_dir, *(self.data_dir / sub for sub in (*_FOLDERS.values(), _TMP)),
+            *(self.db_path.with_name(self.db_path.name + end) for end in ("", "-wal", "-shm")),
+        )
         self.version = 0
         self._versions: dict[str, int] = {}
         self._local = threading.local()
@@ -75,7 +87,8 @@ class StoreCore:
         db = getattr(self._local, "db", None)
         if db is None:
             db = sqlite3.connect(
-                self.db_path, timeout=30.0, isolation_level=None, check_same_thread=False
+                self.db_path, timeout=self.busy_timeout_s, isolation_level=None,
+                check_same_thread=False,
             )
             db.row_factory = sqlite3.Row
             db.execute("PRAGMA journal_mode = WAL")
@@ -110,6 +123,7 @@ class StoreCore:
         ``"parameters"``): their :meth:`table_version` moves on after the commit.
         """
         with self._write_lock:
+            self.check_writable()
             db = self._db()
             db.execute("BEGIN IMMEDIATE")
             try:
@@ -122,6 +136,20 @@ class StoreCore:
             self.version += 1
             for table in tables:
                 self._versions[table] = self._versions.get(table, 0) + 1
+
+    def check_writable(self) -> None:
+        """Raise :class:`OSError` (``EROFS``, ``EACCES``) if the data folder, one of its
+        folders or a file of the database cannot be written now.
+
+        A connection opened before the folder became read-only still writes the database
+        through its open file, while the files of the same request could not be created:
+        every write checks first, so none is half done.
+        """
+        if os.statvfs(self.data_dir).f_flag & os.ST_RDONLY:
+            raise OSError(errno.EROFS, os.strerror(errno.EROFS), str(self.data_dir))
+        for path in self._must_write:
+            if not os.access(path, os.W_OK, effective_ids=True) and path.exists():
+                raise PermissionError(errno.EACCES, os.strerror(errno.EACCES), str(path))
 
     def table_version(self, table: str) -> int:
         """A counter that changes after every committed write to ``table``."""

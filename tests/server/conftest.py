@@ -32,11 +32,13 @@ from bbw.sessions.lapgen import generate_stint, riders
 
 @pytest.fixture(scope="session")
 def make_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Callable[..., ServerProcess]]:
-    """``make_server(data_dir=None, cli=False, **settings)``: a started server."""
+    """``make_server(data_dir=None, cli=False, wrap=(), **settings)``: a started server
+    (``wrap``: a command the server's command line is handed to, e.g. ``unshare ...``)."""
     servers: list[ServerProcess] = []
 
     def make(data_dir: Path | None = None, *, cli: bool = False, start: bool = True,
-             cli_args: tuple[str, ...] = (), **settings: Any) -> ServerProcess:
+             cli_args: tuple[str, ...] = (), wrap: tuple[str, ...] = (),
+             **settings: Any) -> ServerProcess:
         data_dir = data_dir or tmp_path_factory.mktemp("data")
         port = free_port()
         if cli:
@@ -49,7 +51,8 @@ def make_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Callable[.
             argv = [PYTHON, "-m", "uvicorn", "bbw.server.app:create_app", "--factory", "--host",
                     "127.0.0.1", "--port", str(port), "--log-level", "warning"]
         server = ServerProcess(
-            data_dir=data_dir, port=port, env=server_env(data_dir, **settings), argv=argv,
+            data_dir=data_dir, port=port, env=server_env(data_dir, **settings),
+            argv=[*wrap, *argv],
             log_path=data_dir.parent / f"{data_dir.name}-server-{port}.log",
             token=settings.get("api_token"),
         )

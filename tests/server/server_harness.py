@@ -13,6 +13,7 @@ import csv
 import io
 import json
 import os
+import shutil
 import signal
 import socket
 import subprocess
@@ -150,6 +151,14 @@ def _alive(pid: int) -> bool:
         return psutil.Process(pid).status() != psutil.STATUS_ZOMBIE
     except psutil.NoSuchProcess:
         return False
+
+
+def user_namespaces() -> bool:
+    """``unshare`` can make a user and mount namespace here (no privileges needed)."""
+    if shutil.which("unshare") is None:
+        return False
+    probe = subprocess.run(["unshare", "-rm", "true"], capture_output=True, timeout=10)
+    return probe.returncode == 0
 
 
 def server_env(data_dir: Path, **settings: Any) -> dict[str, str]:

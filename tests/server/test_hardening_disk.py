@@ -17,24 +17,24 @@ import http.client
 import json
 import shutil
 import sqlite3
-import subprocess
 from pathlib import Path
 from typing import Any
 
 import pytest
-from server_harness import PYTHON, ServerProcess, free_port, server_env, upload, wait_session
+from server_harness import (
+    PYTHON,
+    ServerProcess,
+    free_port,
+    server_env,
+    upload,
+    user_namespaces,
+    wait_session,
+)
 
 TMPFS_SIZE = "48m"
 
 
-def _unshare_works() -> bool:
-    if shutil.which("unshare") is None:
-        return False
-    probe = subprocess.run(["unshare", "-rm", "true"], capture_output=True, timeout=10)
-    return probe.returncode == 0
-
-
-pytestmark = pytest.mark.skipif(not _unshare_works(), reason="no user namespaces here")
+pytestmark = pytest.mark.skipif(not user_namespaces(), reason="no user namespaces here")
 
 
 @pytest.fixture()
