@@ -103,6 +103,7 @@ class Engine:
         self._waiting: dict[str, asyncio.Task[None]] = {}
         self._running: dict[str, asyncio.Task[None]] = {}
         self._live: dict[str, LiveSession] = {}
+        self._stopping: set[str] = set()  # live sessions a stop request is ending
         self._batches: asyncio.Queue[str] = asyncio.Queue()
         self._batch: BatchProcess | None = None
         self._batch_loop: asyncio.Task[None] | None = None
@@ -271,11 +272,21 @@ class Engine:
         return await handle.set_parameters(overrides)
 
     async def stop_session(self, session_id: str) -> None:
-        """Stop a live session cleanly (its files are written)."""
+        """Stop a live session cleanly (its files are written).
+
+        Of concurrent stops one wins; the others get :class:`ConflictError` at once (the
+        check and the claim run on the event loop, with no ``await`` between them).
+        """
         handle = self._live.get(session_id)
         if handle is None:
             raise ConflictError(_not_live(self.store.get_session(session_id)))
-        await handle.stop()
+        if session_id in self._stopping:
+            raise ConflictError("the session is already being stopped")
+        self._stopping.add(session_id)
+        try:
+            await handle.stop()
+        finally:
+            self._stopping.discard(session_id)
 
     # --- laps -------------------------------------------------------------------------
 

@@ -4,7 +4,8 @@ can stall it, no race runs a session twice, and it answers on ``[::1]``.
 Each test runs against a real server (:mod:`server_harness`) and failed before the fix:
 cross-origin uploads were stored, a body of 110,000 unknown keys made a 21 MB 422 and
 held the event loop for seconds, strings were coerced to numbers and booleans, two
-concurrent resubmits both won, and ``bbw serve --host ::1`` answered 400 to everything.
+concurrent resubmits both won, ten concurrent stops all answered 200, and ``bbw serve
+--host ::1`` answered 400 to everything.
 """
 
 from __future__ import annotations
@@ -15,12 +16,21 @@ import sqlite3
 import threading
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from datetime import datetime
 from pathlib import Path
 
 import httpx
 import pytest
-from server_harness import PYTHON, ServerProcess, free_port, server_env, upload, wait_session
+from server_harness import (
+    PYTHON,
+    ServerProcess,
+    free_port,
+    server_env,
+    upload,
+    wait_session,
+    wait_until,
+)
 
 from bbw.server.errors import MAX_PROBLEMS, storage_failure
 from bbw.server.security import JSON_BODY_LIMIT, JSON_MAX_KEYS
@@ -232,6 +242,32 @@ def test_ten_concurrent_resubmits_run_the_session_once(
     assert sorted(codes) == [202] + [409] * 9, codes
     done = wait_session(client, session["id"])
     assert done["status"] == "done" and done["attempts"] == 2, done
+
+
+def test_ten_concurrent_stops_stop_the_live_session_once(
+    server: ServerProcess, client: httpx.Client, lap_files: list[Path]
+) -> None:
+    lap = upload(client, lap_files[2]).json()  # 10 s replayed live
+    session = client.post("/sessions", json={"lap_id": lap["id"], "live": True}).json()
+    wait_until(lambda: client.get(f"/sessions/{session['id']}").json(),
+               lambda s: s["status"] != "queued" and (s["progress_t_s"] or 0) > 0.2
+               or s["status"] not in ("queued", "running"), timeout_s=60)
+    start = threading.Barrier(10)
+
+    def stop(_: int) -> httpx.Response:
+        with httpx.Client(base_url=server.base_url, timeout=60) as own:
+            start.wait(10)
+            return own.post(f"/sessions/{session['id']}/stop")
+
+    with ThreadPoolExecutor(10) as pool:
+        answers = list(pool.map(stop, range(10)))
+    codes = sorted(a.status_code for a in answers)
+    assert codes == [200] + [409] * 9, [a.text for a in answers]
+    winner = next(a.json() for a in answers if a.status_code == 200)
+    assert winner["status"] == "done" and winner["stopped"], winner
+    assert "already being stopped" in next(
+        a.json()["detail"] for a in answers if a.status_code == 409)
+    assert client.get(f"/sessions/{session['id']}").json()["attempts"] == 1
 
 
 # --------------------------------------------------------------------------- storage errors
