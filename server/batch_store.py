@@ -111,7 +111,7 @@ class BatchStore(StoreCore):
 
     def set_batch_running(self, batch_id: str) -> None:
         """``queued`` -> ``running`` with the start time."""
-        with self.write("batches") as db:
+        with self.write("batches", ongoing=True) as db:
             db.execute(
                 "UPDATE batches SET status = ?, started_at = ? WHERE id = ?",
                 (Status.RUNNING, time.time(), batch_id),
@@ -127,7 +127,7 @@ class BatchStore(StoreCore):
         then resubmitted is ``queued`` again, and its old process must not end that).
         """
         ending = Status.RUNNING.value if only_running else None
-        with self.write("batches") as db:
+        with self.write("batches", ongoing=only_running) as db:
             changed = db.execute(
                 "UPDATE batches SET status = ?, finished_at = ?, error = ? WHERE id = ?"
                 + (f" AND status = '{ending}'" if ending else f" AND status IN ({_ACTIVE})"),
@@ -148,7 +148,7 @@ class BatchStore(StoreCore):
         result still in the pipe when a batch is cancelled is dropped, so a cancelled
         batch's count stops at the cancel. Returns True if the result was stored.
         """
-        with self.write("batches") as db:
+        with self.write("batches", ongoing=True) as db:
             changed = db.execute(
                 "UPDATE batch_runs SET status = ?, kpis = ?, events = ?, error = ?,"
                 f" finished_at = ? WHERE batch_id = ? AND idx = ? AND status IN ({_ACTIVE})",

@@ -113,7 +113,7 @@ class Store(BatchStore):
 
     def mark_session_running(self, session_id: str) -> None:
         """``queued`` -> ``running`` with the start time."""
-        with self.write("sessions") as db:
+        with self.write("sessions", ongoing=True) as db:
             db.execute(
                 "UPDATE sessions SET status = ?, started_at = ?, progress_t_s = 0"
                 " WHERE id = ? AND status = ?",
@@ -122,7 +122,7 @@ class Store(BatchStore):
 
     def set_session_progress(self, session_id: str, t_s: float) -> None:
         """Simulated time reached by a running session [s]."""
-        with self.write("sessions") as db:
+        with self.write("sessions", ongoing=True) as db:
             db.execute(
                 "UPDATE sessions SET progress_t_s = ? WHERE id = ? AND status = ?",
                 (float(t_s), session_id, Status.RUNNING),
@@ -132,7 +132,7 @@ class Store(BatchStore):
         self, session_id: str, status: Status, *, error: str | None = None
     ) -> None:
         """End a session that produced nothing: ``failed`` or ``interrupted``, with why."""
-        with self.write("sessions") as db:
+        with self.write("sessions", ongoing=True) as db:
             db.execute(
                 "UPDATE sessions SET status = ?, finished_at = ?, error = ? WHERE id = ?",
                 (status, time.time(), error, session_id),
@@ -140,7 +140,7 @@ class Store(BatchStore):
 
     def session_done(self, session_id: str, outcome: SessionOutcome) -> None:
         """End a session ``done``, with what it produced."""
-        with self.write("sessions") as db:
+        with self.write("sessions", ongoing=True) as db:
             db.execute(
                 "UPDATE sessions SET status = ?, finished_at = ?, kpis = ?, events = ?,"
                 " parameter_changes = ?, duration_s = ?, progress_t_s = ?, error = NULL,"

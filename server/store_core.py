@@ -116,14 +116,18 @@ class StoreCore:
         return len(self._connections)
 
     @contextmanager
-    def write(self, *tables: str) -> Iterator[sqlite3.Connection]:
+    def write(self, *tables: str, ongoing: bool = False) -> Iterator[sqlite3.Connection]:
         """One write transaction (``BEGIN IMMEDIATE`` ... ``COMMIT``), serialised.
 
         ``tables`` names what it changes (``"sessions"``, ``"laps"``, ``"batches"``,
         ``"parameters"``): their :meth:`table_version` moves on after the commit.
+        :meth:`check_writable` first, unless ``ongoing``: a record of work already under
+        way (its progress, how it ended) is made whenever SQLite still can, so that a
+        run does not stay ``running`` because its folder was made read-only meanwhile.
         """
         with self._write_lock:
-            self.check_writable()
+            if not ongoing:
+                self.check_writable()
             db = self._db()
             db.execute("BEGIN IMMEDIATE")
             try:

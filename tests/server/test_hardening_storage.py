@@ -28,8 +28,18 @@ from pathlib import Path
 from typing import Any
 
 import httpx
+import numpy as np
 import pytest
-from server_harness import ServerProcess, upload, user_namespaces, wait_session
+from server_harness import (
+    ServerProcess,
+    partial_files,
+    upload,
+    user_namespaces,
+    wait_session,
+    wait_until,
+)
+
+from bbw.sessions.io.lever import write_lever_csv
 
 pytestmark = pytest.mark.slow  # a server, a session before and after: ~30 s each
 
@@ -42,6 +52,10 @@ BUSY_TIMEOUT_S = 2.0
 BUSY_MARGIN_S = 3.0
 READ_ONLY = "the data folder cannot be written (Permission denied)"
 BUSY = "the database is busy (held by another process): try again"
+
+#: Length of the lap replayed live while the folder turns read-only [s]: longer than the
+#: test, so the stop ends it.
+LIVE_LAP_S = 600.0
 
 Write = tuple[str, str, dict[str, Any]]
 
@@ -57,24 +71,24 @@ def _writes(lap_id: str) -> list[Write]:
 
 
 def _reads(session_id: str) -> list[str]:
-    return ["/health", "/sessions", "/laps", "/batches", "/parameters",
-            f"/sessions/{session_id}", f"/sessions/{session_id}/telemetry.csv"]
+    return ["/health", "/sessions?status=done", "/laps", "/batches", "/parameters",
+            f"/sessions/{session_id}", f"/sessions/{session_id}/telemetry.csv", "/sessions"]
 
 
 def _state(client: httpx.Client, session_id: str) -> dict[str, Any]:
     """What the reads answer (the health's counters and times left out)."""
     out: dict[str, Any] = {}
-    for path in _reads(session_id)[1:]:
+    for path in _reads(session_id)[1:-1]:
         answer = client.get(path)
         assert answer.status_code == 200, (path, answer.status_code, answer.text)
         out[path] = answer.text
     return out
 
 
-def _files(data_dir: Path) -> list[str]:
-    """Every file and folder of the data folder but the database's own."""
+def _files(data_dir: Path, *, but: str = "") -> list[str]:
+    """Every file and folder of the data folder but the database's own (and ``but``'s)."""
     return sorted(str(p.relative_to(data_dir)) for p in data_dir.rglob("*")
-                  if not p.name.startswith("bbw.sqlite3"))
+                  if not p.name.startswith("bbw.sqlite3") and not (but and but in str(p)))
 
 
 def _refused(client: httpx.Client, writes: list[Write], lap: Path, line: str) -> list[float]:
@@ -127,19 +141,35 @@ def _finished_session(client: httpx.Client, lap: Path) -> tuple[str, str]:
 
 @pytest.mark.skipif(not user_namespaces(), reason="no user namespaces here")
 def test_a_read_only_data_folder_is_503_in_one_line_and_reads_go_on(
-    make_server: Callable[..., ServerProcess], lap_files: list[Path]
+    make_server: Callable[..., ServerProcess], lap_files: list[Path], tmp_path: Path
 ) -> None:
     server = make_server(wrap=UNPRIVILEGED, workers=1)
     data_dir = server.data_dir
+    t_s = np.arange(0.0, LIVE_LAP_S, 0.01)
+    long_lap = tmp_path / "long.csv"  # live, it lasts until it is stopped
+    write_lever_csv(long_lap, t_s, np.where(t_s % 10.0 < 2.0, 15.0, 0.0))
     with server.client() as client:
         lap_id, session_id = _finished_session(client, lap_files[0])
-        before, files = _state(client, session_id), _files(data_dir)
+        long_id = upload(client, long_lap).raise_for_status().json()["id"]
+        live = client.post("/sessions", json={"lap_id": long_id, "live": True}).json()["id"]
+        wait_until(lambda: client.get(f"/sessions/{live}").json(),
+                   lambda s: (s["progress_t_s"] or 0) > 0.2 or s["status"] != "running"
+                   and s["status"] != "queued", timeout_s=60)
+        before, files = _state(client, session_id), _files(data_dir, but=live)
         with _read_only(data_dir):
             _refused(client, _writes(lap_id), lap_files[1], READ_ONLY)
             for path in _reads(session_id):
                 assert client.get(path).status_code == 200, path
             assert _state(client, session_id) == before
-        assert _files(data_dir) == files  # nothing of the refused requests stored
+            # a run under way when the folder became read-only cannot write its files:
+            # it ends failed, saying why (not left running)
+            stopped = client.post(f"/sessions/{live}/stop", timeout=90)
+            assert stopped.status_code == 200, stopped.text
+            ended = stopped.json()
+            assert ended["status"] == "failed", ended
+            assert "Permission denied" in ended["error"] and "\n" not in ended["error"]
+        assert _files(data_dir, but=live) == files  # nothing of the refused requests stored
+        assert partial_files(data_dir) == []
         assert _state(client, session_id) == before
         _works_again(client, data_dir)
 
