@@ -75,7 +75,9 @@ def test_a_10000_run_batch_is_submitted_paged_and_cancelled_without_blocking_the
         assert later["done"] == ended["done"] < 10_000
         tail = client.get(f"/batches/{batch['id']}", params={"offset": 9999}).json()
         assert tail["results"][0]["status"] == "interrupted"
-        assert client.get("/health").json()["recent_max_loop_lag_ms"] < MAX_LOOP_LAG_MS
+        lag_ms = client.get("/health").json()["recent_max_loop_lag_ms"]
+        assert lag_ms < MAX_LOOP_LAG_MS, lag_ms
+        print(f"10,000 runs: POST {post_s:.2f} s, page {page_s:.3f} s, loop lag <= {lag_ms} ms")
 
 
 def test_the_kpi_table_of_a_batch_downloads_as_parquet(

@@ -83,7 +83,9 @@ def test_1000_held_connections_neither_delay_health_nor_stay(served: ServerProce
         closed = sum(_closed_by_server(s) for s in held)
         assert closed == HELD, closed
         assert client.get("/health").status_code == 200
-    assert served.log_path.stat().st_size - log_before < 1_000_000
+    grew = served.log_path.stat().st_size - log_before
+    print(f"the log grew {grew} B")
+    assert grew < 1_000_000
 
 
 def test_an_idle_keep_alive_connection_is_closed(served: ServerProcess) -> None:
