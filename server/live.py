@@ -195,12 +195,14 @@ def live_main(conn: Connection, spec: LiveSpec) -> None:
     spec : LiveSpec
     """
     start_parent_watchdog()
+    feed = _open_feed(spec)  # first: its sender imports rerun while the run is built
     try:
         run = spec.build()
     except EXPECTED_ERRORS as exc:
+        if feed is not None:
+            feed.cancel()
         conn.send(Failed(one_line(exc)))
         return
-    feed = _open_feed(spec)
     child = _Child(conn, run, feed)
     child.send(Started(viewer=feed is not None, ticks=len(run.inputs)))
     t0 = time.monotonic()

@@ -14,10 +14,28 @@ The guarantee is :class:`ViewerFeed`: the loop hands each chunk to
 :meth:`ViewerFeed.chunk`, which pickles it and writes it to a non-blocking pipe (enlarged
 to :data:`PIPE_BYTES`); what the pipe cannot take at once waits as one pending message,
 and a chunk that arrives while one is pending is dropped and counted. Nothing there can
-block. The other end is a sender process (:func:`sender_main`, at lowered priority)
-that owns the :class:`~bbw.sessions.io.rerun_output.LiveRecording`, opens it again after
-the viewer was restarted, and reports at the end on its stdout. It watches its parent by
-the pipe: when the live process dies it reads end-of-file, flushes what it has and exits.
+block. The other end is a sender process (:func:`sender_main`) that owns the
+:class:`~bbw.sessions.io.rerun_output.LiveRecording` and reports at the end on its
+stdout. It watches its parent by the pipe: when the live process dies it reads
+end-of-file, flushes what it has and exits.
+
+The sender runs at the live process's priority. At ``nice`` +10 beside four busy
+processes on two cores it got so little CPU that importing rerun took over 60 s
+(measured): the viewer got nothing of the session. The loop needs no lower priority
+beside it: it sleeps between chunks and a waking process gets a CPU within a few ms.
+
+The sender sends the first chunk at once (the live view has the ``sim_time`` timeline and
+data from the session's start) and then what arrived over :data:`BATCH_S` of wall time as
+one send: the web viewer pays per message (one per entity and send), and in headless
+chromium on a loaded machine it took in 50 ms chunks about 20x slower than they came
+(1 s of a lap shown after 46 s, measured), so the live view stayed on its first second.
+
+A viewer that dies severs the SDK's gRPC stream for good (rerun-sdk 0.41 neither
+reconnects nor raises on a send; only a flush raises). Before each send the sender
+flushes with a short timeout; a flush that fails at once means the stream is severed:
+the batch sent before it is counted lost, and once the viewer's port answers again (the
+supervisor restarts it on the same ports) a new stream is opened, blueprint included,
+and counted in ``reconnects``. All of that waits in the sender, never in the loop.
 """
 
 from __future__ import annotations
@@ -28,32 +46,41 @@ import json
 import os
 import pickle
 import select
+import socket
 import struct
 import subprocess
 import sys
 import time
 from dataclasses import dataclass
 from typing import IO, TYPE_CHECKING, Any
+from urllib.parse import urlsplit
 
 import numpy as np
 
 from bbw.core.telemetry import BrakingEvent, Telemetry
-from bbw.server.records import ViewerReport
 from bbw.sessions.errors import one_line
 
 if TYPE_CHECKING:
+    from bbw.server.records import ViewerReport
     from bbw.sessions.io.rerun_output import LiveRecording
 
-__all__ = ["PIPE_BYTES", "ViewerFeed", "sender_main"]
+__all__ = ["BATCH_S", "PIPE_BYTES", "ViewerFeed", "sender_main"]
 
-#: Size asked for the pipe to the sender (Linux caps it at /proc/sys/fs/pipe-max-size):
-#: a 50 ms chunk pickles to about 1.7 kB, so the viewer may fall about 4 s behind before
-#: chunks are dropped, and the sender has at most that much to catch up on at the end.
-PIPE_BYTES = 1 << 17
+#: Size asked for the pipe to the sender (Linux caps it at /proc/sys/fs/pipe-max-size,
+#: 1 MiB by default): a 50 ms chunk pickles to about 1.7 kB, so the sender may fall about
+#: 30 s behind before chunks are dropped (it took 5-7 s to start on two cores at a load
+#: of 9-17, measured; a 128 kB pipe dropped the session's first 8 s), and it catches up
+#: in one send.
+PIPE_BYTES = 1 << 20
 #: Errors the SDK raises on a stream it cannot write (see ``LiveRecording``).
 _SEND_ERRORS = (RuntimeError, ValueError, OSError)
+#: Wall time over which the sender gathers chunks into one send, after the first [s].
+BATCH_S = 1.0
 #: How long after a failed stream the sender tries to open it again [s].
 _REOPEN_AFTER_S = 1.0
+#: Timeout of the flush that checks the stream before each send [s]: a severed stream
+#: fails it at once, a slow viewer only by running out of it.
+_CHECK_TIMEOUT_S = 0.2
 _HEADER = struct.Struct("<I")
 _FLUSH_TIMEOUT_S = 5.0
 #: The sender's program (``-c``, not ``-m``: the messages it unpickles must be this
@@ -171,6 +198,10 @@ class ViewerFeed:
         self._events = events
         self._end_sent = self._offer(_End(events))
 
+    def cancel(self) -> None:
+        """Stop the sender without sending anything more (the run could not be built)."""
+        self._proc_gone()
+
     def close(self, *, timeout_s: float = 15.0) -> ViewerReport:
         """Finish sending the end of the stream (:meth:`end`), let the sender flush, and
         report; waits at most ``timeout_s`` in all (half of it for the sender to take
@@ -199,6 +230,10 @@ class ViewerFeed:
             except ValueError:
                 self._error = self._error or "the viewer feed sent no report"
             self._proc_gone()
+        # imported here: the sender process imports this module, and bbw.server.records
+        # pulls in the runner (scipy, control, matplotlib: 4 s on a loaded machine)
+        from bbw.server.records import ViewerReport
+
         error = report.get("error") or self._error
         return ViewerReport(
             streamed=bool(report.get("streamed")) and sent,
@@ -225,8 +260,20 @@ def _read_message(stream: IO[bytes]) -> _Message | None:
     return message
 
 
+def _answers(url: str) -> bool:
+    """True if something accepts a TCP connection on the port of the viewer's ``url``."""
+    parts = urlsplit(url)
+    try:
+        with socket.create_connection((parts.hostname or "127.0.0.1", parts.port or 80),
+                                      timeout=0.2):
+            return True
+    except OSError:
+        return False
+
+
 class _Sender:
-    """The sender process's state: the stream, opened again after a failure."""
+    """The sender process's state: the stream (opened again after it was severed) and the
+    chunks gathered for the next send."""
 
     def __init__(self, session_id: str, url: str) -> None:
         self.session_id, self.url = session_id, url
@@ -237,9 +284,16 @@ class _Sender:
         self.sent_chunks = 0
         self.lost_chunks = 0
         self.lost_s = 0.0
+        self.batch: list[Telemetry] = []
+        self.last_send = -BATCH_S  # the first chunk goes at once
+        self.last_sent = (0, 0.0)  # chunks and span of the previous send (lost if severed)
 
     def stream(self) -> LiveRecording | None:
+        """The open stream; a new one once the viewer answers after a failure."""
         if self.rec is None and time.monotonic() - self.failed_at >= _REOPEN_AFTER_S:
+            if self.opened and not _answers(self.url):  # not back yet: no 5 s connect wait
+                self.failed_at = time.monotonic()
+                return None
             from bbw.sessions.io.rerun_output import LiveRecording
 
             try:
@@ -258,33 +312,77 @@ class _Sender:
                 self.rec.close()
         self.rec = None
 
-    def handle(self, message: _Message) -> bool:
-        """Send one message; True once the end was sent."""
-        rec = self.stream()
+    def _lose(self, chunks: int, span_s: float) -> None:
+        self.lost_chunks += chunks
+        self.lost_s += span_s
+
+    def _check(self, rec: LiveRecording) -> bool:
+        """False (the stream closed, the previous send counted lost) if it is severed."""
+        started = time.monotonic()
         try:
-            match message:
-                case _Chunk(telemetry):
-                    if rec is None:
-                        self.lost_chunks += 1
-                        self.lost_s += _span_s(telemetry["t_s"])
-                        return False
-                    rec.send_chunk(telemetry)
-                    self.sent_chunks += 1
-                case _Mark(t_s, text):
-                    if rec is not None:
-                        rec.mark(t_s, text, level="WARN")
-                case _End(events):
-                    if rec is None:
-                        return False
-                    rec.send_events(events)
-                    rec.close()
-                    return True
+            rec.recording.flush(timeout_sec=_CHECK_TIMEOUT_S)
+        except _SEND_ERRORS as exc:
+            if time.monotonic() - started >= _CHECK_TIMEOUT_S:
+                return True  # a slow viewer, not a dead one: the data is still queued
+            self.sent_chunks -= self.last_sent[0]
+            self._lose(*self.last_sent)
+            self.last_sent = (0, 0.0)
+            self.fail(exc)
+            self.failed_at -= _REOPEN_AFTER_S  # open the next one as soon as it answers
+            return False
+        return True
+
+    def send_batch(self) -> None:
+        """Send the gathered chunks as one (or count them lost without a stream)."""
+        if not self.batch:
+            return
+        chunks, span_s = len(self.batch), sum(_span_s(c["t_s"]) for c in self.batch)
+        telemetry = Telemetry.concatenate(self.batch)
+        self.batch, self.last_send = [], time.monotonic()
+        rec = self.stream()
+        if rec is not None and not self._check(rec):
+            rec = self.stream()  # at once if the viewer is back already
+        if rec is None:
+            self._lose(chunks, span_s)
+            return
+        try:
+            rec.send_chunk(telemetry)
         except _SEND_ERRORS as exc:
             self.fail(exc)
-            if isinstance(message, _Chunk):
-                self.lost_chunks += 1
-                self.lost_s += _span_s(message.telemetry["t_s"])
-        return False
+            self._lose(chunks, span_s)
+            return
+        self.sent_chunks += chunks
+        self.last_sent = (chunks, span_s)
+
+    def handle(self, message: _Message) -> bool:
+        """Take one message; True once the end was sent."""
+        match message:
+            case _Chunk(telemetry):
+                self.batch.append(telemetry)
+                if time.monotonic() - self.last_send >= BATCH_S:
+                    self.send_batch()
+                return False
+            case _Mark(t_s, text):
+                self.send_batch()
+                rec = self.stream()
+                if rec is not None:
+                    try:
+                        rec.mark(t_s, text, level="WARN")
+                    except _SEND_ERRORS as exc:
+                        self.fail(exc)
+                return False
+            case _End(events):
+                self.send_batch()
+                rec = self.stream()
+                if rec is None:
+                    return False
+                try:
+                    rec.send_events(events)
+                    rec.close()
+                except _SEND_ERRORS as exc:
+                    self.fail(exc)
+                    return False
+                return True
 
     def report(self, streamed: bool) -> dict[str, Any]:
         return {"streamed": streamed, "error": self.error,
@@ -296,17 +394,18 @@ def sender_main() -> int:
     """Body of the sender process: ``argv`` is the session id and the viewer's URL; the
     messages come on stdin; the report goes to stdout as one JSON object."""
     session_id, url = sys.argv[1:]
-    with contextlib.suppress(OSError):
-        os.nice(10)  # the control loop comes first on a busy machine
     sender = _Sender(session_id, url)
+    sender.stream()  # import rerun and connect while the live process builds its run
     streamed = False
     while (message := _read_message(sys.stdin.buffer)) is not None:
         streamed = sender.handle(message)
         if streamed:
             break
-    if not streamed and sender.rec is not None:  # the live process died: flush what came
-        with contextlib.suppress(*_SEND_ERRORS):
-            sender.rec.close()
+    if not streamed:  # the live process died: send and flush what came
+        sender.send_batch()
+        if sender.rec is not None:
+            with contextlib.suppress(*_SEND_ERRORS):
+                sender.rec.close()
     sys.stdout.write(json.dumps(sender.report(streamed)))
     return 0
 

@@ -1,13 +1,18 @@
-"""A live session whose viewer stops reading, or dies, keeps wall-clock pace (issue 13).
+"""A live session whose viewer's client reads nothing, whose viewer stops reading, and
+whose viewer is killed and restarted, keeps wall-clock pace (issue 13).
 
 The session streams a lap live to the supervised viewer while four busy processes load
-the two cores. The viewer is frozen (SIGSTOP: its gRPC server reads nothing, so the SDK's
-stream backs up) for 20 s, thawed, then killed and restarted by the supervisor. All the
-while the simulated time must follow the wall clock within 5 % (the live process never
-waits on the viewer: :mod:`bbw.server.viewer_feed`), and the session reports how much of
-its stream it dropped. Before the feed, the same session fell 1-2 s behind within 5 s of
-load alone, viewer not even frozen. And a viewer that a SIGKILLed server left running is
-stopped by the next server on the same data folder (``viewer.pid``).
+the two cores. A client of the viewer's proxy connects and then reads nothing (SIGSTOP:
+the issue's frozen browser, ``re_grpc_server broadcast: Sender has been blocked``) for
+30 s, the last 10 s of which the viewer itself is frozen too (its gRPC server reads
+nothing, so the SDK's stream backs up); then the viewer is killed and the supervisor
+restarts it. All the while the simulated time must follow the wall clock within 5 % (the
+live process never waits on the viewer: :mod:`bbw.server.viewer_feed`); the stream is
+picked up by the new viewer (a fresh client of its proxy reads the session's data from
+after the restart), and the session reports how much it dropped and that it reconnected.
+Before the feed, the same session fell 1-2 s behind within 5 s of load alone, viewer
+not even frozen. And a viewer that a SIGKILLed server left running is stopped by the
+next server on the same data folder (``viewer.pid``).
 """
 
 from __future__ import annotations
@@ -19,12 +24,14 @@ import subprocess
 import sys
 import time
 from collections.abc import Callable, Iterator
+from dataclasses import dataclass
 from pathlib import Path
 
 import httpx
 import psutil
 import pytest
 from server_harness import ServerProcess, wait_session, wait_until
+from test_viewer import proxy_sim_times, stalled_client
 
 pytestmark = pytest.mark.slow
 
@@ -32,7 +39,9 @@ pytestmark = pytest.mark.slow
 #: two 50 ms chunks of quantisation and 0.25 s of progress-write interval.
 PACE_TOL = 0.05
 SLACK_S = 0.35
-FROZEN_S = 20.0
+#: The client reads nothing this long [s]; the viewer itself is frozen for the last part.
+STALLED_S = 30.0
+FROZEN_S = 10.0
 
 
 @contextlib.contextmanager
@@ -47,54 +56,89 @@ def busy() -> Iterator[None]:
             proc.wait()
 
 
-def _pace(client: httpx.Client, sid: str, wall0: float, sim0: float) -> tuple[float, float]:
-    """(simulated, wall) seconds since the reference point."""
+@dataclass(frozen=True)
+class _PaceSample:
+    """Simulated time read while ``before_s``..``after_s`` of wall time passed [s]."""
+
+    sim_s: float
+    before_s: float
+    after_s: float
+
+    def lag_s(self) -> float:
+        """How far the simulated time is outside the wall-clock interval (0 inside)."""
+        return min(self.sim_s - self.before_s, 0.0) + max(self.sim_s - self.after_s, 0.0)
+
+    def within(self, tol: float, slack_s: float) -> bool:
+        return abs(self.lag_s()) <= tol * self.after_s + slack_s
+
+
+def _pace(client: httpx.Client, sid: str, wall0: float, sim0: float) -> _PaceSample:
+    """The session's simulated time and the wall time around the request, since the
+    reference point (a slow request is the server's latency, not the loop's pace)."""
+    before_s = time.monotonic() - wall0
     progress = client.get(f"/sessions/{sid}").json()["progress_t_s"]
-    return progress - sim0, time.monotonic() - wall0
+    return _PaceSample(progress - sim0, before_s, time.monotonic() - wall0)
 
 
-def test_live_pace_holds_while_the_viewer_is_frozen_and_restarted(
-    make_server: Callable[..., ServerProcess]
+def _sample_for(client: httpx.Client, sid: str, ref: tuple[float, float], until_s: float,
+                samples: list[_PaceSample]) -> None:
+    """Pace samples, one a second, until ``until_s`` of wall time since ``ref``."""
+    while time.monotonic() - ref[0] < until_s:
+        time.sleep(1.0)
+        samples.append(_pace(client, sid, *ref))
+
+
+def test_live_pace_holds_while_the_viewer_stalls_and_is_restarted(
+    make_server: Callable[..., ServerProcess], tmp_path: Path
 ) -> None:
+    began = time.monotonic()
     server = make_server(viewer=True)  # started before the load: it compiles meanwhile
+    phases = {"server_s": time.monotonic() - began}
     with server.client() as client, busy():
         viewer = client.get("/health").json()["viewer"]
         assert viewer["running"], viewer
         sid = client.post("/sessions", json={"scenario": "lap", "live": True}).json()["id"]
         first = wait_until(lambda: client.get(f"/sessions/{sid}").json(),
                            lambda s: (s["progress_t_s"] or 0) > 0.5, timeout_s=60)
-        wall0, sim0 = time.monotonic(), first["progress_t_s"]
+        ref = (time.monotonic(), first["progress_t_s"])
+        phases["first_progress_s"] = ref[0] - began
         assert first["status"] == "running" and first["viewer_url"], first
-        samples: list[tuple[float, float]] = []
+        samples: list[_PaceSample] = []
 
-        os.kill(viewer["pid"], signal.SIGSTOP)
-        try:
-            while time.monotonic() - wall0 < FROZEN_S:
-                time.sleep(1.0)
-                samples.append(_pace(client, sid, wall0, sim0))
-        finally:
-            os.kill(viewer["pid"], signal.SIGCONT)
+        with stalled_client(viewer["grpc_port"], tmp_path / "stalled.rrd"):
+            _sample_for(client, sid, ref, STALLED_S - FROZEN_S, samples)
+            os.kill(viewer["pid"], signal.SIGSTOP)
+            try:
+                _sample_for(client, sid, ref, STALLED_S, samples)
+            finally:
+                os.kill(viewer["pid"], signal.SIGCONT)
         os.kill(viewer["pid"], signal.SIGKILL)
         back = wait_until(lambda: client.get("/health").json()["viewer"],
                           lambda v: v["running"] and v["pid"] != viewer["pid"], timeout_s=30)
-        assert back["restarts"] >= 1
-        for _ in range(5):
-            time.sleep(1.0)
-            samples.append(_pace(client, sid, wall0, sim0))
+        assert back["restarts"] >= 1 and back["grpc_port"] == viewer["grpc_port"], back
+        restarted_t_s = client.get(f"/sessions/{sid}").json()["progress_t_s"]
+        phases["restarted_s"] = time.monotonic() - began
+        # the stream is picked up: a client of the new viewer gets the data that follows
+        pulled = proxy_sim_times(back["grpc_port"], tmp_path / "after.rrd", sid,
+                                 after_s=restarted_t_s + 1.0)
+        samples.append(_pace(client, sid, *ref))
+        phases["pulled_s"] = time.monotonic() - began
         # the stop writes the files (fsync): give a loaded disk time
         client.post(f"/sessions/{sid}/stop", timeout=60)
         done = wait_session(client, sid, timeout_s=60)
+        phases["stopped_s"] = time.monotonic() - began
 
     assert done["status"] == "done" and done["stopped"], done["error"]
-    lags = [round(sim_s - wall_s, 2) for sim_s, wall_s in samples]
-    for sim_s, wall_s in samples:
-        assert abs(sim_s - wall_s) <= PACE_TOL * wall_s + SLACK_S, lags
+    print("phases [s since the start]:", {k: round(v, 1) for k, v in phases.items()})
+    lags = [round(sample.lag_s(), 2) for sample in samples]
     report = done["viewer"]
     print("viewer report:", report, "lag of the simulated time [s]:", lags)
-    assert set(report) >= {"streamed", "error", "sent_chunks", "dropped_chunks", "dropped_s"}
-    # (sent_chunks is the sender's own count: lost when it is stopped, stuck, at the end)
-    assert report["dropped_chunks"] > 0  # 20 s frozen is more than the pipe holds (~4 s)
-    assert 0.0 < report["dropped_s"] <= done["duration_s"]
+    assert all(sample.within(PACE_TOL, SLACK_S) for sample in samples), lags
+    assert pulled.size and pulled[-1] > restarted_t_s + 1.0, (restarted_t_s, pulled[-3:])
+    assert report["streamed"] is True and report["reconnects"] >= 1, report
+    # what went into the severed stream and what came while the viewer was away is lost
+    assert report["dropped_chunks"] > 0, report
+    assert 0.0 < report["dropped_s"] <= done["duration_s"], report
 
 
 def test_a_viewer_left_by_a_killed_server_is_stopped_at_the_next_start(

@@ -9,34 +9,75 @@ import signal
 import subprocess
 import time
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from urllib.parse import quote
 
 import httpx
+import numpy as np
 import psutil
 from rerun.chunk import RrdReader
 from server_harness import ServerProcess, free_port, stopped_cleanly, wait_session, wait_until
 
-from bbw.sessions.io.rerun_viewer import grpc_url, spawn_viewer_command
+from bbw.sessions.io.rerun_layout import TIMELINE
+from bbw.sessions.io.rerun_viewer import grpc_url, rerun_executable
 
 
-def _recordings_in_proxy(grpc_port: int, path: Path, session_id: str) -> list[str]:
-    """Recording ids the proxy holds, read back by a late client (``rerun --save``)."""
-    argv = [spawn_viewer_command(grpc_port=1, web_port=2)[0], "--bind", "127.0.0.1",
-            "--port", str(free_port()), "--save", str(path), grpc_url(grpc_port)]
-    proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    ids: list[str] = []
+def _reader_argv(grpc_port: int, path: Path) -> list[str]:
+    """A client of the proxy that saves what it receives to ``path`` (``rerun --save``)."""
+    return [rerun_executable(), "--bind", "127.0.0.1", "--port", str(free_port()),
+            "--save", str(path), grpc_url(grpc_port)]
+
+
+def _sim_times(path: Path, session_id: str) -> np.ndarray:
+    """sim_time [s] of the ``/pressure/reference`` rows of ``session_id`` in ``path``."""
+    times: list[float] = []
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # a stream being written has no footer yet
+        reader = RrdReader(path)
+        for store in reader.recordings():
+            if store.recording_id != session_id:
+                continue
+            for chunk in reader.stream(store=store):
+                batch = chunk.to_record_batch()
+                if chunk.entity_path == "/pressure/reference" and TIMELINE in batch.schema.names:
+                    times += [t.total_seconds() for t in batch.column(TIMELINE).to_pylist()]
+    return np.sort(np.array(times))
+
+
+def proxy_sim_times(grpc_port: int, path: Path, session_id: str, *, after_s: float = -1.0,
+                    timeout_s: float = 30.0) -> np.ndarray:
+    """sim_time [s] of the ``/pressure/reference`` rows of recording ``session_id`` that a
+    late client of the proxy has received, read back once one lies after ``after_s`` (or
+    when ``timeout_s`` ran out: then maybe empty)."""
+    proc = subprocess.Popen(_reader_argv(grpc_port, path), stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    times = np.zeros(0)
     try:
-        deadline = time.monotonic() + 30.0
-        while time.monotonic() < deadline and session_id not in ids:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline and not (times.size and times[-1] > after_s):
             time.sleep(0.3)
-            with contextlib.suppress(Exception), warnings.catch_warnings():
-                warnings.simplefilter("ignore")  # a stream being written has no footer yet
-                ids = [r.recording_id for r in RrdReader(path).recordings()]
-        return ids
+            with contextlib.suppress(Exception):  # not written yet, or half a record
+                times = _sim_times(path, session_id)
+        return times
     finally:
         proc.terminate()
+        proc.wait(timeout=10)
+
+
+@contextlib.contextmanager
+def stalled_client(grpc_port: int, path: Path) -> Iterator[None]:
+    """A client of the proxy that connects, then reads nothing (SIGSTOP) while inside."""
+    proc = subprocess.Popen(_reader_argv(grpc_port, path), stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    try:
+        wait_until(lambda: {"size": path.stat().st_size if path.exists() else 0},
+                   lambda s: s["size"] > 0, timeout_s=30)
+        proc.send_signal(signal.SIGSTOP)
+        yield
+    finally:
+        proc.send_signal(signal.SIGCONT)
+        proc.kill()
         proc.wait(timeout=10)
 
 
@@ -72,8 +113,8 @@ def test_viewer_is_supervised_streamed_to_and_stopped(
         other = client.get(f"/sessions/{session['id']}/recording.rrd",
                            headers={"Origin": "http://evil.example"})
         assert "access-control-allow-origin" not in other.headers
-        ids = _recordings_in_proxy(grpc_port, tmp_path / "pulled.rrd", session["id"])
-        assert session["id"] in ids
+        pulled = proxy_sim_times(grpc_port, tmp_path / "pulled.rrd", session["id"], after_s=3.0)
+        assert pulled.size and pulled[-1] > 3.0, pulled  # the whole 3.2 s step reached it
 
         os.kill(first_pid, signal.SIGKILL)
         back = wait_until(
