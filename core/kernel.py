@@ -16,13 +16,13 @@ One tick of :func:`advance` is: the sensors (:func:`read_sensors`), the supervis
 200 Hz step (:func:`bbw.core.strategy_steps.pressure_step`), then five position-loop
 ticks, each integrating the plant (:func:`_plant_substeps`), and the telemetry row
 (:func:`write_row`). ``KernelConfig.strategy`` selects the architecture
-(:data:`bbw.core.strategies.STRATEGIES`). For the tuned preset, the on-line lag estimate
-(:mod:`bbw.core.lag_estimate`) takes its statistics in the position ticks and moves after
-the estimator; the steps then use its lag and the map scaled by the caution
-(:mod:`bbw.core.caution`). The cascade's 1 kHz step (planner, play
-inverse, feed-forward, position PID) is written inside the position-tick loop: as a
-function of its own, inlined by numba or called, the kernel runs 10 to 40 % slower
-(the arrays it hands to the planner are reference-counted on every tick).
+(:data:`bbw.core.strategies.STRATEGIES`). For the tuned preset, the on-line estimates of
+lag, play and damping (:mod:`bbw.core.lag_estimate`, :mod:`bbw.core.play_estimate`,
+:mod:`bbw.core.damping_estimate`) take their statistics in the position ticks; the steps
+use them and the map scaled by the caution (:mod:`bbw.core.caution`). The cascade's 1 kHz
+step (planner, play inverse, feed-forward, position PID) is written inside the position-
+tick loop: as a function of its own, inlined by numba or called, the kernel runs 10 to
+40 % slower (the arrays it hands to the planner are reference-counted on every tick).
 """
 
 from __future__ import annotations
@@ -31,11 +31,13 @@ import numpy as np
 from numba import njit
 
 from bbw.core.caution import begin_event_caution, caution_factor, gain_confidence
+from bbw.core.damping_estimate import DAMPING_STATE_SIZE, damping_in_use, damping_step
 from bbw.core.estimator import RLS_STATE_SIZE, rls_update
 from bbw.core.kernel_state import (
     S_CONFIDENCE,
     S_CORR,
     S_CORR_INT,
+    S_DAMP_EST,
     S_DMEAN,
     S_DPID_SAT,
     S_DVAR,
@@ -465,6 +467,7 @@ def advance(
     sup = state[S_SUP : S_SUP + SUP_STATE_SIZE]
     lag = state[S_LAG : S_LAG + LAG_STATE_SIZE]
     play_est = state[S_PLAY_EST : S_PLAY_EST + PLAY_STATE_SIZE]
+    damp_est = state[S_DAMP_EST : S_DAMP_EST + DAMPING_STATE_SIZE]
     for k in range(n):
         p_true0 = state[S_P]
         i_meas = state[S_I]
@@ -486,11 +489,11 @@ def advance(
         if cfg.play_estimation > 0.0:
             play_estimate_step(play_est)
         lag_alpha = 1.0 - np.exp(-POSITION_DT_S / state[S_LAG_S])
+        damping = damping_in_use(damp_est, cfg.m_damping_n_s_per_m)
         caution = caution_factor(state, cfg)
         b_si = rls[0] * 1e8 * caution
         a_si = rls[1] * 1e11 * caution
-        # the play is fitted while the request moves (in a hold the widest candidate
-        # fits best: its play filters the encoder's noise away)
+        # the play is fitted while the request moves (in a hold the widest one fits best)
         request_moving = abs(p_ref - state[S_PREF_PREV]) > PLAY_REQUEST_STEP_PA
         direct = pressure_step(
             state, cfg, operative, (faults & FAULT_PRESSURE) != 0, p_ref, p_meas, x_meas0,
@@ -519,6 +522,8 @@ def advance(
             )
             d_mm = _track_regressors(state, cfg, x_meas, lag_alpha)
             fitting = operative and sensors_ok and x_meas > cfg.m_x_dz_m
+            if fitting and cfg.tuned > 0.0:
+                damping_step(damp_est, sup, cfg.m_area_m2)
             if cfg.lag_estimation > 0.0:
                 lag_bank_step(lag, d_mm, rls[0], rls[1], p_sample * 1e-5, fitting)
             if cfg.play_estimation > 0.0 and operative:
@@ -553,15 +558,11 @@ def advance(
                     state[S_PLAY] = play
                     state[S_PEXP] += (p_model - state[S_PEXP]) * lag_alpha
                     load = cfg.m_spring_n_per_m * plan[0] + cfg.m_area_m2 * state[S_PEXP]
-                    plan_step(
-                        plan, target, drive, cfg.m_mass_kg, cfg.m_damping_n_s_per_m, load,
-                        cfg.approach_time_s, POSITION_DT_S,
-                    )
+                    plan_step(plan, target, drive, cfg.m_mass_kg, damping, load,
+                              cfg.approach_time_s, POSITION_DT_S)
                     i_ff = (
-                        cfg.m_mass_kg * plan[2]
-                        + cfg.m_damping_n_s_per_m * plan[1]
-                        + cfg.m_spring_n_per_m * plan[0]
-                        + cfg.m_area_m2 * state[S_PEXP]
+                        cfg.m_mass_kg * plan[2] + damping * plan[1]
+                        + cfg.m_spring_n_per_m * plan[0] + cfg.m_area_m2 * state[S_PEXP]
                     ) / cfg.m_force_per_amp_n_per_a
                     x_ref += play
                 else:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+from bbw.core.damping_estimate import DAMPING_STATE_SIZE
 from bbw.core.estimator import RLS_STATE_SIZE
 from bbw.core.lag_estimate import LAG_S, LAG_STATE_SIZE
 from bbw.core.play_estimate import PLAY_H, PLAY_STATE_SIZE
@@ -81,6 +82,7 @@ S_PLAY_EST = _state.slot(PLAY_STATE_SIZE)  # on-line play estimate (bbw.core.pla
 S_PLAY_H = S_PLAY_EST + PLAY_H  # the play estimate, m
 S_PLAY_M = _state.slot()  # the play the controller uses (the estimate, adopted at reversals), m
 S_PLAN_DIR = _state.slot()  # direction of the plan's last move: +1, -1 (0 before any)
+S_DAMP_EST = _state.slot(DAMPING_STATE_SIZE)  # on-line damping estimate (bbw.core.damping_estimate)
 #: Length of the state vector.
 STATE_SIZE = _state.size
 
