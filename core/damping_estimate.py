@@ -79,4 +79,5 @@ def damping_in_use(est: np.ndarray, model_n_s_per_m: float) -> float:
     if s1 <= 0.0 or det <= MIN_SPEED_INFORMATION * s1:
         return model_n_s_per_m
     c = model_n_s_per_m + (s1 * srv - sv * sr) / det
-    return min(max(c, DAMPING_RANGE[0] * model_n_s_per_m), DAMPING_RANGE[1] * model_n_s_per_m)
+    lo, hi = DAMPING_RANGE[0] * model_n_s_per_m, DAMPING_RANGE[1] * model_n_s_per_m
+    return float(min(max(c, lo), hi))
