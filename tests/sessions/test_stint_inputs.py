@@ -28,13 +28,21 @@ DT_S = 0.005
 # oracle of the old algorithm, in the same process.
 
 
-def test_a_streamed_stint_gives_the_kpis_and_events_of_the_whole_run() -> None:
+def test_a_streamed_stint_gives_the_events_and_kpis_of_the_whole_run() -> None:
     overrides = {"scenario.laps": 3}
     whole = run_scenario("stint", overrides).as_json()
     run = StreamingRun("stint", overrides)
     while not run.done:
         run.step()
-    assert json.dumps(run.finish().as_json(), sort_keys=True) == json.dumps(whole, sort_keys=True)
+    streamed = run.finish().as_json()
+    kpis, whole_kpis = streamed.pop("kpis"), whole.pop("kpis")
+    assert json.dumps(streamed, sort_keys=True) == json.dumps(whole, sort_keys=True)
+    # the streamed KPIs are sums kept chunk by chunk: the same terms added in another order,
+    # so sums of ~1e5 positive terms agree to a few ulp (1e-12 relative), not bit for bit
+    assert kpis.keys() == whole_kpis.keys()
+    for name, value in whole_kpis.items():
+        assert kpis[name] == (pytest.approx(value, rel=1e-12) if isinstance(value, float)
+                              else value), name
 
 
 
