@@ -197,7 +197,7 @@ def live_main(conn: Connection, spec: LiveSpec) -> None:
     start_parent_watchdog()
     feed = _open_feed(spec)  # first: its sender imports rerun while the run is built
     try:
-        run = spec.build()
+        run, placement = spec.build()
     except EXPECTED_ERRORS as exc:
         if feed is not None:
             feed.cancel()
@@ -223,7 +223,6 @@ def live_main(conn: Connection, spec: LiveSpec) -> None:
             feed.end(result.events)  # the sender flushes while the files are written
         write_session_files(result, Path(spec.out_dir), session_id=spec.session_id,
                             lap=spec.lap_provenance())
-        placement = spec.placement()
     except EXPECTED_ERRORS as exc:
         child.send(Failed(one_line(exc)))
         return

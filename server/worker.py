@@ -122,23 +122,19 @@ class SessionSpec:
         return lap_record(self.lap_source or Path(self.lap_path).name, self.lap_metadata,
                           salvaged=False)
 
-    def placement(self) -> LapPlacement | None:
-        """The session's lap placed on its track (its own distance, or the track its
-        metadata names); None for a scenario or a lap that cannot be placed."""
-        if self.lap_path is None:
-            return None
-        return place_lap(read_lever(self.lap_path, max_lap_s=self.max_lap_s))
-
-    def build(self) -> ChunkedRun:
-        """The run, ready to step (the lap file read and resampled to 200 Hz)."""
+    def build(self) -> tuple[ChunkedRun, LapPlacement | None]:
+        """The run, ready to step (the lap file read and resampled to 200 Hz), and the
+        lap placed on its track (its own distance, or the track its metadata names;
+        None for a scenario or a lap that cannot be placed)."""
         if self.scenario is not None:
-            return ChunkedRun.for_scenario(self.scenario, self.overrides)
+            return ChunkedRun.for_scenario(self.scenario, self.overrides), None
         if self.lap_path is None:
             raise ValueError(f"session {self.session_id} has neither a scenario nor a lap")
         ref = read_lever(self.lap_path, max_lap_s=self.max_lap_s)
         _, p_ref_bar = resample(ref, PRESSURE_RATE_HZ)
-        return ChunkedRun.for_reference(p_ref_bar, source=self.lap_source or ref.source,
-                                        overrides=self.overrides)
+        run = ChunkedRun.for_reference(p_ref_bar, source=self.lap_source or ref.source,
+                                       overrides=self.overrides)
+        return run, place_lap(ref)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -308,12 +304,11 @@ def run_session_job(spec: SessionSpec) -> SessionOutcome | JobFailure:
     """Run one whole session, write its files and, with ``spec.viewer_url``, stream it."""
     init_worker()
     try:
-        run = spec.build()
+        run, placement = spec.build()
         run.step(len(run.inputs))
         result = run.finish()
         write_session_files(result, Path(spec.out_dir), session_id=spec.session_id,
                             lap=spec.lap_provenance())
-        placement = spec.placement()
     except EXPECTED_ERRORS as exc:
         return JobFailure(one_line(exc))
     viewer = None
