@@ -35,7 +35,7 @@ test: lint
 
 # The slow tests alone: soak, schemathesis, fuzzing, the browser, the crash and Dask runs.
 test-slow: $(STAMP)
-	$(BIN)/python -m pytest -q -m slow
+	$(BIN)/python -m pytest -q -m slow --durations=12
 
 # What CI runs: the quick suite, then the slow one.
 test-all: test test-slow

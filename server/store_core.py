@@ -86,6 +86,10 @@ class StoreCore:
     def _db(self) -> sqlite3.Connection:
         db = getattr(self._local, "db", None)
         if db is None:
+            # SQLite opens a file it cannot write read-only, and the connection stays so
+            # after the folder is writable again: one opened then is replaced by the next
+            # write that finds the folder writable (see :meth:`write`).
+            writable_before = self._writable_now()
             db = sqlite3.connect(
                 self.db_path, timeout=self.busy_timeout_s, isolation_level=None,
                 check_same_thread=False,
@@ -95,6 +99,7 @@ class StoreCore:
             db.execute("PRAGMA synchronous = FULL")
             db.execute("PRAGMA foreign_keys = ON")
             self._local.db = db
+            self._local.opened_writable = writable_before and self._writable_now()
             with self._lock:
                 ended = [t for t in self._connections if not t.is_alive()]
                 for thread in ended:
@@ -128,6 +133,8 @@ class StoreCore:
         with self._write_lock:
             if not ongoing:
                 self.check_writable()
+            if not getattr(self._local, "opened_writable", True) and self._writable_now():
+                self.release_connection()  # opened read-only while the folder was
             db = self._db()
             db.execute("BEGIN IMMEDIATE")
             try:
@@ -154,6 +161,14 @@ class StoreCore:
         for path in self._must_write:
             if not os.access(path, os.W_OK, effective_ids=True) and path.exists():
                 raise PermissionError(errno.EACCES, os.strerror(errno.EACCES), str(path))
+
+    def _writable_now(self) -> bool:
+        """Whether :meth:`check_writable` passes now."""
+        try:
+            self.check_writable()
+        except OSError:
+            return False
+        return True
 
     def table_version(self, table: str) -> int:
         """A counter that changes after every committed write to ``table``."""
