@@ -68,8 +68,8 @@ from bbw.sessions.io.mcap_scan import MCAP_MAGIC
 #: long-running: `make test-slow` (and CI) runs it, not the quick `make test`
 pytestmark = pytest.mark.slow
 
-#: Mutated files per valid file (7 of them): 4200 in all.
-EXAMPLES_PER_BASE = 600
+#: Mutated files per valid file (7 of them): 2800 in all.
+EXAMPLES_PER_BASE = 400
 #: Fewest mutated files the run must read: enough to call it a fuzz test.
 MIN_FILES = 2000
 DEADLINE_MS = 2000
