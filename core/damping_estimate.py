@@ -8,8 +8,14 @@ the rise waits for the position loop's integrator.
 
 The supervisor's force-balance observer (:func:`bbw.core.supervisor.observe_force`)
 low-passes position, motor force and pressure alike, so the balance holds between the
-filtered signals as it does between the raw ones; its residual, the motor force less
-the model's inertial, damping, spring and pressure forces, is then
+filtered signals as it does between the raw ones, provided every term is taken at the
+same instant. The observer's own residual is not: its acceleration is the filter's
+second difference at the start of the tick, force, position and pressure at its end.
+With the equivalent mass of ~149 kg the inertial force one tick late reads as damping,
+``m dt omega^2`` = 380 N s/m at 8 Hz: the ~400 N s/m by which the estimate read low
+before (issue 11). :func:`damping_step` therefore takes force, position and pressure at
+the start of the tick; the speed, half a tick later, errs by ``c a dt / 2``, in
+quadrature with the speed (no bias). The residual is then
 
     r = (c - c_model) v_f + beta
 
@@ -29,6 +35,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from bbw.core.rates import POSITION_DT_S
 from bbw.core.supervisor import SUP_OBS, SUP_PFORCE
 
 __all__ = [
@@ -54,11 +61,19 @@ DAMPING_RANGE = (0.4, 2.5)
 
 
 @njit(cache=True, inline="always")
-def damping_step(est: np.ndarray, sup: np.ndarray, area_m2: float) -> None:
-    """One fitted 1 kHz step, after :func:`bbw.core.supervisor.observe_force`: add its
-    filtered speed and force residual (``sup`` is the supervisor's block of the state)."""
+def damping_step(
+    est: np.ndarray, sup: np.ndarray, spring_n_per_m: float, area_m2: float
+) -> None:
+    """One fitted 1 kHz step, after :func:`bbw.core.supervisor.observe_force` with the
+    same model spring and area (``sup`` is the supervisor's block of the state): add the
+    filtered speed and the force residual with force, position and pressure taken one
+    step back, at the instant of the observer's acceleration (module docstring)."""
     v_f_m_per_s = sup[SUP_OBS + 1]
-    residual_n = area_m2 * (sup[SUP_PFORCE] - sup[SUP_OBS + 4])
+    # each filter's state moved by its rate times the step
+    back_n = (
+        spring_n_per_m * v_f_m_per_s + area_m2 * sup[SUP_OBS + 5] - sup[SUP_OBS + 3]
+    ) * POSITION_DT_S
+    residual_n = area_m2 * (sup[SUP_PFORCE] - sup[SUP_OBS + 4]) + back_n
     for k in range(DAMPING_STATE_SIZE):
         est[k] *= _FORGETTING
     est[0] += v_f_m_per_s * v_f_m_per_s

@@ -523,7 +523,7 @@ def advance(
             d_mm = _track_regressors(state, cfg, x_meas, lag_alpha)
             fitting = operative and sensors_ok and x_meas > cfg.m_x_dz_m
             if fitting and cfg.tuned > 0.0:
-                damping_step(damp_est, sup, cfg.m_area_m2)
+                damping_step(damp_est, sup, cfg.m_spring_n_per_m, cfg.m_area_m2)
             if cfg.lag_estimation > 0.0:
                 lag_bank_step(lag, d_mm, rls[0], rls[1], p_sample * 1e-5, fitting)
             if cfg.play_estimation > 0.0 and operative:

@@ -15,42 +15,64 @@ from bbw.core.damping_estimate import (
 )
 from bbw.core.kernel_state import S_DAMP_EST
 from bbw.core.params import Params, with_overrides
-from bbw.core.simulation import Simulation
-from bbw.core.supervisor import SUP_OBS, SUP_PFORCE, SUP_STATE_SIZE
+from bbw.core.rates import POSITION_DT_S
+from bbw.core.simulation import Simulation, supervisor_config
+from bbw.core.supervisor import SUP_STATE_SIZE, observe_force
 from bbw.sessions.scenarios import get_scenario
 from bbw.sessions.uncertainty import U, campaign_plants
 from bbw.sessions.worst_case import run_figures
 
-_MODEL_N_S_PER_M = Params().controller.model.damping_n_s_per_m
-_AREA_M2 = Params().controller.model.master_cylinder_area_m2
+_MODEL = Params().controller.model
+_MODEL_N_S_PER_M = _MODEL.damping_n_s_per_m
+_AREA_M2 = _MODEL.master_cylinder_area_m2
+_MASS_KG = _MODEL.equivalent_mass_kg
 
 
-def _feed(est: np.ndarray, v_m_per_s: float, residual_n: float) -> None:
-    """One fitted tick of the observer's filtered speed and force residual."""
+def _fit_observed_motion(damping_n_s_per_m: float, static_n: float, ticks: int) -> np.ndarray:
+    """The estimate's sums after ``ticks`` of the supervisor's force-balance observer on
+    a piston the model describes but for its damping and a static force: 0.5 mm at 8 Hz
+    past the dead zone, the pressure 1 bar about 6 bar, 0.3 rad behind; the force is
+    what that motion takes, sampled at 1 kHz. The observer runs for 0.2 s before the
+    fit (its 20 Hz filters start from zero: their transient is no balance)."""
+    est = np.zeros(DAMPING_STATE_SIZE)
     sup = np.zeros(SUP_STATE_SIZE)
-    sup[SUP_OBS + 1] = v_m_per_s
-    sup[SUP_OBS + 4] = 1e5  # filtered pressure reading, Pa
-    sup[SUP_PFORCE] = 1e5 + residual_n / _AREA_M2  # force-balance pressure, Pa
-    damping_step(est, sup, _AREA_M2)
+    scfg = supervisor_config(Params())
+    w_rad_per_s = 2.0 * np.pi * 8.0
+    warm_up = 200
+    for n, t_s in enumerate(np.arange(warm_up + ticks) * POSITION_DT_S):
+        x_m = 3e-3 + 0.5e-3 * np.sin(w_rad_per_s * t_s)
+        v_m_per_s = 0.5e-3 * w_rad_per_s * np.cos(w_rad_per_s * t_s)
+        a_m_per_s2 = -(w_rad_per_s**2) * (x_m - 3e-3)
+        p_pa = 6e5 + 1e5 * np.sin(w_rad_per_s * t_s - 0.3)
+        force_n = (
+            _MASS_KG * a_m_per_s2 + damping_n_s_per_m * v_m_per_s
+            + _MODEL.spring_n_per_m * x_m + _AREA_M2 * p_pa + static_n
+        )
+        observe_force(sup, scfg, x_m, force_n, p_pa, _MASS_KG, _MODEL_N_S_PER_M,
+                      _MODEL.spring_n_per_m, _AREA_M2, POSITION_DT_S)
+        if n >= warm_up:
+            damping_step(est, sup, _MODEL.spring_n_per_m, _AREA_M2)
+    return est
 
 
-def test_the_fit_separates_damping_from_a_static_force() -> None:
-    # r = dc v + beta with dc = -1200 N s/m (a plant at 0.6 of the model) and a static
-    # 15 N (the force constant's error at ~10 bar): the 2-parameter fit returns dc exactly
+def test_the_fit_reads_the_damping_of_the_observed_motion() -> None:
+    # A plant at 0.6 of the model's damping (U spans x0.5-2) with a static 15 N (the
+    # force constant's error at ~10 bar). The observer's own residual takes its
+    # acceleration a tick before force, position and pressure: with the ~149 kg
+    # equivalent mass that read m dt w^2 = 375 N s/m less at 8 Hz (1425 for 1800). The
+    # fit at the start of the tick reads 1800 to the discretisation's (w dt)^2 ~ 0.3 %
+    # (measured 1799.2; the observer's own residual gives 1424.6).
     est = np.zeros(DAMPING_STATE_SIZE)
     assert damping_in_use(est, _MODEL_N_S_PER_M) == _MODEL_N_S_PER_M  # nothing seen
-    speeds = 0.03 * np.sin(np.linspace(0.0, 6.0 * np.pi, 600))
-    for v in speeds[:5]:
-        _feed(est, float(v), -1200.0 * float(v) + 15.0)
     # 5 ticks of motion are below MIN_SPEED_INFORMATION: still the model's
+    est = _fit_observed_motion(1800.0, 15.0, 5)
+    assert est[0] < MIN_SPEED_INFORMATION
     assert damping_in_use(est, _MODEL_N_S_PER_M) == _MODEL_N_S_PER_M
-    for v in speeds[5:]:
-        _feed(est, float(v), -1200.0 * float(v) + 15.0)
+    est = _fit_observed_motion(1800.0, 15.0, 500)
     assert est[0] > MIN_SPEED_INFORMATION
-    assert damping_in_use(est, _MODEL_N_S_PER_M) == pytest.approx(1800.0, rel=1e-9)
-    # a residual beyond the a priori range is clamped to it
-    for v in speeds:
-        _feed(est, float(v), -5000.0 * float(v))
+    assert damping_in_use(est, _MODEL_N_S_PER_M) == pytest.approx(1800.0, rel=0.003)
+    # a damping beyond the a priori range is clamped to it
+    est = _fit_observed_motion(0.2 * _MODEL_N_S_PER_M, 0.0, 500)
     assert damping_in_use(est, _MODEL_N_S_PER_M) == DAMPING_RANGE[0] * _MODEL_N_S_PER_M
 
 
@@ -65,14 +87,14 @@ def _estimate_after_step(damping_factor: float) -> float:
 
 def test_the_estimate_follows_the_plant_damping() -> None:
     # U's K_damp x0.5-2 against the nominal model, after the step scenario's three steps.
-    # Measured: x0.5 -> below 0.4 (clamped), x1 -> 0.85, x2 -> 1.87 of the model: the fit
-    # reads ~400 N s/m less than the plant has (not resolved; it errs towards braking
-    # early). Bands: 25 % of the plant's damping.
+    # Measured: x0.5 -> 0.53, x1 -> 1.03, x2 -> 2.03 of the model (0.4 clamped, 0.85 and
+    # 1.87 while the fit took the observer's acceleration a tick late). The closed loop
+    # reads ~3 % high (not resolved; the observed motion above reads true). Bands: 8 %.
     light, nominal, heavy = (_estimate_after_step(f) for f in (0.5, 1.0, 2.0))
     assert light < nominal < heavy
-    assert light <= 0.5 * _MODEL_N_S_PER_M
-    assert nominal == pytest.approx(_MODEL_N_S_PER_M, rel=0.25)
-    assert heavy == pytest.approx(2.0 * _MODEL_N_S_PER_M, rel=0.25)
+    assert light == pytest.approx(0.5 * _MODEL_N_S_PER_M, rel=0.08)
+    assert nominal == pytest.approx(_MODEL_N_S_PER_M, rel=0.08)
+    assert heavy == pytest.approx(2.0 * _MODEL_N_S_PER_M, rel=0.08)
 
 
 def test_a_lightly_damped_plant_of_u_does_not_overshoot() -> None:
