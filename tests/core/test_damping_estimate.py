@@ -14,13 +14,14 @@ from bbw.core.damping_estimate import (
     damping_step,
 )
 from bbw.core.kernel_state import S_DAMP_EST
+from bbw.core.metrics import step_metrics
 from bbw.core.params import Params, with_overrides
 from bbw.core.rates import POSITION_DT_S
 from bbw.core.simulation import Simulation, supervisor_config
 from bbw.core.supervisor import SUP_STATE_SIZE, observe_force
 from bbw.sessions.scenarios import get_scenario
 from bbw.sessions.uncertainty import U, campaign_plants
-from bbw.sessions.worst_case import run_figures
+from bbw.sessions.worst_case import reference_steps, run_figures
 
 _MODEL = Params().controller.model
 _MODEL_N_S_PER_M = _MODEL.damping_n_s_per_m
@@ -105,3 +106,23 @@ def test_a_lightly_damped_plant_of_u_does_not_overshoot() -> None:
     figures = run_figures("step", plant)
     assert figures["overshoot_5_10_pct"] <= 3.0
     assert figures["rise_5_10_ms"] <= 40.0
+
+
+def test_a_lightly_damped_plant_of_u_rises_within_its_time_optimal_bound() -> None:
+    # U's plant #49 (T_i 7.0 ms, play 0.024 mm, a x1.31, b x0.79, K_damp x0.64, 8.7 A):
+    # its time-optimal 5 -> 10 bar rise is 18.24 ms (time_optimal_step, measured once:
+    # it takes minutes). Reading the damping 400 N s/m low, the planner braked early:
+    # 26.3 ms, 1.44 of it (U's bound 1.4); braking on the damping it has, 24.0 ms.
+    plant = campaign_plants(U, 60, 0)[49].overrides(U, Params().plant)
+    params, inputs = get_scenario("step").build(with_overrides(Params(), plant))
+    sim = Simulation(params, inputs)
+    tel = sim.run()
+    estimate = damping_in_use(sim.state[S_DAMP_EST : S_DAMP_EST + DAMPING_STATE_SIZE],
+                              _MODEL_N_S_PER_M)
+    assert estimate == pytest.approx(params.plant.damping_n_s_per_m, rel=0.08)
+    (rise_ms,) = [
+        step_metrics(tel["t_s"], tel["p_true_bar"], t_step_s=t0, t_end_s=t1, p0_bar=p0,
+                     p1_bar=p1).rise_ms
+        for t0, t1, p0, p1 in reference_steps(tel["t_s"], tel["p_ref_bar"]) if 0.0 < p0 < p1
+    ]
+    assert rise_ms <= 1.4 * 18.24
