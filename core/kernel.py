@@ -50,8 +50,6 @@ from bbw.core.kernel_state import (
     S_PHI,
     S_PID,
     S_PLAN,
-    S_PLAN_DIR,
-    S_PLAY,
     S_PLAY_EST,
     S_PLAY_M,
     S_PREF_PREV,
@@ -78,9 +76,9 @@ from bbw.core.play_estimate import (
     PLAY_STATE_SIZE,
     play_bank_step,
     play_estimate_step,
-    play_in_use,
     play_new_event,
 )
+from bbw.core.play_inverse import map_side_m, planned_target_m, play_lead_m
 from bbw.core.position_loop import position_step
 from bbw.core.pressure_map import static_pressure_pa
 from bbw.core.rates import (
@@ -544,27 +542,22 @@ def advance(
                     step_m = state[S_XREF] - x_ref
                     state[S_XREF + 1] = state[S_XREF]
                     state[S_XREF] = plan[0]
-                    p_model = static_pressure_pa(x_ref - cfg.m_x_dz_m, a_si, b_si)
-                    # inverse of the play: lead the piston by the half-play (the model's or
-                    # its on-line estimate) in the direction of motion, taken up at
-                    # play_rate times the plan's speed
-                    if cfg.play_estimation > 0.0:
-                        state[S_PLAY_M], state[S_PLAN_DIR] = play_in_use(
-                            play_est, state[S_PLAY_M], state[S_PLAN_DIR], step_m,
-                            cfg.m_hysteresis_m,
-                        )
-                    play = state[S_PLAY] + cfg.play_rate * step_m
-                    play = min(max(play, -state[S_PLAY_M]), state[S_PLAY_M])
-                    state[S_PLAY] = play
+                    # the play inverse and the model's pressure on the plan's map side
+                    # (bbw.core.play_inverse)
+                    p_model = static_pressure_pa(
+                        map_side_m(state, x_ref, cfg.m_hysteresis_m) - cfg.m_x_dz_m, a_si, b_si
+                    )
                     state[S_PEXP] += (p_model - state[S_PEXP]) * lag_alpha
                     load = cfg.m_spring_n_per_m * plan[0] + cfg.m_area_m2 * state[S_PEXP]
+                    target = planned_target_m(state, target, cfg.m_hysteresis_m)
                     plan_step(plan, target, drive, cfg.m_mass_kg, damping, load,
                               cfg.approach_time_s, POSITION_DT_S)
                     i_ff = (
                         cfg.m_mass_kg * plan[2] + damping * plan[1]
                         + cfg.m_spring_n_per_m * plan[0] + cfg.m_area_m2 * state[S_PEXP]
                     ) / cfg.m_force_per_amp_n_per_a
-                    x_ref += play
+                    x_ref += play_lead_m(state, play_est, step_m, cfg.play_rate,
+                                         cfg.m_hysteresis_m, cfg.play_estimation > 0.0)
                 else:
                     x_ref = target
                     i_ff = 0.0

@@ -82,6 +82,9 @@ S_PLAY_EST = _state.slot(PLAY_STATE_SIZE)  # on-line play estimate (bbw.core.pla
 S_PLAY_H = S_PLAY_EST + PLAY_H  # the play estimate, m
 S_PLAY_M = _state.slot()  # the play the controller uses (the estimate, adopted at reversals), m
 S_PLAN_DIR = _state.slot()  # direction of the plan's last move: +1, -1 (0 before any)
+S_TARGET_DIR = _state.slot()  # direction of the target's last move: +1, -1 (0 before any)
+S_TARGET_EXT = _state.slot()  # extreme of the target since its last reversal, m
+S_PLAN_XH = _state.slot()  # map side of the plan through the play it crosses, m
 S_DAMP_EST = _state.slot(DAMPING_STATE_SIZE)  # on-line damping estimate (bbw.core.damping_estimate)
 #: Length of the state vector.
 STATE_SIZE = _state.size
