@@ -36,7 +36,7 @@ from bbw.core.kernel_state import (
     S_TARGET_DIR,
     S_TARGET_EXT,
 )
-from bbw.core.play_estimate import play_in_use
+from bbw.core.play_estimate import PLAY_MARGIN_M, play_in_use
 
 __all__ = ["REVERSAL_DEADBAND_M", "map_side_m", "planned_target_m", "play_lead_m"]
 
@@ -46,9 +46,11 @@ REVERSAL_DEADBAND_M = 0.004e-3
 
 @njit(cache=True, inline="always")
 def _planned_play_m(state: np.ndarray, model_play_m: float) -> float:
-    """The part of the play in use the planner crosses (beyond the model's), m."""
+    """The play the planner crosses, m: the estimate in full (the play in use plus the
+    accuracy it was reduced by) once the play in use is wider than twice the model's,
+    else none."""
     h = state[S_PLAY_M]
-    return h if h > 2.0 * model_play_m else 0.0
+    return h + PLAY_MARGIN_M if h > 2.0 * model_play_m else 0.0
 
 
 @njit(cache=True, inline="always")
