@@ -41,7 +41,7 @@ from bbw.core.play_estimate import PLAY_MARGIN_M, play_in_use
 __all__ = ["REVERSAL_DEADBAND_M", "map_side_m", "planned_target_m", "play_lead_m"]
 
 #: Retreat of the target from its extreme that reverses the planned play, m.
-REVERSAL_DEADBAND_M = 0.004e-3
+REVERSAL_DEADBAND_M = 0.006e-3
 
 
 @njit(cache=True, inline="always")
