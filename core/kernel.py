@@ -545,11 +545,12 @@ def advance(
                     # the play inverse and the model's pressure on the plan's map side
                     # (bbw.core.play_inverse)
                     p_model = static_pressure_pa(
-                        map_side_m(state, x_ref, cfg.m_hysteresis_m) - cfg.m_x_dz_m, a_si, b_si
+                        map_side_m(state, x_ref, cfg.m_hysteresis_m, cfg.play_rate) - cfg.m_x_dz_m,
+                        a_si, b_si,
                     )
                     state[S_PEXP] += (p_model - state[S_PEXP]) * lag_alpha
                     load = cfg.m_spring_n_per_m * plan[0] + cfg.m_area_m2 * state[S_PEXP]
-                    target = planned_target_m(state, target, cfg.m_hysteresis_m)
+                    target = planned_target_m(state, target, cfg.m_hysteresis_m, cfg.play_rate)
                     plan_step(plan, target, drive, cfg.m_mass_kg, damping, load,
                               cfg.approach_time_s, POSITION_DT_S)
                     i_ff = (
