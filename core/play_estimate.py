@@ -10,8 +10,9 @@ is fitted to the measured pressure by least squares with its own map
 (:mod:`bbw.core.candidate_fit`) while the request moves, and at 200 Hz the estimate
 moves towards the candidate that fits best. The controller takes the estimate, less
 its accuracy, when the plan reverses (the play inverse, :mod:`bbw.core.play_inverse`,
-plans the crossing of a wide play with the estimate in full). A play shows in the pressure at every reversal of
-the piston: the pressure holds while the piston crosses the play.
+plans the crossing of a wide play with the estimate in full). A play shows in the
+pressure at every reversal of the piston: the pressure holds while the piston crosses the
+play.
 
 The estimate's state is a block of :data:`PLAY_STATE_SIZE` slots of the kernel state
 (``S_PLAY_EST`` in :mod:`bbw.core.kernel_state`), laid out here: the map side of each
