@@ -17,11 +17,11 @@ import numpy as np
 
 from bbw.sessions.io.text_columns import (
     FLOAT_FORMAT,
-    TextColumn,
-    float_column,
-    int_column,
-    join_rows,
-    literal,
+    KIND_CHOICE,
+    KIND_FLOAT,
+    KIND_INT,
+    RowLayout,
+    format_rows,
     text_column,
 )
 
@@ -100,28 +100,56 @@ def as_fields(  # the columns as template fields, and their common length
     return [_field(a, null=null, quote=quote) for a in arrays.values()], n_rows
 
 
-def _json_text(values: np.ndarray) -> TextColumn:
-    """A column's JSON texts: floats by :data:`FLOAT_FORMAT` (``null`` if not finite),
-    integers, ``true``/``false``, quoted strings."""
-    kind = values.dtype.kind
-    if kind == "f":
-        return float_column(values, "null")
-    if kind in "iu":
-        return int_column(values)
-    if kind == "b":
-        choices, index = text_column(["false", "true"]), values.astype(np.intp)
-    elif kind in "UO":  # piecewise-constant labels (zones, faults): texts of the runs
-        starts = np.flatnonzero(np.concatenate([[True], values[1:] != values[:-1]]))
-        unique, run_index = np.unique(values[starts], return_inverse=True)
-        index = np.repeat(run_index.ravel(), np.diff(np.append(starts, len(values))))
-        choices = text_column([json.dumps(v) for v in unique.tolist()])
-    else:
+def _choice(values: np.ndarray) -> tuple[list[str], np.ndarray]:
+    """The JSON texts a column takes (booleans, strings) and each row's index into them."""
+    if values.dtype.kind == "b":
+        return ["false", "true"], values.astype(np.int64)
+    if values.dtype.kind not in "UO":
         raise ValueError(f"cannot encode a column of dtype {values.dtype}")
-    return TextColumn(choices.chars[index.ravel()], choices.lengths[index.ravel()])
+    # piecewise-constant labels (zones, faults): the texts of the runs
+    starts = np.flatnonzero(np.concatenate([[True], values[1:] != values[:-1]]))
+    unique, run_index = np.unique(values[starts], return_inverse=True)
+    index = np.repeat(run_index.ravel(), np.diff(np.append(starts, len(values))))
+    return [json.dumps(v) for v in unique.tolist()], index.astype(np.int64)
 
 
-def encode_json_block(columns: Mapping[str, np.ndarray]) -> tuple[bytes, np.ndarray]:
-    """One compact JSON object per row of ``columns``, encoded a column at a time.
+def _json_layout(arrays: Mapping[str, np.ndarray], n_rows: int) -> RowLayout:
+    """Fields of compact JSON objects with the keys of ``arrays`` in their order."""
+    kinds, slots, starts = [], [], []
+    floats: list[np.ndarray] = []
+    ints: list[np.ndarray] = []
+    texts: list[str] = []
+    for values in arrays.values():
+        kind = values.dtype.kind
+        starts.append(len(texts))
+        if kind == "f":
+            kinds.append(KIND_FLOAT)
+            slots.append(len(floats))
+            floats.append(values)
+            continue
+        if kind in "iu":
+            kinds.append(KIND_INT)
+            index = values
+        else:
+            kinds.append(KIND_CHOICE)
+            choices, index = _choice(values)
+            texts += choices
+        slots.append(len(ints))
+        ints.append(index)
+    keys = [json.dumps(name) + ":" for name in arrays]
+    return RowLayout(
+        kinds=np.array(kinds, dtype=np.int8), slots=np.array(slots, dtype=np.int64),
+        floats=np.column_stack([*floats, np.empty((n_rows, 0))]).astype(np.float64),
+        ints=np.column_stack([*ints, np.empty((n_rows, 0), dtype=np.int64)]).astype(np.int64),
+        choice_starts=np.array(starts, dtype=np.int64), choices=text_column(texts),
+        literals=text_column(["{" + keys[0], *("," + key for key in keys[1:]), "}"]),
+        null=b"null",
+    )
+
+
+def encode_json_block(columns: Mapping[str, np.ndarray], *, gap: int = 0
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    """One compact JSON object per row of ``columns``, encoded in one compiled pass.
 
     Parameters
     ----------
@@ -129,12 +157,16 @@ def encode_json_block(columns: Mapping[str, np.ndarray]) -> tuple[bytes, np.ndar
         Equal-length columns. Floats are written with :data:`FLOAT_FORMAT`, NaN and
         infinities as ``null``; integers as integers; booleans as ``true``/``false``;
         strings quoted.
+    gap : int, default 0
+        Bytes left before each object, for the caller's framing (an MCAP Message
+        record's header).
 
     Returns
     -------
-    data : bytes
-        The UTF-8 JSON objects end to end, with the keys in the order of ``columns``
-        (the bytes the printf format gives, see :mod:`bbw.sessions.io.text_columns`).
+    data : ndarray of uint8
+        The UTF-8 JSON objects end to end, each after ``gap`` bytes, with the keys in
+        the order of ``columns`` (the bytes the printf format gives, see
+        :mod:`bbw.sessions.io.text_columns`).
     ends : ndarray of int64
         Where each row's object ends in ``data``.
 
@@ -144,16 +176,13 @@ def encode_json_block(columns: Mapping[str, np.ndarray]) -> tuple[bytes, np.ndar
         If there are no columns, their lengths differ, or a dtype cannot be encoded.
     """
     arrays, n_rows = _arrays(columns)
-    pieces: list[TextColumn] = []
-    for k, (name, values) in enumerate(arrays.items()):
-        pieces += [literal(("{" if k == 0 else ",") + json.dumps(name) + ":"),
-                   _json_text(values)]
-    return join_rows([*pieces, literal("}")], n_rows)
+    return format_rows(_json_layout(arrays, n_rows), n_rows, gap=gap)
 
 
 def encode_json_rows(columns: Mapping[str, np.ndarray]) -> list[bytes]:
     """:func:`encode_json_block` as one bytes object per row."""
-    data, ends = encode_json_block(columns)
+    block, ends = encode_json_block(columns)
+    data = block.tobytes()
     starts = [0, *ends[:-1].tolist()]
     return [data[a:b] for a, b in zip(starts, ends.tolist(), strict=True)]
 

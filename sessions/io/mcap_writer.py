@@ -1,11 +1,12 @@
 """An MCAP writer that builds each chunk's bytes in bulk: zstd chunks with their CRC,
 message indexes, chunk indexes, a summary (schemas, channels, statistics, chunk and
 metadata indexes, summary offsets) and the data-section and summary CRCs, laid out as
-the MCAP specification says. The Message records of a chunk are assembled in one
-compiled pass from the encoded payloads and their times (one call per chunk, not per
-message); the few other records are serialised with the ``mcap`` package's record
-classes. Chunks go to the file as soon as they are full, so a long run is written in
-constant memory.
+the MCAP specification says. Message records are assembled in bulk (one call per batch
+of messages, not per message): payloads encoded with room for their headers
+(:meth:`ChunkedMcapWriter.add_framed`) get the headers written in place, others are
+interleaved with theirs in one compiled pass; the few other records are serialised with
+the ``mcap`` package's record classes. Chunks go to the file as soon as they are full, so
+a long run is written in constant memory.
 """
 
 from __future__ import annotations
@@ -41,7 +42,7 @@ from numba import njit
 from bbw.sessions.io.mcap_scan import MCAP_MAGIC
 from bbw.sessions.version import package_version
 
-__all__ = ["CHUNK_BYTES", "ChunkedMcapWriter"]
+__all__ = ["CHUNK_BYTES", "MESSAGE_HEADER_BYTES", "ChunkedMcapWriter"]
 
 #: Uncompressed size at which a chunk is closed [bytes] (the mcap writer's default).
 CHUNK_BYTES = 1024 * 1024
@@ -49,6 +50,8 @@ _MESSAGE_HEADER = np.dtype(
     [("opcode", "u1"), ("length", "<u8"), ("channel", "<u2"), ("sequence", "<u4"),
      ("log_time", "<u8"), ("publish_time", "<u8")]
 )
+#: Bytes of a Message record before its payload (opcode, length, fixed fields).
+MESSAGE_HEADER_BYTES = _MESSAGE_HEADER.itemsize
 _INDEX_ENTRY = np.dtype([("log_time", "<u8"), ("offset", "<u8")])
 #: zstd level 1: twice as fast as the default 3 on telemetry JSON, files ~10 % larger
 _ZSTD = zstandard.ZstdCompressor(level=1)
@@ -63,12 +66,11 @@ def _record_bytes(record: McapRecord) -> bytes:
 
 @dataclass(frozen=True)
 class _Pending:
-    """Encoded messages waiting for their chunk, in file order."""
+    """Message records waiting for their chunk, in file order."""
 
     channel: np.ndarray
-    sequence: np.ndarray
-    data: bytes
-    lengths: np.ndarray
+    records: np.ndarray  # uint8: the records end to end
+    sizes: np.ndarray  # bytes of each record
     t_ns: np.ndarray
 
 
@@ -139,15 +141,26 @@ class ChunkedMcapWriter:
         """Queue messages of one channel (log time = publish time = ``t_ns``; sequence
         numbers continue the channel's); full chunks are written."""
         lengths = np.fromiter(map(len, payloads), dtype=np.int64, count=len(payloads))
-        self._queue(np.full(len(payloads), channel_id), b"".join(payloads), lengths,
-                    np.asarray(t_ns))
+        self._queue_payloads(np.full(len(payloads), channel_id), b"".join(payloads), lengths,
+                             np.asarray(t_ns))
 
-    def add_block(self, channel_id: int, data: bytes, ends: np.ndarray,
-                  t_ns: np.ndarray) -> None:
-        """:meth:`add_messages` of payloads given as one buffer: message ``k`` is
-        ``data[ends[k - 1]:ends[k]]``."""
-        lengths = np.diff(np.asarray(ends, dtype=np.int64), prepend=0)
-        self._queue(np.full(len(lengths), channel_id), data, lengths, np.asarray(t_ns))
+    def add_framed(self, channel_id: int, data: np.ndarray, ends: np.ndarray,
+                   t_ns: np.ndarray) -> None:
+        """:meth:`add_messages` of payloads already laid out as records: message ``k``'s
+        payload is ``data[ends[k - 1] + MESSAGE_HEADER_BYTES:ends[k]]`` (``ends[-1]``
+        taken as 0); the headers are written into the bytes before each payload, so the
+        records are not copied until their chunk is compressed."""
+        sizes = np.diff(np.asarray(ends, dtype=np.int64), prepend=0)
+        n = len(sizes)
+        if n == 0:
+            return
+        channel = np.full(n, channel_id)
+        t_ns = np.asarray(t_ns).astype(np.int64)
+        header = self._headers(channel, sizes - MESSAGE_HEADER_BYTES, t_ns)
+        records = np.asarray(data, dtype=np.uint8)
+        at = (ends - sizes)[:, None] + np.arange(MESSAGE_HEADER_BYTES)
+        records[at] = header.view(np.uint8).reshape(n, MESSAGE_HEADER_BYTES)
+        self._queue(channel, records, sizes, t_ns)
 
     def add_merged(self, streams: Sequence[tuple[int, list[bytes], np.ndarray]]) -> None:
         """Messages of several channels ``(channel_id, payloads, t_ns)``, written merged
@@ -157,19 +170,15 @@ class ChunkedMcapWriter:
         payloads = [p for _, rows, _ in streams for p in rows]
         order = np.lexsort((np.arange(len(t_ns)), t_ns))
         merged = [payloads[k] for k in order.tolist()]
-        self._queue(channel[order], b"".join(merged),
-                    np.fromiter(map(len, merged), dtype=np.int64, count=len(merged)),
-                    t_ns[order])
+        self._queue_payloads(channel[order], b"".join(merged),
+                             np.fromiter(map(len, merged), dtype=np.int64, count=len(merged)),
+                             t_ns[order])
 
-    def _queue(self, channel: np.ndarray, data: bytes, lengths: np.ndarray,
-               t_ns: np.ndarray) -> None:
-        n = len(lengths)
-        if n == 0:
-            return
-        t_ns = t_ns.astype(np.int64)
-        sizes = lengths + _MESSAGE_HEADER.itemsize
-        ends = np.cumsum(lengths)
-        sequence = np.empty(n, dtype=np.int64)
+    def _headers(self, channel: np.ndarray, lengths: np.ndarray, t_ns: np.ndarray
+                 ) -> np.ndarray:
+        """Message headers of payloads of ``lengths`` bytes: sequence numbers continue
+        each channel's, the counts and the time range take the messages in."""
+        sequence = np.empty(len(channel), dtype=np.int64)
         for c in np.unique(channel).tolist():
             mine = channel == c
             sequence[mine] = self._counts[c] + np.arange(int(mine.sum()))
@@ -177,17 +186,42 @@ class ChunkedMcapWriter:
         first, last = int(t_ns.min()), int(t_ns.max())
         self._first_ns = first if self._first_ns is None else min(first, self._first_ns)
         self._last_ns = max(last, self._last_ns)
-        # cut where the chunk in progress reaches the chunk size
-        filled = self._pending_bytes + np.cumsum(sizes)
+        header = np.zeros(len(channel), dtype=_MESSAGE_HEADER)
+        header["opcode"] = Opcode.MESSAGE
+        header["length"] = lengths + (MESSAGE_HEADER_BYTES - 9)
+        header["channel"] = channel
+        header["sequence"] = sequence
+        header["log_time"] = t_ns
+        header["publish_time"] = t_ns
+        return header
+
+    def _queue_payloads(self, channel: np.ndarray, payloads: bytes, lengths: np.ndarray,
+                        t_ns: np.ndarray) -> None:
+        n = len(lengths)
+        if n == 0:
+            return
+        t_ns = t_ns.astype(np.int64)
+        header = self._headers(channel, lengths, t_ns)
+        records = np.empty(int(lengths.sum()) + n * MESSAGE_HEADER_BYTES, dtype=np.uint8)
+        _interleave(header.view(np.uint8).reshape(n, MESSAGE_HEADER_BYTES),
+                    np.frombuffer(payloads, dtype=np.uint8), lengths, records)
+        self._queue(channel, records, lengths + MESSAGE_HEADER_BYTES, t_ns)
+
+    def _queue(self, channel: np.ndarray, records: np.ndarray, sizes: np.ndarray,
+               t_ns: np.ndarray) -> None:
+        """Records (``sizes`` bytes each) into chunks: cut where the chunk in progress
+        reaches the chunk size."""
+        n = len(sizes)
+        ends = np.cumsum(sizes)
+        filled = self._pending_bytes + ends
         cuts = np.searchsorted(filled, np.arange(1, int(filled[-1] // self._chunk_size) + 1)
                                * self._chunk_size, side="left") + 1
         begin = 0
         for cut in [*np.unique(cuts[cuts < n]).tolist(), n]:
             part = slice(begin, cut)
             first_byte = int(ends[begin - 1]) if begin else 0
-            self._pending.append(_Pending(channel[part], sequence[part],
-                                          data[first_byte:int(ends[cut - 1])],
-                                          lengths[part], t_ns[part]))
+            self._pending.append(_Pending(channel[part], records[first_byte:int(ends[cut - 1])],
+                                          sizes[part], t_ns[part]))
             self._pending_bytes += int(sizes[part].sum())
             if self._pending_bytes >= self._chunk_size:
                 self.flush()
@@ -198,18 +232,16 @@ class ChunkedMcapWriter:
         if not self._pending:
             return
         pending, self._pending, self._pending_bytes = self._pending, [], 0
-        data, starts = _message_block(
-            np.concatenate([p.channel for p in pending]),
-            np.concatenate([p.sequence for p in pending]),
-            b"".join(p.data for p in pending),
-            np.concatenate([p.lengths for p in pending]),
-            times := np.concatenate([p.t_ns for p in pending]),
-        )
+        data = (pending[0].records if len(pending) == 1
+                else np.concatenate([p.records for p in pending]))
+        sizes = np.concatenate([p.sizes for p in pending])
+        starts = np.cumsum(sizes) - sizes
+        times = np.concatenate([p.t_ns for p in pending])
         ids = np.concatenate([p.channel for p in pending])
-        compressed = _ZSTD.compress(data)
+        compressed = _ZSTD.compress(data.data)
         chunk = Chunk(
             message_start_time=int(times.min()), message_end_time=int(times.max()),
-            uncompressed_size=len(data), uncompressed_crc=zlib.crc32(data),
+            uncompressed_size=len(data), uncompressed_crc=zlib.crc32(data.data),
             compression="zstd", data=compressed,
         )
         chunk_bytes = _record_bytes(chunk)
@@ -269,29 +301,6 @@ class ChunkedMcapWriter:
             message_start_time=first, message_end_time=last,
             channel_message_counts=dict(self._counts),
         )
-
-
-def _message_block(
-    channel: np.ndarray, sequence: np.ndarray, payloads: bytes, lengths: np.ndarray,
-    t_ns: np.ndarray,
-) -> tuple[memoryview, np.ndarray]:
-    """Message records as one buffer, and the offset where each starts (``payloads``: the
-    messages' data end to end, ``lengths`` bytes each)."""
-    n = len(lengths)
-    header = np.zeros(n, dtype=_MESSAGE_HEADER)
-    header["opcode"] = Opcode.MESSAGE
-    header["length"] = lengths + (_MESSAGE_HEADER.itemsize - 9)
-    header["channel"] = channel
-    header["sequence"] = sequence
-    header["log_time"] = t_ns
-    header["publish_time"] = t_ns
-    sizes = lengths + _MESSAGE_HEADER.itemsize
-    starts = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
-    out = np.empty(int(sizes.sum()), dtype=np.uint8)
-    _interleave(header.view(np.uint8).reshape(n, _MESSAGE_HEADER.itemsize),
-                np.frombuffer(payloads, dtype=np.uint8), np.asarray(lengths, dtype=np.int64),
-                out)
-    return out.data, starts
 
 
 @njit(cache=True)

@@ -45,7 +45,7 @@ from bbw.sessions.io.json_rows import (
 )
 from bbw.sessions.io.mcap_chunk import PAYLOAD_NESTED, PAYLOAD_NOT_OBJECT, parse_flat_objects
 from bbw.sessions.io.mcap_scan import MCAP_MAGIC, MCAP_READ_ERRORS, McapStream, MessageBatch
-from bbw.sessions.io.mcap_writer import ChunkedMcapWriter
+from bbw.sessions.io.mcap_writer import MESSAGE_HEADER_BYTES, ChunkedMcapWriter
 from bbw.sessions.io.message_schemas import (
     EVENT_SCHEMA,
     FAULT_EVENT_SCHEMA,
@@ -224,11 +224,11 @@ class SessionMcapWriter:
         if len(telemetry) == 0:
             return
         try:
-            data, ends = encode_json_block(_file_columns(telemetry))
+            data, ends = encode_json_block(_file_columns(telemetry), gap=MESSAGE_HEADER_BYTES)
             t_ns = log_time_ns(telemetry["t_s"])
         except (ValueError, TypeError) as exc:
             raise TelemetryFileError(self.path, f"cannot write session: {exc}") from exc
-        self._writer.add_block(self._telemetry_id, data, ends, t_ns)
+        self._writer.add_framed(self._telemetry_id, data, ends, t_ns)
         self.rows += len(ends)
 
     def finish(

@@ -1,4 +1,4 @@
-"""Columns formatted in compiled loops give the bytes of the printf formats, value by
+"""Rows formatted in one compiled pass give the bytes of the printf formats, value by
 value: the files' contract (``%.12g``, docs/files.md) does not change with the speed-up."""
 
 from __future__ import annotations
@@ -9,18 +9,11 @@ import numpy as np
 import pytest
 
 from bbw.sessions.io.json_rows import FLOAT_FORMAT, encode_json_block, encode_json_rows
-from bbw.sessions.io.text_columns import (
-    TextColumn,
-    float_column,
-    int_column,
-    join_rows,
-    literal,
-)
 
 
-def _texts(column: TextColumn) -> list[str]:
-    return [bytes(column.chars[k, : column.lengths[k]]).decode()
-            for k in range(len(column.lengths))]
+def _texts(values: np.ndarray) -> list[str]:
+    """The field texts of a one-column JSON encoding of ``values``."""
+    return [row.decode()[len('{"v":'):-1] for row in encode_json_rows({"v": values})]
 
 
 def _adversarial_floats() -> np.ndarray:
@@ -35,35 +28,38 @@ def _adversarial_floats() -> np.ndarray:
     special = [0.0, -0.0, np.nan, np.inf, -np.inf, 5e-324, 2.2250738585072014e-308, 1e-281,
                1e281, 1.7976931348623157e308, 999999999999.5, 99999999999.95, 1e-5, 1e-4,
                0.5, 123456789012.0, 1234567890123.0, 1e16, -1e100, 1e-100]
+    ties = np.array(ties)
     return np.concatenate([
         rng.standard_normal(n) * 10.0 ** rng.integers(-15, 20, n),
+        # the neighbours of the doubles nearest a tie: a product error of one ulp flips them
+        np.nextafter(ties, np.inf), np.nextafter(ties, -np.inf),
         rng.integers(0, 2**63, n, dtype=np.int64).view(np.float64),  # any bit pattern
         np.round(rng.uniform(-300, 300, n), 4),
-        np.array(ties + near_powers + special),
+        ties, np.array(near_powers + special),
     ])
 
 
 def test_floats_are_the_bytes_of_printf() -> None:
     values = _adversarial_floats()
     expected = [FLOAT_FORMAT % v if np.isfinite(v) else "null" for v in values.tolist()]
-    assert _texts(float_column(values, "null")) == expected
+    assert _texts(values) == expected
 
 
 def test_ints_are_the_bytes_of_printf() -> None:
     info = np.iinfo(np.int64)
-    values = np.array([0, -1, 9, 10, -10, 99, 100, info.max, info.min + 1,
+    values = np.array([0, -1, 9, 10, -10, 99, 100, info.max, info.min + 1, info.min,
                        *np.random.default_rng(3).integers(info.min, info.max, 5000)])
-    assert _texts(int_column(values)) == [str(v) for v in values.tolist()]
-    assert _texts(int_column(np.array([info.min, 5]))) == [str(info.min), "5"]
+    assert _texts(values) == [str(v) for v in values.tolist()]
 
 
-def test_rows_join_literals_and_columns() -> None:
-    data, ends = join_rows([literal("<"), int_column(np.array([1, -20, 300])), literal(">")],
-                           3)
-    assert data == b"<1><-20><300>"
-    assert ends.tolist() == [3, 8, 13]
-    with pytest.raises(ValueError, match="texts in rows"):
-        join_rows([int_column(np.arange(2))], 3)
+def test_rows_leave_the_gap_before_each_row() -> None:
+    data, ends = encode_json_block({"n": np.array([1, -20, 300])}, gap=3)
+    assert ends.tolist() == [10, 22, 34] and len(data) == 34
+    starts = [0, *ends[:-1].tolist()]
+    assert [bytes(data[a + 3:b]) for a, b in zip(starts, ends.tolist(), strict=True)] == [
+        b'{"n":1}', b'{"n":-20}', b'{"n":300}']
+    with pytest.raises(ValueError, match="different lengths"):
+        encode_json_block({"a": np.zeros(2), "b": np.zeros(3)})
 
 
 def test_json_rows_parse_to_the_columns_at_12_digits() -> None:
@@ -76,7 +72,8 @@ def test_json_rows_parse_to_the_columns_at_12_digits() -> None:
         "ok": rng.random(1000) < 0.5,
         'quote"key': np.full(1000, 'a "b"', dtype=object),
     }
-    data, ends = encode_json_block(columns)
+    block, ends = encode_json_block(columns)
+    data = block.tobytes()
     rows = encode_json_rows(columns)
     assert b"".join(rows) == data and len(rows) == 1000 and ends[-1] == len(data)
     for k, row in enumerate(rows):
