@@ -12,6 +12,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.signal import lfilter
 
 __all__ = ["StintDrift", "dilated_map"]
 
@@ -104,8 +105,6 @@ class StintDrift:
             return np.empty(0), np.empty(0)
         decay = np.exp(-self.dt_s / self.cooling_time_s)
         heat = self.heat_per_bar_s_k * p * self.dt_s
-        from scipy.signal import lfilter  # lazy: scipy.signal's imports only where a map drifts
-
         # T[k] = T[k-1] * decay + heat[k], the state carried in lfilter's zi = decay * T[-1]
         temperature, _ = lfilter([1.0], [1.0, -decay], heat, zi=[self.temperature_k * decay])
         total = np.cumsum(np.concatenate([[self.pressure_sum_bar], p]))[1:]

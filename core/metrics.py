@@ -12,6 +12,7 @@ import math
 from dataclasses import asdict, dataclass
 
 import numpy as np
+from scipy import signal
 
 from bbw.core.telemetry import BrakingEvent, Telemetry
 
@@ -259,8 +260,6 @@ def frequency_response(
         raise ValueError(f"records of {len(u)} samples are shorter than a {nperseg}-sample segment")
     u = u - np.mean(u)
     y = y - np.mean(y)
-    from scipy import signal  # lazy: ~1 s of imports that only a sweep's analysis needs
-
     opts: dict[str, float | int | str] = {"fs": fs_hz, "nperseg": nperseg}
     if periodic:
         opts.update(window="boxcar", noverlap=0)

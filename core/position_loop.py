@@ -22,15 +22,12 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from functools import lru_cache
-from typing import TYPE_CHECKING
 
+import control
 import numpy as np
 from numba import njit
 
 from bbw.core.params import PlantParams
-
-if TYPE_CHECKING:  # python-control (and the matplotlib it imports) loads where a design runs
-    import control
 
 __all__ = [
     "POSITION_DT_S",
@@ -84,7 +81,6 @@ class PositionController:
 
     def continuous_tf(self) -> control.TransferFunction:
         """``C(s)`` as a python-control transfer function (A/m)."""
-        import control
         c = control.tf([self.ti_s, 1.0], [self.ti_s, 0.0]) * control.tf(
             [self.td_s, 1.0], [self.tf_s, 1.0]
         )
@@ -100,7 +96,6 @@ class PositionController:
 
     def discrete_tf(self) -> control.TransferFunction:
         """``C(z)``: Tustin discretisation of :meth:`continuous_tf`."""
-        import control
         return control.c2d(self.continuous_tf(), self.dt_s, method="tustin")
 
     def coefficients(self) -> np.ndarray:
@@ -140,7 +135,6 @@ def position_plant(
     dt_s : float or None
         Sample time of the zero-order-hold discretisation, s; None for continuous time.
     """
-    import control
     if not (slope_bar_per_mm >= 0):
         raise ValueError(f"slope_bar_per_mm={slope_bar_per_mm} must be non-negative")
     stiffness = model.spring_n_per_m + model.master_cylinder_area_m2 * slope_bar_per_mm * 1e8

@@ -25,6 +25,7 @@ from dataclasses import dataclass, replace
 from typing import Any, NamedTuple
 
 import numpy as np
+from scipy.signal import lfilter
 
 from bbw.sessions.circuit import (
     BikeLimits,
@@ -273,8 +274,6 @@ def generate_lap(
     n = len(t_s)
     p_ref_bar = np.zeros(n)
     beta = math.exp(-2.0 * math.pi * _NOISE_CUTOFF_HZ / rate_hz)
-    from scipy.signal import lfilter  # lazy: scipy.signal's imports only where laps are made
-
     noise = lfilter([1.0 - beta], [1.0, -beta], rng.standard_normal(n))
     noise *= rider.noise_bar / math.sqrt((1.0 - beta) / (1.0 + beta))  # unit variance first
     events: list[LeverEvent] = []
