@@ -257,18 +257,21 @@ def _put_digits(out: np.ndarray, at: int, value: int, width: int
 
 @njit(cache=True, error_model="numpy")
 def _format_rows(
-    kinds: np.ndarray, slots: np.ndarray, floats: np.ndarray, ints: np.ndarray,
+    kinds: np.ndarray, slots: np.ndarray, floats: np.ndarray, bits: np.ndarray, ints: np.ndarray,
     choice_starts: np.ndarray, choice_chars: np.ndarray, choice_lengths: np.ndarray,
     literal_chars: np.ndarray, literal_lengths: np.ndarray, null: np.ndarray, gap: int,
     fallback_chars: np.ndarray, fallback_lengths: np.ndarray, min_text: np.ndarray,
     out: np.ndarray, ends: np.ndarray, slow_at: np.ndarray,
 ) -> int:  # pragma: no cover - compiled
-    """Every row into ``out`` (``ends[i]``: where row ``i`` ends); the texts of floats
-    left to Python are taken in order from ``fallback``, and their positions
+    """Every row into ``out`` (``ends[i]``: where row ``i`` ends); a float equal (bit for
+    bit) to the row before's copies that row's text; the texts of the other floats left
+    to Python are taken in order from ``fallback``, and their positions
     (``row * m + field``) recorded in ``slow_at`` as room allows. Returns their count."""
     m = kinds.shape[0]
     at = 0
     n_slow = 0
+    last_at = np.zeros(m, dtype=np.int64)  # where the field's text of the row before is
+    last_length = np.zeros(m, dtype=np.int64)
     for i in range(ends.shape[0]):
         at += gap
         for c in range(m):
@@ -276,9 +279,17 @@ def _format_rows(
             kind, s = kinds[c], slots[c]
             if kind == KIND_FLOAT:
                 x = floats[i, s]
+                if i > 0 and bits[i, s] == bits[i - 1, s]:  # the same text again
+                    for j in range(last_length[c]):
+                        out[at + j] = out[last_at[c] + j]
+                    last_at[c] = at
+                    at += last_length[c]
+                    continue
+                last_at[c] = at
                 if not math.isfinite(x):
                     for j in range(null.shape[0]):
                         out[at + j] = null[j]
+                    last_length[c] = null.shape[0]
                     at += null.shape[0]
                     continue
                 written = _write_float(out, at, x)
@@ -291,6 +302,7 @@ def _format_rows(
                     if n_slow < slow_at.shape[0]:
                         slow_at[n_slow] = i * m + c
                     n_slow += 1
+                last_length[c] = written - at
                 at = written
             elif kind == KIND_INT:
                 at = _write_int(out, at, ints[i, s], min_text)
@@ -329,6 +341,7 @@ def format_rows(layout: RowLayout, n_rows: int, *, gap: int = 0) -> tuple[np.nda
     ends : ndarray of int64, shape (n_rows,)
         Where each row ends in ``data``.
     """
+    floats = np.ascontiguousarray(layout.floats, dtype=np.float64)
     bound = n_rows * (gap + _row_bound(layout))
     out = np.empty(bound, dtype=np.uint8)
     ends = np.empty(n_rows, dtype=np.int64)
@@ -337,16 +350,19 @@ def format_rows(layout: RowLayout, n_rows: int, *, gap: int = 0) -> tuple[np.nda
 
     def run(fallback: TextColumn, slow_at: np.ndarray) -> int:
         return int(_format_rows(
-            layout.kinds, layout.slots, layout.floats, layout.ints, layout.choice_starts,
+            layout.kinds, layout.slots, floats, floats.view(np.int64), layout.ints,
+            layout.choice_starts,
             layout.choices.chars, layout.choices.lengths, layout.literals.chars,
             layout.literals.lengths, null, gap, fallback.chars, fallback.lengths,
             _INT64_MIN_TEXT, out, ends, slow_at))
 
     # the values outside 1e-11..1e12 (where 10**k is not exact) that Python formats,
     # in the order of the pass; a surprise (an exact tie) costs a pass more
-    flat = layout.floats.ravel()
+    repeated = np.zeros(floats.shape, dtype=np.bool_)  # copied from the row before
+    repeated[1:] = floats[1:].view(np.int64) == floats[:-1].view(np.int64)
+    flat = floats.ravel()
     size = np.abs(flat)
-    outside = np.flatnonzero((size != 0) & np.isfinite(flat)
+    outside = np.flatnonzero((size != 0) & np.isfinite(flat) & ~repeated.ravel()
                              & ((size < _EXACT_LOW) | (size >= _EXACT_HIGH)))
     values = flat[outside[_left_to_python(flat[outside])]]
     slow_at = np.empty(len(values) + _SLOW_CAPACITY, dtype=np.int64)
@@ -356,7 +372,7 @@ def format_rows(layout: RowLayout, n_rows: int, *, gap: int = 0) -> tuple[np.nda
             slow_at = np.empty(n_slow, dtype=np.int64)
             run(none, slow_at)
         rows, fields = np.divmod(slow_at[:n_slow], len(layout.kinds))
-        run(_printf(layout.floats[rows, layout.slots[fields]]), slow_at)
+        run(_printf(floats[rows, layout.slots[fields]]), slow_at)
     return out[: int(ends[-1]) if n_rows else 0], ends
 
 

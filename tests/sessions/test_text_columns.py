@@ -45,6 +45,18 @@ def test_floats_are_the_bytes_of_printf() -> None:
     assert _texts(values) == expected
 
 
+def test_repeated_floats_copy_the_text_of_the_row_before() -> None:
+    # runs of equal values (held estimates, a constant map) take the row before's text,
+    # which is the printf text whether it was formatted in the pass or by Python;
+    # 0.0 and -0.0 compare equal but are not the same text
+    values = np.repeat(_adversarial_floats()[::7], 3)
+    values[1::3] = np.where(values[1::3] == 0, -values[1::3], values[1::3])
+    rows = encode_json_rows({"v": values, "w": values[::-1].copy()})
+    expected = [FLOAT_FORMAT % v if np.isfinite(v) else "null" for v in values.tolist()]
+    assert [row.decode().split(',"w":')[0][len('{"v":'):] for row in rows] == expected
+    assert [row.decode()[:-1].split(',"w":')[1] for row in rows] == expected[::-1]
+
+
 def test_ints_are_the_bytes_of_printf() -> None:
     info = np.iinfo(np.int64)
     values = np.array([0, -1, 9, 10, -10, 99, 100, info.max, info.min + 1, info.min,
