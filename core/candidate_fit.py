@@ -32,28 +32,35 @@ def accumulate_fit(
     block[m + 4] = forgetting * block[m + 4] + f2 * p_bar
 
 
+@njit(cache=True, inline="always")
+def _residual(block: np.ndarray, m: int) -> float:
+    """The residual, up to the common sum of p^2, of the fit whose statistics start at
+    ``block[m]``: ``-c^T M^-1 c`` with ``M = Phi^T Phi``, ``c = Phi^T p``."""
+    m00, m01, m11, c0, c1 = block[m], block[m + 1], block[m + 2], block[m + 3], block[m + 4]
+    det = m00 * m11 - m01 * m01
+    if det > 1e-9 * max(m00 * m11, 1e-300):
+        return -(m11 * c0 * c0 - 2.0 * m01 * c0 * c1 + m00 * c1 * c1) / det
+    return -c0 * c0 / max(m00, 1e-12)  # d and d^2 not told apart yet: the slope alone
+
+
 @njit(cache=True)
 def best_candidate(block: np.ndarray, m0: int, n: int) -> tuple[int, float]:
     """The candidate whose fit (statistics from ``block[m0]``, :data:`FIT_SUMS` per
     candidate) leaves the least residual: ``(index, shift)``, the best grid point and
     the move, in grid steps within ``[-1, 1]``, of the vertex of a parabola through it and
     its neighbours."""
-    # residual up to the common sum of p^2: -c^T M^-1 c, M = Phi^T Phi, c = Phi^T p
     best = 0
-    r = np.empty(n)
-    for k in range(n):
-        m = m0 + FIT_SUMS * k
-        m00, m01, m11, c0, c1 = block[m], block[m + 1], block[m + 2], block[m + 3], block[m + 4]
-        det = m00 * m11 - m01 * m01
-        if det > 1e-9 * max(m00 * m11, 1e-300):
-            r[k] = -(m11 * c0 * c0 - 2.0 * m01 * c0 * c1 + m00 * c1 * c1) / det
-        else:  # d and d^2 not told apart yet: the slope alone
-            r[k] = -c0 * c0 / max(m00, 1e-12)
-        if r[k] < r[best]:
-            best = k
+    r_best = _residual(block, m0)
+    for k in range(1, n):
+        r = _residual(block, m0 + FIT_SUMS * k)
+        if r < r_best:
+            best, r_best = k, r
     shift = 0.0
     if 0 < best < n - 1:
-        curv = r[best - 1] - 2.0 * r[best] + r[best + 1]
+        # the neighbours' residuals again (the same arithmetic: no array per call)
+        r_lo = _residual(block, m0 + FIT_SUMS * (best - 1))
+        r_hi = _residual(block, m0 + FIT_SUMS * (best + 1))
+        curv = r_lo - 2.0 * r_best + r_hi
         if curv > 0.0:
-            shift = 0.5 * (r[best - 1] - r[best + 1]) / curv
+            shift = 0.5 * (r_lo - r_hi) / curv
     return best, shift

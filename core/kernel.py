@@ -466,6 +466,8 @@ def advance(
     lag = state[S_LAG : S_LAG + LAG_STATE_SIZE]
     play_est = state[S_PLAY_EST : S_PLAY_EST + PLAY_STATE_SIZE]
     damp_est = state[S_DAMP_EST : S_DAMP_EST + DAMPING_STATE_SIZE]
+    lag_s = np.nan
+    lag_alpha = np.nan
     for k in range(n):
         p_true0 = state[S_P]
         i_meas = state[S_I]
@@ -486,7 +488,10 @@ def advance(
             lag_estimate_step(lag)
         if cfg.play_estimation > 0.0:
             play_estimate_step(play_est)
-        lag_alpha = 1.0 - np.exp(-POSITION_DT_S / state[S_LAG_S])
+        if state[S_LAG_S] != lag_s:
+            # the lag in use moves only while its estimate does: one exp per change
+            lag_s = state[S_LAG_S]
+            lag_alpha = 1.0 - np.exp(-POSITION_DT_S / lag_s)
         damping = damping_in_use(damp_est, cfg.m_damping_n_s_per_m)
         caution = caution_factor(state, cfg)
         b_si = rls[0] * 1e8 * caution
@@ -590,5 +595,5 @@ def advance(
         state[S_TICK] += 1.0
         # flush decaying lags to zero before they turn subnormal (10x slower arithmetic)
         for m in range(state.shape[0]):
-            if abs(state[m]) < 1e-200:
-                state[m] = 0.0
+            v = state[m]
+            state[m] = 0.0 if abs(v) < 1e-200 else v
