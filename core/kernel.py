@@ -21,8 +21,9 @@ lag, play and damping (:mod:`bbw.core.lag_estimate`, :mod:`bbw.core.play_estimat
 :mod:`bbw.core.damping_estimate`) take their statistics in the position ticks; the steps
 use them and the map scaled by the caution (:mod:`bbw.core.caution`). The cascade's 1 kHz
 step (planner, play inverse, feed-forward, position PID) is written inside the position-
-tick loop: as a function of its own, inlined by numba or called, the kernel runs 10 to
-40 % slower (the arrays it hands to the planner are reference-counted on every tick).
+tick loop (a function of its own runs 10 to 40 % slower). :func:`advance` allocates
+nothing and is compiled without reference counting (``_nrt=False``): each slice of the
+state it hands on cost two atomic operations, 15 % of the kernel's time on the lap.
 """
 
 from __future__ import annotations
@@ -410,7 +411,7 @@ def write_row(
     row[_C_FAULT] = faults
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def advance(
     state: np.ndarray,
     cfg: KernelConfig,
@@ -488,8 +489,7 @@ def advance(
             lag_estimate_step(lag)
         if cfg.play_estimation > 0.0:
             play_estimate_step(play_est)
-        if state[S_LAG_S] != lag_s:
-            # the lag in use moves only while its estimate does: one exp per change
+        if state[S_LAG_S] != lag_s:  # one exp per change of the lag in use
             lag_s = state[S_LAG_S]
             lag_alpha = 1.0 - np.exp(-POSITION_DT_S / lag_s)
         damping = damping_in_use(damp_est, cfg.m_damping_n_s_per_m)
