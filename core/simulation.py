@@ -63,6 +63,10 @@ _RLS_INFORMATION_FLOOR = 2.0
 _CORRECTION_HANDOVER = 0.9
 
 
+#: The arrays of :class:`Inputs`, in field order.
+_INPUT_ARRAYS = ("p_ref_bar", "a_true_bar_per_mm2", "b_true_bar_per_mm", "i_open_loop_a")
+
+
 @dataclass(frozen=True)
 class Inputs:
     """Everything that drives a run, one value per pressure-loop tick (200 Hz).
@@ -83,14 +87,14 @@ class Inputs:
     i_open_loop_a: np.ndarray | None = None
 
     def __post_init__(self) -> None:
-        for name in ("p_ref_bar", "a_true_bar_per_mm2", "b_true_bar_per_mm", "i_open_loop_a"):
+        for name in _INPUT_ARRAYS:
             value = getattr(self, name)
             if value is not None:
                 object.__setattr__(self, name, np.asarray(value, dtype=float))
         n = len(self.p_ref_bar)
         if n == 0:
             raise SimulationError("p_ref_bar is empty: nothing to simulate")
-        for name in ("p_ref_bar", "a_true_bar_per_mm2", "b_true_bar_per_mm", "i_open_loop_a"):
+        for name in _INPUT_ARRAYS:
             value = getattr(self, name)
             if value is None:
                 continue
@@ -120,8 +124,15 @@ class Inputs:
         """The inputs of ticks ``start:stop`` (``self`` when that is all of them)."""
         if (start, stop) == (0, len(self)):
             return self
-        return Inputs(self.p_ref_bar[start:stop],
-                      *(None if v is None else v[start:stop] for v in self.optional_arrays()))
+        # slices of checked arrays pass the checks: built without them (a live run takes
+        # a window per chunk, and the checks cost as much as a second of the kernel)
+        part = object.__new__(Inputs)
+        for name in _INPUT_ARRAYS:
+            value = getattr(self, name)
+            object.__setattr__(part, name, None if value is None else value[start:stop])
+        if len(part) == 0:
+            raise SimulationError("p_ref_bar is empty: nothing to simulate")
+        return part
 
     def optional_arrays(self) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray | None]:
         """``a_true_bar_per_mm2``, ``b_true_bar_per_mm``, ``i_open_loop_a``."""
