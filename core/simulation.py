@@ -417,8 +417,7 @@ class _NormalStream:
 
     def __init__(self, seed: int | list[int], skip: int = 0) -> None:
         self._rng = np.random.default_rng(seed)
-        self._drawn = 0
-        self._skip_to(skip)
+        self._drawn = 0  # the skipped values are drawn with the first slice
         self._origin = skip
 
     def _skip_to(self, position: int) -> None:
@@ -434,6 +433,13 @@ class _NormalStream:
         self._skip_to(start + self._origin)
         self._drawn += stop - start
         return self._rng.standard_normal(stop - start)
+
+    def scaled(self, start: int, stop: int, std: float) -> np.ndarray:
+        """Values ``start:stop`` of the stream times ``std``; zeros for ``std`` 0, without
+        drawing them (a later :meth:`draw` draws and drops them: the stream is the same)."""
+        if std == 0.0:
+            return np.zeros(stop - start)
+        return self.draw(start, stop) * std
 
 
 class Simulation:
@@ -509,7 +515,7 @@ class Simulation:
         a_pa = np.full(n, plant.a_bar_per_mm2 * 1e11) if a is None else a * 1e11
         b_pa = np.full(n, plant.b_bar_per_mm * 1e8) if b is None else b * 1e8
         sub = slice(lo * POSITION_SUBSTEPS, hi * POSITION_SUBSTEPS)
-        noise_x = self._noise_x.draw(sub.start, sub.stop) * (plant.position_noise_mm * 1e-3)
+        noise_x = self._noise_x.scaled(sub.start, sub.stop, plant.position_noise_mm * 1e-3)
         i_ol = inputs.i_open_loop_a
         fault = inject(
             self.params.fault, np.arange(lo, hi) * PRESSURE_DT_S,
@@ -525,7 +531,7 @@ class Simulation:
             np.zeros(n) if i_ol is None else np.ascontiguousarray(i_ol),
             a_pa if fault.map_factor is None else a_pa * fault.map_factor,
             b_pa if fault.map_factor is None else b_pa * fault.map_factor,
-            self._noise_p.draw(lo, hi) * (plant.pressure_noise_bar * 1e5),
+            self._noise_p.scaled(lo, hi, plant.pressure_noise_bar * 1e5),
             noise_x if fault.x_error_m is None else noise_x + fault.x_error_m,
             fault.p_offset_pa,
             fault.p_stuck,

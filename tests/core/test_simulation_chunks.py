@@ -46,6 +46,15 @@ def test_a_stream_drawn_in_pieces_is_the_stream_of_one_draw() -> None:
         stream.draw(0, 10)
 
 
+def test_a_stream_scaled_by_zero_draws_nothing_and_stays_the_same_stream() -> None:
+    # zero noise costs no draw; noise switched on later gets the values of its ticks
+    whole = np.random.default_rng(SEED).standard_normal(2 * N_TICKS)
+    stream = _NormalStream(SEED, skip=N_TICKS)
+    assert not np.any(stream.scaled(0, 100, 0.0))
+    assert stream._drawn == 0
+    assert np.array_equal(stream.scaled(100, 300, 2.0), 2.0 * whole[N_TICKS + 100:N_TICKS + 300])
+
+
 @pytest.mark.parametrize("chunks", [[7, 500, 1, 992, 1500], [1000] * 3])
 def test_telemetry_does_not_depend_on_the_chunking(chunks: list[int]) -> None:
     t_s = np.arange(N_TICKS) / 200.0
