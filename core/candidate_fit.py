@@ -39,8 +39,8 @@ def _residual(block: np.ndarray, m: int) -> float:
     m00, m01, m11, c0, c1 = block[m], block[m + 1], block[m + 2], block[m + 3], block[m + 4]
     det = m00 * m11 - m01 * m01
     if det > 1e-9 * max(m00 * m11, 1e-300):
-        return -(m11 * c0 * c0 - 2.0 * m01 * c0 * c1 + m00 * c1 * c1) / det
-    return -c0 * c0 / max(m00, 1e-12)  # d and d^2 not told apart yet: the slope alone
+        return float(-(m11 * c0 * c0 - 2.0 * m01 * c0 * c1 + m00 * c1 * c1) / det)
+    return float(-c0 * c0 / max(m00, 1e-12))  # d and d^2 not told apart yet: the slope alone
 
 
 @njit(cache=True)

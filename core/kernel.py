@@ -129,6 +129,7 @@ __all__ = [
 
 # Forgetting of the estimator's excitation statistics (memory ~ 50 ticks = 0.25 s).
 _EXCITATION_FORGETTING = 0.98
+_NO_REFCOUNT = {"_nrt": False}  # numba's (private) option: see the module docstring
 # Telemetry columns (numba reads them as constants).
 _C_T = COLUMN_INDEX["t_s"]
 _C_P_REF = COLUMN_INDEX["p_ref_bar"]
@@ -411,7 +412,7 @@ def write_row(
     row[_C_FAULT] = faults
 
 
-@njit(cache=True, _nrt=False)
+@njit(cache=True, **_NO_REFCOUNT)  # type: ignore[call-overload, untyped-decorator]  # _nrt: no stub
 def advance(
     state: np.ndarray,
     cfg: KernelConfig,
