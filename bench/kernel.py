@@ -16,12 +16,13 @@ What it measures
 2. *Steady state*: ``simulate(params, inputs)`` of the ``lap`` scenario's reference
    truncated or zero-padded to 60 s (12,000 pressure ticks), best of N, as x real time
    on one core (BLAS pinned to one thread, see ``--blas-threads``); plus a breakdown of
-   the cost: Inputs, Simulation.__init__ (noise draws, kernel_config with the PID design
-   and ``control.c2d``), advance alone (its arguments captured from a real
-   ``Simulation.run``), advance on one tick (dispatch), the plant substeps alone, and the
-   lap advanced in 1 s chunks as is and with subnormal state entries flushed to zero
-   between chunks (the pressure decays geometrically into subnormals between braking
-   events, which makes those seconds ~10x slower).
+   the cost: Inputs, Simulation.__init__ (kernel_config with the PID design and
+   ``control.c2d``), the sensor-noise draws of a run with noise (none without), advance
+   alone (its arguments captured from a real ``Simulation.run``), advance on one tick
+   (dispatch), the plant substeps alone, and the lap advanced in 1 s chunks as is and
+   with subnormal state entries flushed to zero between chunks (the pressure decays
+   geometrically into subnormals between braking events, which makes those seconds ~10x
+   slower).
 3. *Peer*: the same closed loop written with python-control: a discrete ``nlsys``
    plant (eq. (1) with the 100 Hz current loop, play, hydraulic lag and end stops,
    10 substeps of 0.1 ms per 1 ms update) and a discrete ``nlsys`` controller at 1 ms
@@ -214,7 +215,7 @@ def steady_state(repeat: int) -> dict:
     t_one = _best(lambda: advance(state0.copy(), *one), max(repeat, 200))
     plant_steps = n * 50
 
-    # the sensor-noise draws Simulation makes at every construction, even for zero noise
+    # the sensor-noise draws of a run with noise (a run without noise draws none)
     def noise():
         rng = np.random.default_rng(0)
         rng.standard_normal(n)
@@ -712,12 +713,12 @@ def main(argv: list[str] | None = None) -> int:
         f"{ss['advance_x_real_time']:.0f}x "
         f"({ss['ns_per_plant_substep_advance']:.1f} ns/plant step)",
     )
-    row("  Simulation.__init__ (noise, kernel_config)", f"{1e3 * ss['simulation_init_s']:.3f} ms")
+    row("  Simulation.__init__ (kernel_config)", f"{1e3 * ss['simulation_init_s']:.3f} ms")
     row("    kernel_config (incl. PID design, c2d)", f"{1e3 * ss['kernel_config_s']:.3f} ms")
     row("      design_position_controller", f"{1e3 * ss['design_position_controller_s']:.3f} ms")
     row("  Inputs(p_ref) validation", f"{1e3 * ss['inputs_init_s']:.3f} ms")
     row("  Telemetry(out)", f"{1e3 * ss['telemetry_init_s']:.4f} ms")
-    row("    sensor-noise draws (6 n normals)", f"{1e3 * ss['noise_draws_s']:.3f} ms")
+    row("  sensor-noise draws if noisy (6 n normals)", f"{1e3 * ss['noise_draws_s']:.3f} ms")
     row("  advance() on 1 tick (dispatch overhead)", f"{1e6 * ss['advance_1_tick_s']:.1f} us")
     for label, v in ss["advance_variants"].items():
         row(
