@@ -40,9 +40,7 @@ from bbw.core.kernel_state import (
 from bbw.core.play_estimate import PLAY_MARGIN_M, play_in_use
 
 __all__ = [
-    "PLANNED_FROM_MODEL_PLAYS",
-    "REVERSAL_DEADBAND_M",     "map_side_m",
-    "planned_target_m",
+    "PLANNED_FROM_MODEL_PLAYS", "REVERSAL_DEADBAND_M", "map_side_m", "planned_target_m",
     "play_lead_m",
 ]
 

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Iterable, Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import numpy as np
 
@@ -63,10 +63,6 @@ _RLS_INFORMATION_FLOOR = 2.0
 _CORRECTION_HANDOVER = 0.9
 
 
-#: The arrays of :class:`Inputs`, in field order.
-_INPUT_ARRAYS = ("p_ref_bar", "a_true_bar_per_mm2", "b_true_bar_per_mm", "i_open_loop_a")
-
-
 @dataclass(frozen=True)
 class Inputs:
     """Everything that drives a run, one value per pressure-loop tick (200 Hz).
@@ -87,14 +83,15 @@ class Inputs:
     i_open_loop_a: np.ndarray | None = None
 
     def __post_init__(self) -> None:
-        for name in _INPUT_ARRAYS:
+        names = [field.name for field in fields(self)]  # every field is an array
+        for name in names:
             value = getattr(self, name)
             if value is not None:
                 object.__setattr__(self, name, np.asarray(value, dtype=float))
         n = len(self.p_ref_bar)
         if n == 0:
             raise SimulationError("p_ref_bar is empty: nothing to simulate")
-        for name in _INPUT_ARRAYS:
+        for name in names:
             value = getattr(self, name)
             if value is None:
                 continue
@@ -127,7 +124,7 @@ class Inputs:
         # slices of checked arrays pass the checks: built without them (a live run takes
         # a window per chunk, and the checks cost as much as a second of the kernel)
         part = object.__new__(Inputs)
-        for name in _INPUT_ARRAYS:
+        for name in (field.name for field in fields(self)):
             value = getattr(self, name)
             object.__setattr__(part, name, None if value is None else value[start:stop])
         if len(part) == 0:
