@@ -76,6 +76,9 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
                         "--set-range pressure_lag_s=0.002:0.012")
     r.add_argument("--markdown", action="store_true",
                    help="with --uncertainty: print only the worst-case table (markdown)")
+    r.add_argument("--plot", type=Path, metavar="FILE.png",
+                   help="with --uncertainty: draw every plant's figures against its lag and "
+                        "play, with the targets (PNG)")
     r.add_argument("--seed", default="0", metavar="N", help="seed of the draw (default 0)")
     r.add_argument("--scenario", action="append", metavar="NAME",
                    help="scenario to run on every plant (repeatable; default "
@@ -150,8 +153,9 @@ def plan_campaign(args: argparse.Namespace) -> Plan:
                 f"--scenario {name!r}: unknown; known: {', '.join(scenario_names())}")
     overrides = common.parse_overrides(args.set)
     base = _base(overrides).plant
-    if args.markdown:
-        raise common.UsageError("--markdown: only with --uncertainty")
+    for option, given in (("--markdown", args.markdown), ("--plot", args.plot is not None)):
+        if given:
+            raise common.UsageError(f"{option}: only with --uncertainty")
     spreads = _spreads(args.set_range)
     plants = rob.sample_plants(n, seed, spreads)
     for plant in plants:  # a --set base may push a scaled map or damping off its bounds

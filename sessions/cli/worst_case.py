@@ -3,7 +3,7 @@ an uncertainty set (:mod:`bbw.sessions.worst_case`, :mod:`bbw.sessions.uncertain
 
 ``bbw analyze robustness --uncertainty U [--plants N] [--seed N] [--set-range
 NAME=LO:HI]... [--set NAME=VALUE]... [--workers N] [--scheduler tcp://HOST:PORT]
-[--dask] [--out DIR] [--markdown | --json]``
+[--dask] [--out DIR] [--plot FILE.png] [--markdown | --json]``
 
 Runs the nominal plant, the corners of the set and ``N`` random plants (default 300)
 through ``step``, ``sweep`` and ``knock-off`` on the batch engine and prints the worst
@@ -11,7 +11,8 @@ plant of every figure beside its target (``--markdown``: the README table). ``--
 changes the base tree (the controller, or plant values the set does not draw);
 ``--set-range`` changes a range of the set. ``--out DIR`` runs the worst plant of every
 figure again and saves its telemetry (``DIR/<scenario>__plant<NNNN>.mcap``; the
-``--json`` figures name it as ``session``). Exit 0 when every target is met, 1
+``--json`` figures name it as ``session``). ``--plot FILE.png`` draws every plant's figures
+against its lag and play (:mod:`bbw.sessions.figures.campaign`). Exit 0 when every target is met, 1
 otherwise (or when a run failed), 2 on bad usage.
 """
 
@@ -31,6 +32,7 @@ from bbw.core.params import Params, PlantParams, with_overrides
 from bbw.sessions.batch import LapJob, run_batch
 from bbw.sessions.cli import common
 from bbw.sessions.cli.replay import batch_mode, check_mode, run_with_progress
+from bbw.sessions.io.atomic import write_atomically
 from bbw.sessions.io.json_safe import dumps
 
 __all__ = ["DEFAULT_PLANTS", "WorstCasePlan", "campaign_mode", "cmd_worst_case",
@@ -51,6 +53,7 @@ class WorstCasePlan:
     seed: int
     mode: dict[str, Any]
     out_dir: Path | None
+    plot: Path | None = None
 
     def job(self, plant: unc.CampaignPlant, scenario: str, out_path: str | None = None
             ) -> LapJob:
@@ -134,7 +137,36 @@ def plan_worst_case(args: argparse.Namespace) -> WorstCasePlan:
         except ParameterError as exc:
             raise common.UsageError(f"plant {plant.index} of the set has {exc}") from None
     out_dir = None if args.out is None else common.created_dir("--out", args.out)
-    return WorstCasePlan(uset, plants, overrides, base.plant, seed, mode, out_dir)
+    return WorstCasePlan(uset, plants, overrides, base.plant, seed, mode, out_dir,
+                         _plot_path(args.plot))
+
+
+def _plot_path(path: Path | None) -> Path | None:
+    """The ``--plot`` file, absolute; UsageError unless a ``.png`` in a folder that exists."""
+    if path is None:
+        return None
+    if path.suffix.lower() != ".png":
+        raise common.UsageError(f"--plot {path}: the plot is a PNG file (name it *.png)")
+    path = path.expanduser().absolute()
+    if not path.parent.is_dir():
+        raise common.UsageError(f"--plot {path}: the folder {path.parent} does not exist")
+    return path
+
+
+def _write_plot(plan: WorstCasePlan, figures: dict[int, dict[str, float]],
+                play_mm: dict[int, float], path: Path) -> None:
+    """Draw :func:`bbw.sessions.figures.campaign.campaign_figure` of the campaign's plants
+    into ``path`` (atomically)."""
+    # matplotlib and the figures load only when a plot is asked for
+    from bbw.sessions.figures.base import DPI
+    from bbw.sessions.figures.campaign import CampaignPoint, campaign_figure
+
+    lag = plan.uset.range("pressure_lag_s")
+    points = [CampaignPoint(k, 1e3 * plan.plants[k].values.get(lag.name, lag.model),
+                            play_mm[k], figures[k]) for k in sorted(figures)]
+    fig = campaign_figure(points, f"{len(points)} plants of {plan.uset.name} (seed "
+                                  f"{plan.seed}): each point one plant, dashed the targets")
+    write_atomically(path, lambda tmp: fig.savefig(tmp, format="png", dpi=DPI))
 
 
 Saved = dict[tuple[int, str], str]
@@ -241,6 +273,12 @@ def cmd_worst_case(args: argparse.Namespace) -> int:
             print(f"bbw: error: cannot run the campaign: {exc}", file=sys.stderr)
             return common.EXIT_FAILED
         failures += saving
+    if plan.plot is not None:
+        try:
+            _write_plot(plan, figures, play, plan.plot)
+        except OSError as exc:
+            print(f"bbw: error: --plot {plan.plot}: cannot be written ({exc})", file=sys.stderr)
+            return common.EXIT_FAILED
     doc = _document(plan, rows, wc.fault_plants(masks), wc.no_coherent_counts(figures, play),
                     failures, elapsed_s)
     for row, fig in zip(rows, doc["figures"], strict=True):

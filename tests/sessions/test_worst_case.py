@@ -260,6 +260,9 @@ def test_worst_rows_pick_the_worst_plant_and_count_the_misses() -> None:
     (["--uncertainty", "U", "--set-range", "current_limit_a=8:80"],
      "of the set has plant.current_limit_a"),
     (["--markdown"], "only with --uncertainty"),
+    (["--plot", "campaign.png"], "only with --uncertainty"),
+    (["--uncertainty", "U", "--plot", "campaign.svg"], "the plot is a PNG file"),
+    (["--uncertainty", "U", "--plot", "no/such/folder/campaign.png"], "does not exist"),
     (["--set-range", "a_factor=1:2"], "not a spread of the campaign"),
 ])
 def test_bad_usage_is_one_line_and_exit_2(argv: list[str], phrase: str, capsys) -> None:
@@ -274,9 +277,11 @@ def test_the_campaign_over_u_reports_the_nominal_plant_and_the_corners(capsys, t
     """Nominal and 16 corners (51 runs on 2 workers, ~10 s quiet): the nominal column
     is the README's figures of the tuned preset; the worst case is far worse, and the
     worst plant of every figure is saved as a session."""
+    plot = tmp_path / "campaign.png"
     status = bbw(["analyze", "robustness", "--uncertainty", "U", "--plants", "0",
-                  "--workers", "2", "--out", str(tmp_path), "--json"])
+                  "--workers", "2", "--out", str(tmp_path), "--plot", str(plot), "--json"])
     doc = json.loads(capsys.readouterr().out)
+    assert plot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     for f in doc["figures"]:
         plant, session = f["plant"], f["session"]
         assert session is not None and session.endswith(f"__plant{plant:04d}.mcap")
