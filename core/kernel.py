@@ -174,7 +174,12 @@ def _plant_substeps(
     i = state[S_I]
     p = state[S_P]
     xh = state[S_XH]
-    inv_mass = 1.0 / cfg.mass_kg
+    # eq. (1) per step: v' = v + (K i - D v - S x - A p) dt / m, with dt / m folded in
+    k = PLANT_DT_S / cfg.mass_kg
+    keep_v = 1.0 - k * cfg.damping_n_s_per_m
+    per_a = k * cfg.force_per_amp_n_per_a
+    per_m = k * cfg.spring_n_per_m
+    per_pa = k * cfg.area_m2
     h = cfg.hysteresis_m
     for _ in range(PLANT_SUBSTEPS):
         i += (i_cmd - i) * cfg.current_alpha
@@ -182,15 +187,8 @@ def _plant_substeps(
             xh = x - h
         elif x < xh - h:
             xh = x + h
-        p_static = static_pressure_pa(xh - cfg.x_dz_m, a_pa_per_m2, b_pa_per_m)
-        p += (p_static - p) * cfg.lag_alpha
-        force = (
-            cfg.force_per_amp_n_per_a * i
-            - cfg.damping_n_s_per_m * v
-            - cfg.spring_n_per_m * x
-            - cfg.area_m2 * p
-        )
-        v += force * inv_mass * PLANT_DT_S
+        p += (static_pressure_pa(xh - cfg.x_dz_m, a_pa_per_m2, b_pa_per_m) - p) * cfg.lag_alpha
+        v = keep_v * v + per_a * i - per_m * x - per_pa * p
         x += v * PLANT_DT_S
         if x < 0.0:
             x = 0.0
