@@ -52,7 +52,7 @@ from bbw.core.kernel_state import (
     S_PID,
     S_PLAN,
     S_PLAY_EST,
-    S_PLAY_M,
+    S_PLAY_H,
     S_PREF_PREV,
     S_RLS,
     S_SAT,
@@ -361,9 +361,9 @@ def _track_regressors(
     state: np.ndarray, cfg: KernelConfig, x_meas_m: float, lag_alpha: float
 ) -> float:
     """The estimator's regressors d, d^2 through the play (the model's, or its on-line
-    estimate ``S_PLAY_M``) and the hydraulic lag (``lag_alpha = 1 - exp(-dt_position /
+    estimate ``S_PLAY_H`` in full) and the hydraulic lag (``lag_alpha = 1 - exp(-dt_position /
     T_i)``); returns d, mm."""
-    h = state[S_PLAY_M]
+    h = state[S_PLAY_H]
     if x_meas_m > state[S_XH_MODEL] + h:
         state[S_XH_MODEL] = x_meas_m - h
     elif x_meas_m < state[S_XH_MODEL] - h:
