@@ -14,7 +14,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-__all__ = ["FIT_SUMS", "accumulate_fit", "best_candidate"]
+__all__ = ["FIT_SUMS", "accumulate_fit", "best_candidate", "candidate_residual"]
 
 #: Slots of one candidate's fit statistics.
 FIT_SUMS = 5
@@ -30,6 +30,13 @@ def accumulate_fit(
     block[m + 2] = forgetting * block[m + 2] + f2 * f2
     block[m + 3] = forgetting * block[m + 3] + f1 * p_bar
     block[m + 4] = forgetting * block[m + 4] + f2 * p_bar
+
+
+@njit(cache=True, inline="always")
+def candidate_residual(block: np.ndarray, m0: int, k: int) -> float:
+    """The residual of candidate ``k`` of the bank whose statistics start at
+    ``block[m0]``, up to the common sum of p^2 (:func:`_residual`)."""
+    return _residual(block, m0 + FIT_SUMS * k)
 
 
 @njit(cache=True, inline="always")

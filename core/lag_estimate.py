@@ -17,10 +17,12 @@ and the estimate, s (``LAG_S``).
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numba import njit
 
-from bbw.core.candidate_fit import FIT_SUMS, accumulate_fit, best_candidate
+from bbw.core.candidate_fit import FIT_SUMS, accumulate_fit, best_candidate, candidate_residual
 from bbw.core.rates import POSITION_DT_S
 
 __all__ = [
@@ -43,13 +45,19 @@ _LAG_FORGETTING = 0.998
 # Counted ticks before the estimate moves, and the fraction it moves per pressure tick.
 _LAG_MIN_WEIGHT = 20.0
 _LAG_RATE = 0.1
+# The estimate moves to another grid point's candidate only when its fit beats the one of
+# the grid point nearest the estimate by this many times the residual's variance per sample (a
+# likelihood-ratio test of about 2 sigma): a first contact on a slow ramp, whose few
+# transient ticks the pressure noise decides, leaves it where it is.
+_LAG_SIGNIFICANCE = 4.0
 
 # Layout of the block.
 LAG_F = 0  # 2 slots per candidate: d (mm), d^2 (mm^2) through its lag
 LAG_M = LAG_F + 2 * len(LAG_CANDIDATES_S)  # FIT_SUMS slots per candidate
 LAG_W = LAG_M + FIT_SUMS * len(LAG_CANDIDATES_S)  # weight of the statistics
+LAG_P2 = LAG_W + 1  # their sum of p^2, bar^2
 #: Slot of the estimate T_i (s) in the block.
-LAG_S = LAG_W + 1
+LAG_S = LAG_P2 + 1
 #: Length of the lag estimate's block of the kernel state.
 LAG_STATE_SIZE = LAG_S + 1
 
@@ -58,7 +66,7 @@ LAG_STATE_SIZE = LAG_S + 1
 def lag_new_event(lag: np.ndarray) -> None:
     """At the start of a braking event: each event's fit is its own (one map per fit;
     a knock-off changes it), the filtered regressors and the estimate carry on."""
-    lag[LAG_M : LAG_W + 1] = 0.0
+    lag[LAG_M : LAG_P2 + 1] = 0.0
 
 
 @njit(cache=True)
@@ -85,15 +93,25 @@ def lag_bank_step(
             _LAG_FORGETTING,
         )
     lag[LAG_W] = _LAG_FORGETTING * lag[LAG_W] + 1.0
+    lag[LAG_P2] = _LAG_FORGETTING * lag[LAG_P2] + p_meas_bar * p_meas_bar
 
 
 @njit(cache=True)
 def lag_estimate_step(lag: np.ndarray) -> None:
     """At 200 Hz: move the lag estimate towards the candidate that fits best (parabolic
-    interpolation of the residuals on the geometric grid)."""
+    interpolation of the residuals on the geometric grid), once it fits significantly
+    better than the grid point nearest the estimate (``_LAG_SIGNIFICANCE``)."""
     if lag[LAG_W] < _LAG_MIN_WEIGHT:
         return
-    best, shift = best_candidate(lag, LAG_M, len(LAG_CANDIDATES_S))
+    n = len(LAG_CANDIDATES_S)
+    best, shift = best_candidate(lag, LAG_M, n)
     ratio = LAG_CANDIDATES_S[1] / LAG_CANDIDATES_S[0]
+    nearest = round(math.log(lag[LAG_S] / LAG_CANDIDATES_S[0]) / math.log(ratio))
+    nearest = min(max(nearest, 0), n - 1)
+    r_best = candidate_residual(lag, LAG_M, best)
+    variance = max(lag[LAG_P2] + r_best, 0.0) / max(lag[LAG_W] - 2.0, 1.0)
+    if (best != nearest
+            and candidate_residual(lag, LAG_M, nearest) - r_best < _LAG_SIGNIFICANCE * variance):
+        return
     estimate = LAG_CANDIDATES_S[best] * ratio**shift
     lag[LAG_S] += (estimate - lag[LAG_S]) * _LAG_RATE
