@@ -14,10 +14,14 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-__all__ = ["FIT_SUMS", "accumulate_fit", "best_candidate", "candidate_residual"]
+__all__ = ["FIT_SUMS", "SIGNIFICANCE", "accumulate_fit", "best_candidate", "significantly_better"]
 
 #: Slots of one candidate's fit statistics.
 FIT_SUMS = 5
+#: How much less residual, in residual variances per sample, a candidate must leave than
+#: the one an estimate holds for the estimate to move to it (a likelihood-ratio test of
+#: about 2 sigma): few samples that the pressure noise decides leave it where it is.
+SIGNIFICANCE = 4.0
 
 
 @njit(cache=True, inline="always")
@@ -33,13 +37,6 @@ def accumulate_fit(
 
 
 @njit(cache=True, inline="always")
-def candidate_residual(block: np.ndarray, m0: int, k: int) -> float:
-    """The residual of candidate ``k`` of the bank whose statistics start at
-    ``block[m0]``, up to the common sum of p^2 (:func:`_residual`)."""
-    return _residual(block, m0 + FIT_SUMS * k)
-
-
-@njit(cache=True, inline="always")
 def _residual(block: np.ndarray, m: int) -> float:
     """The residual, up to the common sum of p^2, of the fit whose statistics start at
     ``block[m]``: ``-c^T M^-1 c`` with ``M = Phi^T Phi``, ``c = Phi^T p``."""
@@ -48,6 +45,20 @@ def _residual(block: np.ndarray, m: int) -> float:
     if det > 1e-9 * max(m00 * m11, 1e-300):
         return float(-(m11 * c0 * c0 - 2.0 * m01 * c0 * c1 + m00 * c1 * c1) / det)
     return float(-c0 * c0 / max(m00, 1e-12))  # d and d^2 not told apart yet: the slope alone
+
+
+@njit(cache=True, inline="always")
+def significantly_better(
+    block: np.ndarray, m0: int, best: int, held: int, p2_sum: float, weight: float
+) -> bool:
+    """Does candidate ``best`` fit significantly better (:data:`SIGNIFICANCE`) than
+    candidate ``held``? ``p2_sum`` is the statistics' sum of p^2 and ``weight`` their
+    number of samples (both forgotten as the statistics are)."""
+    if best == held:
+        return True
+    r_best = _residual(block, m0 + FIT_SUMS * best)
+    variance = max(p2_sum + r_best, 0.0) / max(weight - 2.0, 1.0)
+    return bool(_residual(block, m0 + FIT_SUMS * held) - r_best >= SIGNIFICANCE * variance)
 
 
 @njit(cache=True)

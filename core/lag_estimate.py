@@ -22,7 +22,7 @@ import math
 import numpy as np
 from numba import njit
 
-from bbw.core.candidate_fit import FIT_SUMS, accumulate_fit, best_candidate, candidate_residual
+from bbw.core.candidate_fit import FIT_SUMS, accumulate_fit, best_candidate, significantly_better
 from bbw.core.rates import POSITION_DT_S
 
 __all__ = [
@@ -45,11 +45,6 @@ _LAG_FORGETTING = 0.998
 # Counted ticks before the estimate moves, and the fraction it moves per pressure tick.
 _LAG_MIN_WEIGHT = 20.0
 _LAG_RATE = 0.1
-# The estimate moves to another grid point's candidate only when its fit beats the one of
-# the grid point nearest the estimate by this many times the residual's variance per sample (a
-# likelihood-ratio test of about 2 sigma): a first contact on a slow ramp, whose few
-# transient ticks the pressure noise decides, leaves it where it is.
-_LAG_SIGNIFICANCE = 4.0
 
 # Layout of the block.
 LAG_F = 0  # 2 slots per candidate: d (mm), d^2 (mm^2) through its lag
@@ -100,18 +95,18 @@ def lag_bank_step(
 def lag_estimate_step(lag: np.ndarray) -> None:
     """At 200 Hz: move the lag estimate towards the candidate that fits best (parabolic
     interpolation of the residuals on the geometric grid), once it fits significantly
-    better than the grid point nearest the estimate (``_LAG_SIGNIFICANCE``)."""
+    better than the grid point nearest the estimate
+    (:func:`bbw.core.candidate_fit.significantly_better`)."""
     if lag[LAG_W] < _LAG_MIN_WEIGHT:
         return
     n = len(LAG_CANDIDATES_S)
     best, shift = best_candidate(lag, LAG_M, n)
     ratio = LAG_CANDIDATES_S[1] / LAG_CANDIDATES_S[0]
-    nearest = round(math.log(lag[LAG_S] / LAG_CANDIDATES_S[0]) / math.log(ratio))
-    nearest = min(max(nearest, 0), n - 1)
-    r_best = candidate_residual(lag, LAG_M, best)
-    variance = max(lag[LAG_P2] + r_best, 0.0) / max(lag[LAG_W] - 2.0, 1.0)
-    if (best != nearest
-            and candidate_residual(lag, LAG_M, nearest) - r_best < _LAG_SIGNIFICANCE * variance):
+    # a first contact on a slow ramp, whose few transient ticks the pressure noise
+    # decides, leaves the estimate where it is
+    held = round(math.log(lag[LAG_S] / LAG_CANDIDATES_S[0]) / math.log(ratio))
+    held = min(max(held, 0), n - 1)
+    if not significantly_better(lag, LAG_M, best, held, lag[LAG_P2], lag[LAG_W]):
         return
     estimate = LAG_CANDIDATES_S[best] * ratio**shift
     lag[LAG_S] += (estimate - lag[LAG_S]) * _LAG_RATE
