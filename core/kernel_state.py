@@ -86,6 +86,7 @@ S_TARGET_DIR = _state.slot()  # direction of the target's last move: +1, -1 (0 b
 S_TARGET_EXT = _state.slot()  # extreme of the target since its last reversal, m
 S_PLAN_XH = _state.slot()  # map side of the plan through the play it crosses, m
 S_DAMP_EST = _state.slot(DAMPING_STATE_SIZE)  # on-line damping estimate (bbw.core.damping_estimate)
+S_OVERDRIVE = _state.slot()  # 1.0 while the lag overdrive of a request step runs (bbw.core.planner)
 #: Length of the state vector.
 STATE_SIZE = _state.size
 

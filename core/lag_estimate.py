@@ -11,8 +11,12 @@ The controller then uses it in place of the model's ``T_i*``.
 The estimate's state is a block of :data:`LAG_STATE_SIZE` slots of the kernel state
 (``S_LAG`` in :mod:`bbw.core.kernel_state`), laid out here: the filtered regressors
 (``LAG_F``, two per candidate), the statistics of each fit (``LAG_M``,
-:data:`bbw.core.candidate_fit.FIT_SUMS` per candidate), the weight seen (``LAG_W``)
-and the estimate, s (``LAG_S``).
+:data:`bbw.core.candidate_fit.FIT_SUMS` per candidate), the weight seen (``LAG_W``),
+the range of the estimates settled after the transients seen (``LAG_LO``, ``LAG_HI``,
+with ``LAG_W_SEEN`` and ``LAG_IDLE`` telling when one ends) and the estimate, s
+(``LAG_S``). A first-order lag reads the same in every transient; a play read as lag
+does not, so the range (:func:`lag_settled_spread_s`) tells how far the estimate can be
+trusted (the lag overdrive of :mod:`bbw.core.planner` uses it).
 """
 
 from __future__ import annotations
@@ -30,6 +34,7 @@ __all__ = [
     "lag_bank_step",
     "lag_estimate_step",
     "lag_new_event",
+    "lag_settled_spread_s",
 ]
 
 #: Hydraulic lags the on-line lag estimate compares (geometric, the range of the
@@ -43,13 +48,19 @@ _LAG_FORGETTING = 0.998
 # Counted ticks before the estimate moves, and the fraction it moves per pressure tick.
 _LAG_MIN_WEIGHT = 20.0
 _LAG_RATE = 0.1
+# Pressure ticks without a counted one after which the estimate counts as settled.
+_LAG_SETTLE_TICKS = 20.0
 
 # Layout of the block.
 LAG_F = 0  # 2 slots per candidate: d (mm), d^2 (mm^2) through its lag
 LAG_M = LAG_F + 2 * len(LAG_CANDIDATES_S)  # FIT_SUMS slots per candidate
 LAG_W = LAG_M + FIT_SUMS * len(LAG_CANDIDATES_S)  # weight of the statistics
+LAG_W_SEEN = LAG_W + 1  # that weight at the last pressure tick
+LAG_IDLE = LAG_W_SEEN + 1  # pressure ticks since the weight last grew
+LAG_LO = LAG_IDLE + 1  # lowest and highest settled estimate, s (0: none yet)
+LAG_HI = LAG_LO + 1
 #: Slot of the estimate T_i (s) in the block.
-LAG_S = LAG_W + 1
+LAG_S = LAG_HI + 1
 #: Length of the lag estimate's block of the kernel state.
 LAG_STATE_SIZE = LAG_S + 1
 
@@ -90,10 +101,33 @@ def lag_bank_step(
 @njit(cache=True)
 def lag_estimate_step(lag: np.ndarray) -> None:
     """At 200 Hz: move the lag estimate towards the candidate that fits best (parabolic
-    interpolation of the residuals on the geometric grid)."""
+    interpolation of the residuals on the geometric grid). When a transient starts after
+    :data:`_LAG_SETTLE_TICKS` without one, the estimate the last one settled at widens the
+    range of settled estimates (:func:`lag_settled_spread_s`)."""
+    if lag[LAG_W] > lag[LAG_W_SEEN]:
+        if lag[LAG_IDLE] >= _LAG_SETTLE_TICKS and lag[LAG_W] > _LAG_MIN_WEIGHT:
+            settled = lag[LAG_S]
+            first = lag[LAG_HI] == 0.0
+            lag[LAG_LO] = settled if first else min(lag[LAG_LO], settled)
+            lag[LAG_HI] = settled if first else max(lag[LAG_HI], settled)
+        lag[LAG_IDLE] = 0.0
+    else:
+        lag[LAG_IDLE] += 1.0
+    lag[LAG_W_SEEN] = lag[LAG_W]
     if lag[LAG_W] < _LAG_MIN_WEIGHT:
         return
     best, shift = best_candidate(lag, LAG_M, len(LAG_CANDIDATES_S))
     ratio = LAG_CANDIDATES_S[1] / LAG_CANDIDATES_S[0]
     estimate = LAG_CANDIDATES_S[best] * ratio**shift
     lag[LAG_S] += (estimate - lag[LAG_S]) * _LAG_RATE
+
+
+@njit(cache=True, inline="always")
+def lag_settled_spread_s(lag: np.ndarray) -> float:
+    """How far apart the estimates settled after the transients seen (the estimate now
+    among them), s; infinite before one has settled. A first-order lag reads the same
+    in every transient; a play read as lag does not (its crossing depends on the
+    transient's direction and speed)."""
+    if lag[LAG_HI] == 0.0:
+        return np.inf
+    return float(max(lag[LAG_HI], lag[LAG_S]) - min(lag[LAG_LO], lag[LAG_S]))

@@ -37,6 +37,7 @@ from bbw.core.kernel_state import (
     S_XTARGET,
     KernelConfig,
 )
+from bbw.core.planner import lag_overdrive_pa
 from bbw.core.pressure_map import invert_map_m
 from bbw.core.rates import PRESSURE_DT_S
 from bbw.core.strategies import STRATEGY_CASCADE, STRATEGY_DIRECT_PID, STRATEGY_HYBRID
@@ -90,6 +91,8 @@ def cascade_pressure_step(
         lead = min(max(lead, -cfg.lead_max_pa), cfg.lead_max_pa)
         state[S_LEAD] = lead
         u = p_ref_pa + corr + lead
+        u += lag_overdrive_pa(state, u, p_ref_pa - state[S_PREF_PREV], cfg.m_lag_s,
+                              cfg.m_x_dz_m, a_si, b_si)
     else:
         error = p_ref_pa - p_meas_pa
         frozen = state[S_SAT] > 0.0 or x_meas_m <= cfg.m_x_dz_m

@@ -29,13 +29,18 @@ from bbw.core.kernel_state import (
 )
 from bbw.core.lag_estimate import (
     LAG_CANDIDATES_S,
+    LAG_HI,
+    LAG_LO,
     LAG_S,
     LAG_STATE_SIZE,
+    LAG_W,
     lag_bank_step,
     lag_estimate_step,
     lag_new_event,
+    lag_settled_spread_s,
 )
 from bbw.core.params import Params
+from bbw.core.planner import OVERDRIVE_MAX_SPREAD_S
 from bbw.core.rates import POSITION_DT_S, POSITION_SUBSTEPS
 from bbw.core.simulation import kernel_config
 from bbw.core.supervisor import COMPARE_TRAVEL_MM
@@ -88,7 +93,44 @@ def test_no_statistics_while_not_in_use() -> None:
     # estimate stays where it started
     lag = _braking(0.010, b_model=B_BAR_PER_MM, a_model=A_BAR_PER_MM2, use=False)
     assert lag[LAG_S] == 0.005
-    assert np.all(lag[len(LAG_CANDIDATES_S) * 2 : LAG_S] == 0.0)
+    assert np.all(lag[len(LAG_CANDIDATES_S) * 2 : LAG_W + 1] == 0.0)
+    assert lag_settled_spread_s(lag) == np.inf
+
+
+def _held_braking(lag_s: float) -> np.ndarray:
+    """A lag block after two 0 -> 3 -> 1.5 mm applications (ramps of 20 ms, holds of
+    500 ms, released for 200 ms) on a plant of lag ``lag_s``; the estimator knows the
+    map."""
+    lag = np.zeros(LAG_STATE_SIZE)
+    lag[LAG_S] = 0.005
+    alpha = 1.0 - math.exp(-POSITION_DT_S / lag_s)
+    f1 = f2 = 0.0
+    tick = 0
+    for _ in range(2):
+        lag_new_event(lag)
+        for t_ms in range(1200):
+            d_mm = 3.0 * min(t_ms / 20.0, 1.0) if t_ms < 500 else 0.0
+            if 500 <= t_ms < 1000:
+                d_mm = 3.0 - 1.5 * min((t_ms - 500) / 20.0, 1.0)
+            f1 += (d_mm - f1) * alpha
+            f2 += (d_mm * d_mm - f2) * alpha
+            p_bar = B_BAR_PER_MM * f1 + A_BAR_PER_MM2 * f2
+            lag_bank_step(lag, d_mm, B_BAR_PER_MM, A_BAR_PER_MM2, p_bar, t_ms < 1000)
+            tick += 1
+            if tick % POSITION_SUBSTEPS == 0:
+                lag_estimate_step(lag)
+    return lag
+
+
+def test_a_lag_settles_alike_in_every_transient() -> None:
+    lag = _held_braking(0.008)
+    assert abs(lag[LAG_S] / 0.008 - 1.0) <= 0.05  # as above
+    # four transients, three settled (the last is the estimate now); the exact lag: only
+    # the interpolation between the candidates differs from one transient's data to the
+    # next (within 2 % of the lag each, above). A play read as lag in U's step runs:
+    # 1.9 ms median with 0.04-0.05 mm (tests/core/test_planner.py)
+    assert 0.0 < lag[LAG_HI] - lag[LAG_LO] <= lag_settled_spread_s(lag)
+    assert lag_settled_spread_s(lag) <= 0.04 * 0.008 < OVERDRIVE_MAX_SPREAD_S
 
 
 def _tuned() -> tuple[KernelConfig, np.ndarray]:
