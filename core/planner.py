@@ -29,13 +29,14 @@ import math
 import numpy as np
 from numba import njit
 
-from bbw.core.kernel_state import S_LAG, S_LAG_S, S_OVERDRIVE, S_PEXP, S_PLAN
+from bbw.core.kernel_state import S_LAG, S_LAG_S, S_OVERDRIVE, S_PEXP, S_PLAN, S_PLAY_M
 from bbw.core.lag_estimate import LAG_STATE_SIZE, lag_settled_spread_s
 from bbw.core.pressure_map import static_pressure_pa
 
 __all__ = [
     "OVERDRIVE_ARM_PA",
     "OVERDRIVE_MAX_LAG_S",
+    "OVERDRIVE_MAX_PLAY_M",
     "OVERDRIVE_MAX_SPREAD_S",
     "OVERDRIVE_MIN_LAG_S",
     "approach_velocity_m_per_s",
@@ -57,8 +58,13 @@ OVERDRIVE_MAX_SPREAD_S = 0.5e-3
 #: lag (U's #34: T_i 5.4 ms with 0.05 mm of play reads 7.4 ms in every transient, and
 #: overshot 5.2 % overdriven).
 OVERDRIVE_MIN_LAG_S = 7.5e-3
+#: ... and while the play the controller uses is at most this, m: the overdrive's
+#: return crosses the play, and a play wider than the one in use holds the pressure up
+#: (in the step runs the play estimate is not fitted and the one in use is the model's).
+OVERDRIVE_MAX_PLAY_M = 0.02e-3
 # g = _OVERDRIVE_GAIN (T_hat / T_i* - 1); the horizon H of the expected pressure; the bound.
-# Over U's step runs: gain 1 or a 3 bar bound put plants with play at 5-15 % overshoot.
+# Over U's step runs: gain 1 or a 3 bar bound put plants with play at 5-15 % overshoot,
+# 1.25 bar one at 4.7 %; 0.8 bar left U's corner T_i 10 ms, map x2 at 1.5.
 _OVERDRIVE_GAIN = 0.4
 _OVERDRIVE_HORIZON_S = 0.010
 _OVERDRIVE_MAX_PA = 1.0e5
@@ -139,7 +145,8 @@ def lag_overdrive_pa(
 
     After a rise of the request by more than :data:`OVERDRIVE_ARM_PA` in one tick, and
     while the lag estimate is trusted (from :data:`OVERDRIVE_MIN_LAG_S` to
-    :data:`OVERDRIVE_MAX_LAG_S`, settled estimates within :data:`OVERDRIVE_MAX_SPREAD_S`),
+    :data:`OVERDRIVE_MAX_LAG_S`, settled estimates within :data:`OVERDRIVE_MAX_SPREAD_S`,
+    the play in use at most :data:`OVERDRIVE_MAX_PLAY_M`),
     the target pressure ``u`` is raised by ``g (u - p_pred)``, ``g = G (T_hat / T_i* - 1)``
     (a lag inverse that brings the response towards the model's lag), bounded by
     ``_OVERDRIVE_MAX_PA``. ``p_pred`` is the model's expected pressure (``S_PEXP``) a
@@ -152,7 +159,8 @@ def lag_overdrive_pa(
     Parameters
     ----------
     state : ndarray
-        The kernel state (lag estimate, plan, expected pressure, the flag), updated.
+        The kernel state (lag estimate, play in use, plan, expected pressure, the
+        flag), updated.
     u_pa : float
         The pressure the plan targets before the overdrive, Pa.
     request_step_pa : float
@@ -173,6 +181,7 @@ def lag_overdrive_pa(
     lag_s: float = state[S_LAG_S]
     spread_s = lag_settled_spread_s(state[S_LAG : S_LAG + LAG_STATE_SIZE])
     trusted = OVERDRIVE_MIN_LAG_S <= lag_s <= OVERDRIVE_MAX_LAG_S
+    trusted = trusted and state[S_PLAY_M] <= OVERDRIVE_MAX_PLAY_M
     gain = _OVERDRIVE_GAIN * (lag_s / model_lag_s - 1.0)
     if not trusted or spread_s > OVERDRIVE_MAX_SPREAD_S or gain <= 0.0:
         return 0.0

@@ -6,11 +6,20 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from bbw.core.kernel_state import S_LAG, S_LAG_S, S_OVERDRIVE, S_PEXP, S_PLAN, STATE_SIZE
+from bbw.core.kernel_state import (
+    S_LAG,
+    S_LAG_S,
+    S_OVERDRIVE,
+    S_PEXP,
+    S_PLAN,
+    S_PLAY_M,
+    STATE_SIZE,
+)
 from bbw.core.lag_estimate import LAG_HI, LAG_LO
 from bbw.core.params import Params
 from bbw.core.planner import (
     OVERDRIVE_ARM_PA,
+    OVERDRIVE_MAX_PLAY_M,
     OVERDRIVE_MAX_SPREAD_S,
     OVERDRIVE_MIN_LAG_S,
     lag_overdrive_pa,
@@ -32,6 +41,7 @@ def _state(lag_s: float, spread_s: float, p_expected_pa: float) -> np.ndarray:
     state[S_LAG_S] = lag_s
     state[S_LAG + LAG_LO] = lag_s - spread_s
     state[S_LAG + LAG_HI] = lag_s
+    state[S_PLAY_M] = Params().controller.model.hysteresis_mm * 1e-3
     state[S_PEXP] = p_expected_pa
     state[S_PLAN] = X_DZ_M + invert_map_m(p_expected_pa, A_SI, B_SI)
     return state
@@ -78,6 +88,14 @@ def test_no_overdrive_without_a_step_or_a_trusted_lag(
     else:
         state[S_LAG + LAG_LO] = lag_s - spread_s
     assert _overdrive(state, request_step_pa) == 0.0
+
+
+def test_no_overdrive_through_a_play_wider_than_its_bound() -> None:
+    state = _state(0.010, 0.0, 5.0e5)
+    state[S_PLAY_M] = 1.01 * OVERDRIVE_MAX_PLAY_M
+    assert _overdrive(state, 5.0e5) == 0.0
+    state[S_PLAY_M] = OVERDRIVE_MAX_PLAY_M
+    assert _overdrive(state, 5.0e5) > 0.0
 
 
 def test_the_slow_lag_corner_of_u_rises_within_its_time_optimal_bound() -> None:
