@@ -9,6 +9,7 @@ so that the candidate equal to the plant's lag fits exactly.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import numpy as np
 import pytest
@@ -48,19 +49,22 @@ from bbw.core.supervisor import COMPARE_TRAVEL_MM
 B_BAR_PER_MM, A_BAR_PER_MM2 = 1.8, 0.9  # the plant's map in this test
 
 
-def _braking(lag_s: float, *, b_model: float, a_model: float, use: bool = True,
-             start_s: float = 0.005) -> np.ndarray:
-    """A lag block after three 0 -> 3 mm applications of 60 ms (released for 40 ms) on a
-    plant of lag ``lag_s``, the estimate starting at ``start_s`` and stepped at 200 Hz."""
+def _applications(lag_s: float, travel_mm: Callable[[int], float], events: int,
+                  event_ms: int, *, b_model: float = B_BAR_PER_MM,
+                  a_model: float = A_BAR_PER_MM2, use: bool = True,
+                  start_s: float = 0.005) -> np.ndarray:
+    """A lag block after ``events`` applications of ``event_ms`` each, the travel
+    ``travel_mm(t_ms)`` into each, on a plant of lag ``lag_s``, the estimate starting at
+    ``start_s`` and stepped at 200 Hz."""
     lag = np.zeros(LAG_STATE_SIZE)
     lag[LAG_S] = start_s
     alpha = 1.0 - math.exp(-POSITION_DT_S / lag_s)
     f1 = f2 = 0.0
     tick = 0
-    for _ in range(3):
+    for _ in range(events):
         lag_new_event(lag)
-        for t_ms in range(100):
-            d_mm = 3.0 * min(t_ms / 20.0, 1.0) if t_ms < 60 else 0.0
+        for t_ms in range(event_ms):
+            d_mm = travel_mm(t_ms)
             f1 += (d_mm - f1) * alpha
             f2 += (d_mm * d_mm - f2) * alpha
             p_bar = B_BAR_PER_MM * f1 + A_BAR_PER_MM2 * f2
@@ -69,6 +73,14 @@ def _braking(lag_s: float, *, b_model: float, a_model: float, use: bool = True,
             if tick % POSITION_SUBSTEPS == 0:
                 lag_estimate_step(lag)
     return lag
+
+
+def _braking(lag_s: float, *, b_model: float, a_model: float, use: bool = True) -> np.ndarray:
+    """Three 0 -> 3 mm applications of 60 ms (ramps of 20 ms, released for 40 ms)."""
+    return _applications(
+        lag_s, lambda t_ms: 3.0 * min(t_ms / 20.0, 1.0) if t_ms < 60 else 0.0, 3, 100,
+        b_model=b_model, a_model=a_model, use=use,
+    )
 
 
 @pytest.mark.parametrize("lag_s", [0.004, 0.005, 0.010])
@@ -97,35 +109,21 @@ def test_no_statistics_while_not_in_use() -> None:
     assert lag_settled_spread_s(lag) == np.inf
 
 
-def _held_braking(lag_s: float) -> np.ndarray:
-    """A lag block after two 0 -> 3 -> 1.5 mm applications (ramps of 20 ms, holds of
-    500 ms, released for 200 ms) on a plant of lag ``lag_s``; the estimator knows the
-    map."""
-    lag = np.zeros(LAG_STATE_SIZE)
-    lag[LAG_S] = 0.005
-    alpha = 1.0 - math.exp(-POSITION_DT_S / lag_s)
-    f1 = f2 = 0.0
-    tick = 0
-    for _ in range(2):
-        lag_new_event(lag)
-        for t_ms in range(1200):
-            d_mm = 3.0 * min(t_ms / 20.0, 1.0) if t_ms < 500 else 0.0
-            if 500 <= t_ms < 1000:
-                d_mm = 3.0 - 1.5 * min((t_ms - 500) / 20.0, 1.0)
-            f1 += (d_mm - f1) * alpha
-            f2 += (d_mm * d_mm - f2) * alpha
-            p_bar = B_BAR_PER_MM * f1 + A_BAR_PER_MM2 * f2
-            lag_bank_step(lag, d_mm, B_BAR_PER_MM, A_BAR_PER_MM2, p_bar, t_ms < 1000)
-            tick += 1
-            if tick % POSITION_SUBSTEPS == 0:
-                lag_estimate_step(lag)
-    return lag
+def _held_travel_mm(t_ms: int) -> float:
+    """0 -> 3 mm, held 500 ms, -> 1.5 mm, held 500 ms, released for 200 ms (ramps of
+    20 ms)."""
+    if t_ms < 500:
+        return 3.0 * min(t_ms / 20.0, 1.0)
+    if t_ms < 1000:
+        return 3.0 - 1.5 * min((t_ms - 500) / 20.0, 1.0)
+    return 0.0
 
 
 def test_a_lag_settles_alike_in_every_transient() -> None:
-    lag = _held_braking(0.008)
+    lag = _applications(0.008, _held_travel_mm, 2, 1200)
     assert abs(lag[LAG_S] / 0.008 - 1.0) <= 0.05  # as above
-    # four transients, three settled (the last is the estimate now); the exact lag: only
+    # settled before the fall and the release of each application (the rise starts
+    # each event's fit afresh), and the estimate now; the exact lag: only
     # the interpolation between the candidates differs from one transient's data to the
     # next (within 2 % of the lag each, above). A play read as lag in U's step runs:
     # 1.9 ms median with 0.04-0.05 mm (tests/core/test_planner.py)
