@@ -44,8 +44,8 @@ __all__ = [
     "plan_step",
 ]
 
-#: Rise of the request over one pressure tick that starts the lag overdrive, Pa: a step
-#: (the sweep's multisine and a lever's ramp move by less).
+#: Rise of the request over one pressure tick that starts the lag overdrive, Pa: a step,
+#: or a lever faster than 200 bar/s (the sweep's +-0.5 bar multisine moves by less).
 OVERDRIVE_ARM_PA = 1.0e5
 #: The overdrive trusts the lag estimate only up to this lag, s: U's slowest (10 ms) with
 #: margin; an estimate beyond it has been a play read as lag.
