@@ -64,13 +64,16 @@ import math
 import warnings
 from dataclasses import dataclass
 from functools import lru_cache
+from typing import TYPE_CHECKING
 
-import control
 import numpy as np
 
 from bbw.core.params import PlantParams
 from bbw.core.pressure_map import invert_map_m
 from bbw.core.rates import PRESSURE_DT_S
+
+if TYPE_CHECKING:  # python-control designs the direct PID only: other runs never import it
+    import control
 
 __all__ = [
     "DirectPid",
@@ -102,6 +105,8 @@ def pressure_plant(
     hydraulic lag ``1/(T_i s + 1)`` and the current loop ``w_i/(s + w_i)``; discretised
     with a zero-order hold at ``dt_s`` (None: continuous time).
     """
+    import control
+
     if not (working_point_bar > 0):
         raise ValueError(f"working_point_bar={working_point_bar} must be positive")
     _, slope = _working_slope_pa_per_m(model, working_point_bar)
@@ -178,6 +183,8 @@ def _pid_tf(kp: float, ki: float, kd: float, tf_s: float, dt_s: float) -> contro
     Backward-Euler integral ``I_k = I_{k-1} + k_i dt e_k`` and filtered derivative
     ``D_k = alpha D_{k-1} + k_d (e_k - e_{k-1}) / (T_F + dt)``, as in the kernel.
     """
+    import control
+
     z = control.tf([1.0, 0.0], [1.0], dt_s)
     alpha = tf_s / (tf_s + dt_s)
     return kp + ki * dt_s * z / (z - 1) + kd / (tf_s + dt_s) * (z - 1) / (z - alpha)
@@ -226,6 +233,8 @@ def design_direct_pid(
     ValueError
         When no stable loop of this family reaches ``bandwidth_hz``.
     """
+    import control
+
     if not (0 < bandwidth_hz < 0.5 / dt_s):
         raise ValueError(f"bandwidth_hz={bandwidth_hz} must lie in (0, {0.5 / dt_s:g}) Hz")
     plant_d = pressure_plant(model, working_point_bar, dt_s=dt_s)

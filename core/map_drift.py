@@ -12,7 +12,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.signal import lfilter
+
+from bbw.core.first_order_filter import first_order_filter
 
 __all__ = ["StintDrift", "dilated_map"]
 
@@ -105,8 +106,8 @@ class StintDrift:
             return np.empty(0), np.empty(0)
         decay = np.exp(-self.dt_s / self.cooling_time_s)
         heat = self.heat_per_bar_s_k * p * self.dt_s
-        # T[k] = T[k-1] * decay + heat[k], the state carried in lfilter's zi = decay * T[-1]
-        temperature, _ = lfilter([1.0], [1.0, -decay], heat, zi=[self.temperature_k * decay])
+        # T[k] = T[k-1] * decay + heat[k], from the block before's last temperature
+        temperature = first_order_filter(heat, decay, y0=self.temperature_k)
         total = np.cumsum(np.concatenate([[self.pressure_sum_bar], p]))[1:]
         self.temperature_k = float(temperature[-1])
         self.pressure_sum_bar = float(total[-1])

@@ -12,7 +12,6 @@ import math
 from dataclasses import asdict, dataclass
 
 import numpy as np
-from scipy import signal
 
 from bbw.core.telemetry import BrakingEvent, Telemetry
 
@@ -263,6 +262,8 @@ def frequency_response(
     opts: dict[str, float | int | str] = {"fs": fs_hz, "nperseg": nperseg}
     if periodic:
         opts.update(window="boxcar", noverlap=0)
+    from scipy import signal  # analysis only: a run's KPIs never load scipy.signal
+
     f, t_xx = signal.welch(u, **opts)
     _, t_yx = signal.csd(u, y, **opts)
     _, coh = signal.coherence(u, y, **opts)

@@ -22,18 +22,23 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from functools import lru_cache
+from typing import TYPE_CHECKING
 
-import control
 import numpy as np
 from numba import njit
 
 from bbw.core.params import PlantParams
+from bbw.core.zoh import zoh
+
+if TYPE_CHECKING:  # python-control is for the analysis only: a run never imports it
+    import control
 
 __all__ = [
     "POSITION_DT_S",
     "PositionController",
     "design_position_controller",
     "position_plant",
+    "position_plant_response",
     "position_step",
 ]
 
@@ -81,6 +86,8 @@ class PositionController:
 
     def continuous_tf(self) -> control.TransferFunction:
         """``C(s)`` as a python-control transfer function (A/m)."""
+        import control
+
         c = control.tf([self.ti_s, 1.0], [self.ti_s, 0.0]) * control.tf(
             [self.td_s, 1.0], [self.tf_s, 1.0]
         )
@@ -96,7 +103,25 @@ class PositionController:
 
     def discrete_tf(self) -> control.TransferFunction:
         """``C(z)``: Tustin discretisation of :meth:`continuous_tf`."""
+        import control
+
         return control.c2d(self.continuous_tf(), self.dt_s, method="tustin")
+
+    def discrete_response(self, z: complex) -> complex:
+        """``C(z)`` at a point ``z`` of the plane (A/m), ``z != -1``.
+
+        :meth:`continuous_tf` at Tustin's ``s = (2/dt)(z - 1)/(z + 1)``: exactly
+        :meth:`discrete_tf`, without python-control's state-space round trip (which
+        carries ~2e-10 relative error on this controller).
+        """
+        s = 2.0 / self.dt_s * (z - 1.0) / (z + 1.0)
+        c = self.kp_a_per_m * (1.0 + 1.0 / (self.ti_s * s)) * (1.0 + self.td_s * s) / (
+            1.0 + self.tf_s * s
+        )
+        if self.current_comp_hz > 0:
+            w = 2 * math.pi * self.current_comp_hz
+            c = c * (1.0 + s / w) / (1.0 + s / (self.current_comp_ratio * w))
+        return complex(c)
 
     def coefficients(self) -> np.ndarray:
         """Coefficients consumed by :func:`position_step`.
@@ -121,6 +146,13 @@ def _tustin_first_order(t_zero_s: float, t_pole_s: float, dt_s: float) -> tuple[
     return ((1.0 + t_zero_s * k) / den, (1.0 - t_zero_s * k) / den, (1.0 - t_pole_s * k) / den)
 
 
+def _stiffness_n_per_m(model: PlantParams, slope_bar_per_mm: float) -> float:
+    """Return spring plus hydraulic stiffness ``K_spring + A_mc p'(x)`` at a map slope, N/m."""
+    if not (slope_bar_per_mm >= 0):
+        raise ValueError(f"slope_bar_per_mm={slope_bar_per_mm} must be non-negative")
+    return model.spring_n_per_m + model.master_cylinder_area_m2 * slope_bar_per_mm * 1e8
+
+
 def position_plant(
     model: PlantParams, slope_bar_per_mm: float, *, dt_s: float | None = POSITION_DT_S
 ) -> control.TransferFunction:
@@ -135,15 +167,36 @@ def position_plant(
     dt_s : float or None
         Sample time of the zero-order-hold discretisation, s; None for continuous time.
     """
-    if not (slope_bar_per_mm >= 0):
-        raise ValueError(f"slope_bar_per_mm={slope_bar_per_mm} must be non-negative")
-    stiffness = model.spring_n_per_m + model.master_cylinder_area_m2 * slope_bar_per_mm * 1e8
+    import control
+
+    stiffness = _stiffness_n_per_m(model, slope_bar_per_mm)
     w_i = 2 * math.pi * model.current_bandwidth_hz
     g = control.tf(
         [model.force_per_amp_n_per_a],
         [model.equivalent_mass_kg, model.damping_n_s_per_m, stiffness],
     ) * control.tf([w_i], [1.0, w_i])
     return g if dt_s is None else control.c2d(g, dt_s, method="zoh")
+
+
+def position_plant_response(
+    model: PlantParams, slope_bar_per_mm: float, z: complex, *, dt_s: float = POSITION_DT_S
+) -> complex:
+    """:func:`position_plant`'s zero-order-hold ``G(z)`` at a point ``z`` (m/A).
+
+    The exact hold equivalent (:func:`bbw.core.zoh.zoh`) of the states (position,
+    velocity, current), ``G(z) = C (z I - A_d)^-1 B_d``, without a python-control
+    transfer function (whose polynomial round trip carries ~4e-10 relative error here).
+    """
+    mass_kg = model.equivalent_mass_kg
+    w_i = 2 * math.pi * model.current_bandwidth_hz
+    a_c = np.array([
+        [0.0, 1.0, 0.0],
+        [-_stiffness_n_per_m(model, slope_bar_per_mm) / mass_kg,
+         -model.damping_n_s_per_m / mass_kg, model.force_per_amp_n_per_a / mass_kg],
+        [0.0, 0.0, -w_i],
+    ])
+    a_d, b_d = zoh(a_c, np.array([[0.0], [0.0], [w_i]]), dt_s)
+    return complex(np.linalg.solve(z * np.eye(3) - a_d, b_d)[0, 0])
 
 
 @lru_cache(maxsize=64)
@@ -177,8 +230,8 @@ def design_position_controller(
         current_comp_ratio=_CURRENT_COMPENSATION_RATIO,
         dt_s=dt_s,
     )
-    loop = unit.discrete_tf() * position_plant(model, 0.0, dt_s=dt_s)
-    gain = abs(loop(np.exp(1j * w_c * dt_s)))
+    z_c = complex(np.exp(1j * w_c * dt_s))
+    gain = abs(unit.discrete_response(z_c) * position_plant_response(model, 0.0, z_c, dt_s=dt_s))
     return PositionController(
         kp_a_per_m=1.0 / gain,
         ti_s=unit.ti_s,

@@ -15,10 +15,7 @@ import dataclasses
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
-
-import pyarrow as pa
-import pyarrow.parquet as pq
+from typing import TYPE_CHECKING, Any
 
 from bbw.core.params import Params, flatten, with_overrides
 from bbw.core.telemetry import BrakingEvent
@@ -27,6 +24,9 @@ from bbw.sessions.batch_summary import RUN_KPIS
 from bbw.sessions.io.atomic import write_atomically
 from bbw.sessions.io.json_safe import json_safe
 
+if TYPE_CHECKING:  # pyarrow loads when a table is built or read, not on import
+    import pyarrow as pa
+
 __all__ = ["GRID_PREFIX", "KpiTable", "TableRun", "read_kpi_table", "run_of_outcome"]
 
 #: Prefix of the grid-point columns: ``grid.plant.x_dz_mm``.
@@ -34,26 +34,25 @@ GRID_PREFIX = "grid."
 #: Provenance of the lap, from its ``bbw.lap`` metadata (strings, null where unknown).
 PROVENANCE = ("track", "lap", "rider", "date")
 #: Event columns beyond the :class:`BrakingEvent` fields, taken when the events have them.
-_EXTRA_EVENT: tuple[tuple[str, pa.DataType], ...] = (
-    ("corner", pa.string()), ("distance_m", pa.float64()),
-)
+#: Column types are Arrow's type names (``pyarrow.type_for_alias``).
+_EXTRA_EVENT: tuple[tuple[str, str], ...] = (("corner", "string"), ("distance_m", "float64"))
 _EVENT_FIELDS = tuple(f.name for f in dataclasses.fields(BrakingEvent))
 _RUN_KPI_PREFIX = "run_"
 
 
-def _event_type(name: str) -> pa.DataType:
-    return pa.int32() if name == "event" else pa.float64()
+def _event_type(name: str) -> str:
+    return "int32" if name == "event" else "float64"
 
 
 #: The columns every table has, in order (the grid columns follow ``error``).
-_FIXED: tuple[tuple[str, pa.DataType], ...] = (
-    ("run", pa.int32()), ("source", pa.string()), ("file_name", pa.string()),
-    *((name, pa.string()) for name in PROVENANCE),
-    ("ok", pa.bool_()), ("error", pa.string()), ("salvaged", pa.bool_()),
-    ("telemetry", pa.string()),
-    *((f"{_RUN_KPI_PREFIX}{name}", pa.float64()) for name in RUN_KPIS),
+_FIXED: tuple[tuple[str, str], ...] = (
+    ("run", "int32"), ("source", "string"), ("file_name", "string"),
+    *((name, "string") for name in PROVENANCE),
+    ("ok", "bool"), ("error", "string"), ("salvaged", "bool"),
+    ("telemetry", "string"),
+    *((f"{_RUN_KPI_PREFIX}{name}", "float64") for name in RUN_KPIS),
 )
-_EVENTS: tuple[tuple[str, pa.DataType], ...] = (
+_EVENTS: tuple[tuple[str, str], ...] = (
     *((name, _event_type(name)) for name in _EVENT_FIELDS), *_EXTRA_EVENT,
 )
 
@@ -171,19 +170,25 @@ class KpiTable:
 
     def table(self) -> pa.Table:
         """The rows as an Arrow table (fixed columns, then the grid, then the event)."""
-        fixed = [pa.array(self._columns[n], type=t) for n, t in _FIXED]
+        import pyarrow as pa
+
+        fixed = [pa.array(self._columns[n], type=pa.type_for_alias(t)) for n, t in _FIXED]
         grid = [pa.array(values) for values in self._grid.values()]
-        events = [pa.array(self._columns[n], type=t) for n, t in _EVENTS]
+        events = [pa.array(self._columns[n], type=pa.type_for_alias(t)) for n, t in _EVENTS]
         names = [n for n, _ in _FIXED] + [GRID_PREFIX + n for n in self._grid] + [
             n for n, _ in _EVENTS]
         return pa.Table.from_arrays([*fixed, *grid, *events], names=names)
 
     def write(self, path: str | Path) -> None:
         """The table as a Parquet file (zstd), written atomically."""
+        import pyarrow.parquet as pq
+
         table = self.table()
         write_atomically(path, lambda tmp: pq.write_table(table, tmp, compression="zstd"))
 
 
 def read_kpi_table(path: str | Path) -> pa.Table:
     """A table :meth:`KpiTable.write` wrote."""
+    import pyarrow.parquet as pq
+
     return pq.read_table(path)

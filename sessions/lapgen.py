@@ -25,8 +25,8 @@ from dataclasses import dataclass, replace
 from typing import Any, NamedTuple
 
 import numpy as np
-from scipy.signal import lfilter
 
+from bbw.core.first_order_filter import first_order_filter
 from bbw.sessions.circuit import (
     BikeLimits,
     BrakingZone,
@@ -274,7 +274,7 @@ def generate_lap(
     n = len(t_s)
     p_ref_bar = np.zeros(n)
     beta = math.exp(-2.0 * math.pi * _NOISE_CUTOFF_HZ / rate_hz)
-    noise = lfilter([1.0 - beta], [1.0, -beta], rng.standard_normal(n))
+    noise = first_order_filter(rng.standard_normal(n), beta, gain=1.0 - beta)
     noise *= rider.noise_bar / math.sqrt((1.0 - beta) / (1.0 + beta))  # unit variance first
     events: list[LeverEvent] = []
     for plan in plans:

@@ -15,15 +15,17 @@ import dataclasses
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
-import control
 import numpy as np
-from scipy import optimize
 
 from bbw.core.analysis.identification import AsDict, IdentificationError, MapFit
 from bbw.core.analysis.stability import sampled_loop
 from bbw.core.params import ControllerParams, PlantParams
 from bbw.core.position_loop import design_position_controller, position_plant
+
+if TYPE_CHECKING:  # python-control and scipy load when a design is analysed, not on import
+    import control
 
 __all__ = [
     "DesignReport", "PositionMargins", "design_from_identification", "discrete_bandwidth_hz",
@@ -35,6 +37,8 @@ def discrete_bandwidth_hz(sys: control.LTI, *, drop_db: float = 3.0) -> float:
     """First frequency where a discrete SISO system's gain is ``drop_db`` below its DC
     gain, Hz (python-control 0.10.2's ``bandwidth`` evaluates discrete systems at
     ``z = j w`` instead of ``e^{j w dt}``, so it cannot be used for them)."""
+    from scipy import optimize
+
     dt = float(sys.dt)
     level = abs(complex(np.squeeze(sys(1.0)))) * 10 ** (-drop_db / 20)
 
@@ -118,6 +122,8 @@ def identified_plant(
 
 def _margin(loop: control.LTI) -> tuple[float, float, float, float]:
     """``(gm_db, pm_deg, w_pc, w_gc)`` from ``control.margin``, inf/nan kept."""
+    import control
+
     gm, pm, wg, wc = control.margin(loop)
     return (20 * math.log10(gm) if np.isfinite(gm) else float("inf")), float(pm), wg, wc
 
@@ -141,6 +147,8 @@ def design_from_identification(
     continuous loop is ``k_p / s``; the sampled figures run it at 200 Hz against the
     model's explicit position loop and hydraulic lag.
     """
+    import control
+
     if not working_points_mm:
         raise IdentificationError("no working points to evaluate")
     t_star = model.pressure_lag_s if ti_star_s is None else float(ti_star_s)

@@ -26,7 +26,6 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import optimize
 
 from bbw.core.errors import CoreError
 from bbw.core.metrics import FrequencyResponse, frequency_response
@@ -156,6 +155,8 @@ def fit_quasi_static_map(
     on the average curve. :class:`IdentificationError` for a record that is too short,
     not finite, not a ramp up and down, or too low.
     """
+    from scipy import optimize
+
     x, p = _finite_array("x_mm", x_mm), _finite_array("p_bar", p_bar)
     if len(x) != len(p):
         raise IdentificationError(f"x_mm has {len(x)} samples; p_bar has {len(p)}")
@@ -371,6 +372,8 @@ def fit_damping(
     between the current and position samples (the current moves within a 1 ms tick)
     would read as damping.
     """
+    from scipy import optimize
+
     lag = (model.pressure_lag_s if lag_s is None else float(lag_s)) if include_lag else 0.0
     if not (lag >= 0 and math.isfinite(lag)):
         raise IdentificationError(f"lag_s={lag_s} must be a finite lag >= 0")
@@ -437,6 +440,8 @@ def _first_order(
 def _fit_first_order(
     data: list[tuple[np.ndarray, np.ndarray]], theta0: np.ndarray
 ) -> np.ndarray:
+    from scipy import optimize
+
     def residual(theta: np.ndarray) -> np.ndarray:
         return np.concatenate([_log_misfit(m, g) for m, (_, g) in
                                zip(_first_order(data, theta), data, strict=True)])

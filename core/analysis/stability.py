@@ -32,17 +32,19 @@ import dataclasses
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import control
 import numpy as np
-from scipy import linalg, optimize
 
 from bbw.core.errors import CoreError
 from bbw.core.params import Params, PlantParams
 from bbw.core.position_loop import PositionController, design_position_controller
 from bbw.core.rates import POSITION_SUBSTEPS as _POSITION_TICKS
 from bbw.core.rates import PRESSURE_DT_S
+from bbw.core.zoh import zoh
+
+if TYPE_CHECKING:  # python-control and scipy load when a loop is analysed, not on import
+    import control
 
 __all__ = [
     "DEFAULT_SECTOR", "Certificate", "LoopFamily", "StabilityError",
@@ -117,16 +119,10 @@ def circle_distance(values: np.ndarray, lower: float, upper: float) -> np.ndarra
 
 def pressure_loop_tf(k3: float, *, kp_rad_per_s: float, lag_s: float) -> control.TransferFunction:
     """``L(s) = k_p (1 + T_i* s) / (s (1 + T_i s))`` of eq. (20), ``T_i* = k3 T_i``."""
+    import control
+
     s = control.tf("s")
     return kp_rad_per_s * (1 + k3 * lag_s * s) / (s * (1 + lag_s * s))
-
-
-def _zoh(a: np.ndarray, b: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
-    n, m = a.shape[0], b.shape[1]
-    block = np.zeros((n + m, n + m))
-    block[:n, :n], block[:n, n:] = a * dt, b * dt
-    e = linalg.expm(block)
-    return e[:n, :n], e[:n, n:]
 
 
 def inner_position_loop(
@@ -138,6 +134,8 @@ def inner_position_loop(
     force through the hydraulic lag) is held over each tick; the controller is
     :meth:`PositionController.discrete_tf`, what ``position_step`` computes unsaturated.
     """
+    import control
+
     if not (slope_bar_per_mm > 0):
         raise StabilityError(f"slope_bar_per_mm={slope_bar_per_mm} must be positive")
     w_i = 2 * math.pi * plant.current_bandwidth_hz
@@ -149,7 +147,7 @@ def inner_position_loop(
          -plant.damping_n_s_per_m / m, -plant.master_cylinder_area_m2 / m],
         [0.0, slope_bar_per_mm * 1e8 / lag, 0.0, -1.0 / lag],
     ])
-    ap, bp = _zoh(a_c, np.array([[w_i], [0.0], [0.0], [0.0]]), controller.dt_s)
+    ap, bp = zoh(a_c, np.array([[w_i], [0.0], [0.0], [0.0]]), controller.dt_s)
     cx, cp = np.array([[0.0, 1.0, 0.0, 0.0]]), np.array([[0.0, 0.0, 0.0, 1.0]])
     c_ss = control.tf2ss(controller.discrete_tf())
     ac, bc, cc, dc = (np.atleast_2d(np.asarray(v, float)) for v in (c_ss.A, c_ss.B, c_ss.C, c_ss.D))
@@ -206,6 +204,8 @@ def sampled_loop(
 ) -> control.StateSpace:
     """The pressure loop as it runs, ``L(z) = R(z) H(z)`` at 200 Hz (dimensionless), at
     the working point of map slope ``slope_bar_per_mm``, with the PI ``k_p, T_i*``."""
+    import control
+
     a, b, c = _series(_lifted_plant(plant, controller, slope_bar_per_mm, hold),
                       _pi(kp_rad_per_s, ti_star_s))
     return control.ss(a, b, c, np.zeros((1, 1)), PRESSURE_DT_S)
@@ -269,6 +269,8 @@ class LoopFamily:
     h_resp: list[np.ndarray] = dataclasses.field(default_factory=list)
 
     def _h(self, j: int, w: np.ndarray) -> np.ndarray:
+        from scipy import linalg
+
         a, b, c = self.mats[j]
         z = np.exp(1j * w * PRESSURE_DT_S)
         vals, vecs = linalg.eig(a)  # C (zI - A)^-1 B through the eigen-decomposition
@@ -302,6 +304,8 @@ class LoopFamily:
 
     def stable(self, j: int, k3: float, gain: float) -> bool:
         """The loop ``L`` closed with the static gain ``gain`` is stable."""
+        from scipy import linalg
+
         t_star = k3 * self.lag
         if self.mode == "continuous":  # s (1 + T s) + g k_p (1 + T* s)
             roots = np.roots([self.lag, 1 + gain * self.kp * t_star, gain * self.kp])
@@ -379,6 +383,8 @@ def certify_families(
 ) -> Certificate:
     """The circle criterion over ``families`` for ``k1, k2`` in ``sector`` and ``k3`` in
     ``k3_range`` (default ``sector``), ``n_k3`` grid points of it; ``hold`` is a label."""
+    from scipy import optimize
+
     lo, hi = sector
     k3_lo, k3_hi = k3_range or sector
     # the disc of (k1, k2) has the diameter [-k2, -k1]: those of a smaller mismatch lie

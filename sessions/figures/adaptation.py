@@ -3,13 +3,15 @@
 
 from __future__ import annotations
 
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from matplotlib.figure import Figure
 
 from bbw.sessions.figures.base import COLORS, FigureContext, event_slice, grid, inset, new_figure
 from bbw.sessions.scenarios import KNOCK_OFF_DILATION
+
+if TYPE_CHECKING:  # matplotlib loads when a figure is drawn, not on import
+    from matplotlib.figure import Figure
 
 __all__ = ["fig14", "fig15", "fig16"]
 

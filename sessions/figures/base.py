@@ -12,14 +12,16 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from matplotlib.figure import Figure
 
 from bbw.core.params import Params, with_overrides
 from bbw.core.simulation import PRESSURE_RATE_HZ
 from bbw.sessions.runner import SessionResult, run_scenario
+
+if TYPE_CHECKING:  # matplotlib loads when a figure is drawn, not on import
+    from matplotlib.figure import Figure
 
 __all__ = [
     "COLORS", "DPI", "DT_S", "SIZE", "FigureContext", "FigureOutput", "FigureSpec",
@@ -76,6 +78,8 @@ class FigureOutput:
 
 def new_figure(title: str, size: tuple[float, float] = SIZE) -> Figure:
     """An empty figure with its bold title."""
+    from matplotlib.figure import Figure
+
     fig = Figure(figsize=size, dpi=DPI, layout="constrained")
     fig.suptitle(title, fontsize=12, fontweight="bold")
     return fig

@@ -7,10 +7,9 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from matplotlib.figure import Figure
 
 import bbw.core.analysis.experiments as exps
 import bbw.core.analysis.identification as ident
@@ -29,6 +28,9 @@ from bbw.sessions.figures.base import (
     new_figure,
 )
 from bbw.sessions.runner import SessionResult, run_reference
+
+if TYPE_CHECKING:  # matplotlib loads when a figure is drawn, not on import
+    from matplotlib.figure import Figure
 
 __all__ = ["fig02", "fig04", "fig05", "fig06"]
 

@@ -5,12 +5,9 @@ response against the 15 Hz ideal, with the design of ``bbw tune``)."""
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import control
 import numpy as np
-from matplotlib.figure import Figure
-from scipy import signal
 
 import bbw.core.analysis.stability as stab
 from bbw.core.analysis.autotune import TuneTarget
@@ -29,6 +26,9 @@ from bbw.sessions.figures.base import (
 from bbw.sessions.runner import SessionResult
 from bbw.sessions.tuning import run_tune
 
+if TYPE_CHECKING:  # matplotlib loads when a figure is drawn, not on import
+    from matplotlib.figure import Figure
+
 __all__ = ["fig10", "fig11", "fig12", "fig13"]
 
 
@@ -42,6 +42,8 @@ def _circle(lower: float, upper: float) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _sampled_response(params: Params, slope: float, k3: float, w: np.ndarray) -> np.ndarray:
+    import control
+
     ctrl = design_position_controller(params.controller.model,
                                       crossover_hz=params.controller.position_crossover_hz)
     sys = stab.sampled_loop(params.plant, ctrl, slope_bar_per_mm=slope,
@@ -165,6 +167,8 @@ def fig12(ctx: FigureContext) -> tuple[Figure, dict[str, Any]]:
 
 def _first_order(u: np.ndarray, bandwidth_hz: float) -> np.ndarray:
     """``u`` through ``1 / (s / (2 pi f) + 1)``, held over each tick (exact at 200 Hz)."""
+    from scipy import signal
+
     alpha = 1 - math.exp(-2 * math.pi * bandwidth_hz * DT_S)
     return signal.lfilter([0.0, alpha], [1.0, alpha - 1.0], u)
 

@@ -1,0 +1,31 @@
+"""A run, and the command line that starts it, import no analysis library (issue 12).
+
+python-control (which loads scipy.signal and matplotlib), matplotlib, scipy.signal and
+pyarrow cost 1-2.5 s of a fresh process; a run needs none of them, so `bbw run` builds
+its whole parser and runs a scenario without loading them (they load where a stability
+certificate, an identification, a figure or a KPI table is made). Checked in a fresh
+interpreter, the only place where "not imported" means anything.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+ANALYSIS_LIBRARIES = ("control", "matplotlib", "scipy.signal", "scipy.optimize", "pyarrow")
+
+_PROBE = """
+import contextlib, io, json, sys
+from bbw.sessions.cli.main import main
+with contextlib.redirect_stdout(io.StringIO()):
+    status = main(["run", "step", "--json"])
+print(json.dumps({"status": status, "loaded": [m for m in %r if m in sys.modules]}))
+"""
+
+
+def test_a_run_loads_no_analysis_library() -> None:
+    out = subprocess.run([sys.executable, "-c", _PROBE % (ANALYSIS_LIBRARIES,)],
+                         capture_output=True, text=True, timeout=120, check=True)
+    probe = json.loads(out.stdout.strip().splitlines()[-1])
+    assert probe == {"status": 0, "loaded": []}, out.stderr[-2000:]
