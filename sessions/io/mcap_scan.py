@@ -253,12 +253,16 @@ class McapStream:
 
     def _by_channel(self, array: np.ndarray, rec: dict[str, np.ndarray]) -> list[MessageBatch]:
         ids = rec["channel"]
+        groups: list[tuple[int, slice | np.ndarray]]
+        if len(ids) and bool((ids == ids[0]).all()):  # most chunks hold one channel
+            groups = [(int(ids[0]), slice(None))]
+        else:
+            groups = [(c, ids == c) for c in np.unique(ids).tolist()]
         batches = []
-        for channel_id in np.unique(ids).tolist():
+        for channel_id, mine in groups:
             channel = self.channels.get(channel_id)
             if channel is None:
                 raise ChunkError(f"message on undeclared channel id {channel_id}")
-            mine = ids == channel_id
             batches.append(MessageBatch(channel, array, rec["log_time_ns"][mine],
                                         rec["start"][mine], rec["end"][mine]))
         self.messages_read += len(ids)
