@@ -19,6 +19,10 @@ worker), numba cache warm, every figure the mean over ``--laps`` files:
   replacing our reader or writer in the same pipeline.
 
 Targets (issue 12): >= 20 laps/s with telemetry MCAP, >= 40 laps/s KPIs only.
+
+``--zstd-levels`` instead times writing each generated lap's telemetry MCAP at zstd
+levels -1, 1 (ours), 2 and 3, with the files' sizes, each level's file read back by the
+``mcap`` package with CRC validation.
 """
 
 from __future__ import annotations
@@ -156,10 +160,52 @@ def measure(files: list[Path], out: Path) -> dict[str, float]:
     }
 
 
+def zstd_levels(files: list[Path], out: Path, levels: tuple[int, ...] = (-1, 1, 2, 3)
+                ) -> dict[int, dict[str, float]]:
+    """Writing each lap's telemetry MCAP at each zstd level: mean seconds and bytes per
+    file, each file checked by the ``mcap`` package's reader (CRCs validated)."""
+    import zstandard
+    from mcap.reader import make_reader
+
+    import bbw.sessions.io.mcap_writer as writer_module
+    from bbw.core.params import flatten
+    from bbw.core.simulation import PRESSURE_RATE_HZ
+    from bbw.sessions.io.lever import read_lever, resample
+    from bbw.sessions.io.telemetry_mcap import write_telemetry_mcap
+    from bbw.sessions.runner import run_reference
+
+    results = {p: run_reference(resample(read_lever(p), PRESSURE_RATE_HZ)[1], source=p.name)
+               for p in files}
+    chosen = writer_module._ZSTD
+    table: dict[int, dict[str, float]] = {}
+    try:
+        for level in levels:
+            writer_module._ZSTD = zstandard.ZstdCompressor(level=level)
+            sizes: list[int] = []
+
+            def write(path: Path, sizes: list[int] = sizes) -> None:
+                r = results[path]
+                write_telemetry_mcap(out, r.telemetry, r.events, scenario=r.scenario,
+                                     params=flatten(r.params), version="bench")
+                sizes.append(out.stat().st_size)
+
+            write_s = _mean_s(files, write)
+            with open(out, "rb") as stream:  # the last file read back, CRCs validated
+                messages = sum(1 for _ in make_reader(stream, validate_crcs=True)
+                               .iter_messages())
+            table[level] = {"write_s": write_s, "bytes": float(np.mean(sizes)),
+                            "messages_read_back": float(messages)}
+    finally:
+        writer_module._ZSTD = chosen
+    return table
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--laps", type=int, default=10, help="files of each kind")
     ap.add_argument("--json", action="store_true")
+    ap.add_argument("--zstd-levels", action="store_true",
+                    help="only: the telemetry MCAP's write time and size at zstd levels -1..3")
     args = ap.parse_args(argv)
     from bbw.sessions.io.lever import read_lever
 
@@ -167,6 +213,15 @@ def main(argv: list[str] | None = None) -> int:
                               "load_average": os.getloadavg()}
     with tempfile.TemporaryDirectory(prefix="bbw-bench-io-") as tmp:
         files = make_laps(Path(tmp), args.laps)
+        if args.zstd_levels:
+            levels = zstd_levels(files["generated"], Path(tmp) / "out.mcap")
+            print(f"telemetry MCAP of a generated {LAP_S:g} s lap by zstd level, mean of"
+                  f" {args.laps} (load average {report['load_average'][0]:.1f})")
+            for level, row in levels.items():
+                print(f"  level {level:>2}: write {1e3 * row['write_s']:6.1f} ms,"
+                      f" {row['bytes'] / 1e6:6.3f} MB, read back by the mcap package"
+                      f" (CRCs validated): {row['messages_read_back']:.0f} messages")
+            return 0
         for kind, paths in files.items():
             report[kind] = measure(paths, Path(tmp) / "out.mcap")
             report[kind]["messages"] = len(read_lever(paths[0]))

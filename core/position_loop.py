@@ -112,7 +112,7 @@ class PositionController:
 
         :meth:`continuous_tf` at Tustin's ``s = (2/dt)(z - 1)/(z + 1)``: exactly
         :meth:`discrete_tf`, without python-control's state-space round trip (which
-        carries ~2e-10 relative error on this controller).
+        carries 1e-11 to 2e-9 relative error on this controller, measured).
         """
         s = 2.0 / self.dt_s * (z - 1.0) / (z + 1.0)
         c = self.kp_a_per_m * (1.0 + 1.0 / (self.ti_s * s)) * (1.0 + self.td_s * s) / (
@@ -186,6 +186,17 @@ def position_plant_response(
     The exact hold equivalent (:func:`bbw.core.zoh.zoh`) of the states (position,
     velocity, current), ``G(z) = C (z I - A_d)^-1 B_d``, without a python-control
     transfer function (whose polynomial round trip carries ~4e-10 relative error here).
+
+    Parameters
+    ----------
+    model : PlantParams
+        Plant parameters.
+    slope_bar_per_mm : float
+        Local slope ``p'(x)`` of the map, bar/mm (0 in the dead zone).
+    z : complex
+        Where to evaluate, e.g. ``exp(j w dt)`` on the unit circle.
+    dt_s : float
+        Sample time of the hold, s.
     """
     mass_kg = model.equivalent_mass_kg
     w_i = 2 * math.pi * model.current_bandwidth_hz
@@ -206,8 +217,10 @@ def design_position_controller(
     """Design the position controller for a crossover at ``crossover_hz``.
 
     The corners sit at fixed ratios of the crossover; ``k_p`` puts the discretised
-    loop's gain at 1 at the crossover for the dead-zone working point (above 10 Hz the
-    working point changes the loop by less than 0.3 dB, Section III of the paper).
+    loop's gain (:meth:`PositionController.discrete_response` times
+    :func:`position_plant_response`, no python-control) at 1 at the crossover for the
+    dead-zone working point (above 10 Hz the working point changes the loop by less
+    than 0.3 dB, Section III of the paper).
 
     Parameters
     ----------
