@@ -11,6 +11,7 @@ written) and a running batch is stopped (its unfinished runs ``interrupted``).
 from __future__ import annotations
 
 import gc
+import importlib
 import logging
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager, suppress
@@ -65,6 +66,16 @@ def _freeze_heap() -> None:
     gc.freeze()
 
 
+def _import_lazy_libraries() -> None:
+    """Import now what a request's thread would otherwise import at the first request.
+
+    The library imports its heavy modules where they are used (a run loads no analysis
+    library, issue 12); of those, the service uses pyarrow's Parquet writer, for
+    ``GET /batches/{id}/kpis.parquet`` (:meth:`bbw.sessions.kpi_table.KpiTable.write`).
+    """
+    importlib.import_module("pyarrow.parquet")
+
+
 def _build_routes(app: FastAPI) -> None:
     """Build every route's request and response models now, not on its first request.
 
@@ -111,6 +122,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         monitor = LoopLagMonitor()
         try:
             await engine.start()
+            _import_lazy_libraries()
             _build_routes(app)
             _freeze_heap()
             monitor.start()
