@@ -1,10 +1,11 @@
 """A run, and the command line that starts it, import no analysis library (issue 12).
 
-python-control (which loads scipy.signal and matplotlib), matplotlib, scipy.signal and
-pyarrow cost 1-2.5 s of a fresh process; a run needs none of them, so `bbw run` builds
-its whole parser and runs a scenario without loading them (they load where a stability
-certificate, an identification, a figure or a KPI table is made). Checked in a fresh
-interpreter, the only place where "not imported" means anything.
+python-control (which loads scipy.signal and matplotlib), matplotlib, scipy.signal,
+scipy.optimize and pyarrow cost 1.3-2.3 s of a fresh process (measured: importing the
+command line took 1.7-2.7 s with them, 0.44-0.50 s without); a run needs none of them,
+so `bbw run` builds its whole parser and runs a scenario without loading them (they load
+where a stability certificate, an identification, a figure or a KPI table is made).
+Checked in a fresh interpreter, the only place where "not imported" means anything.
 """
 
 from __future__ import annotations
