@@ -8,14 +8,15 @@ from __future__ import annotations
 import sys
 
 from bbw.server.serve_cli import add_parser as add_serve_parser
-from bbw.sessions.cli.main import build_parser, run_command
+from bbw.sessions.cli.main import build_parser, requested_command, run_command
 
 __all__ = ["main"]
 
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``bbw``."""
-    return run_command(build_parser(extensions=(add_serve_parser,)), argv)
+    parser = build_parser(extensions=(add_serve_parser,), command=requested_command(argv))
+    return run_command(parser, argv)
 
 
 if __name__ == "__main__":

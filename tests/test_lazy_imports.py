@@ -1,4 +1,5 @@
-"""A run, and the command line that starts it, import no analysis library (issue 12).
+"""A run, and the command line that starts it, import no analysis library and no other
+command's modules (issue 12).
 
 python-control (which loads scipy.signal and matplotlib), matplotlib, scipy.signal,
 scipy.optimize and pyarrow cost 1.3-2.3 s of a fresh process (measured: importing the
@@ -15,6 +16,8 @@ import subprocess
 import sys
 
 ANALYSIS_LIBRARIES = ("control", "matplotlib", "scipy.signal", "scipy.optimize", "pyarrow")
+#: Modules of the other commands, which `bbw run` does not parse for (0.4 s with theirs).
+OTHER_COMMANDS = ("bbw.sessions.cli.analyze", "bbw.sessions.cli.replay", "bbw.sessions.batch")
 
 _PROBE = """
 import contextlib, io, json, sys
@@ -26,7 +29,7 @@ print(json.dumps({"status": status, "loaded": [m for m in %r if m in sys.modules
 
 
 def test_a_run_loads_no_analysis_library() -> None:
-    out = subprocess.run([sys.executable, "-c", _PROBE % (ANALYSIS_LIBRARIES,)],
+    out = subprocess.run([sys.executable, "-c", _PROBE % ((*ANALYSIS_LIBRARIES, *OTHER_COMMANDS),)],
                          capture_output=True, text=True, timeout=120, check=True)
     probe = json.loads(out.stdout.strip().splitlines()[-1])
     assert probe == {"status": 0, "loaded": []}, out.stderr[-2000:]

@@ -32,7 +32,7 @@ from bbw.sessions.scenarios import SCENARIOS, UnknownScenarioError
 from bbw.sessions.version import package_version
 
 __all__ = [
-    "build_parser", "kpi_table", "main", "run_command", "write_outputs",
+    "build_parser", "kpi_table", "main", "requested_command", "run_command", "write_outputs",
 ]
 
 def _fmt(value: Any) -> str:
@@ -163,11 +163,21 @@ def _cmd_laps_generate(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def requested_command(argv: list[str] | None = None) -> str | None:
+    """The first word of the command line (``sys.argv[1:]`` when ``argv`` is None)."""
+    words = sys.argv[1:] if argv is None else argv
+    return words[0] if words else None
+
+
 def build_parser(
-    extensions: tuple[Callable[[Any], Any], ...] = (),
+    extensions: tuple[Callable[[Any], Any], ...] = (), *, command: str | None = None,
 ) -> argparse.ArgumentParser:
     """The argument parser of ``bbw``; each of ``extensions`` is called with the
-    subparsers action to add commands of other packages (``server`` adds ``serve``)."""
+    subparsers action to add commands of other packages (``server`` adds ``serve``).
+
+    With ``command`` one of the commands defined here (``run``, ``laps``, ...), the
+    parser has only those: the modules of the others are not imported (0.4 s of a fresh
+    process, most of it their libraries')."""
     parser = argparse.ArgumentParser(
         prog="bbw", description="Adaptive cascade brake-by-wire controller: runs and replays."
     )
@@ -204,6 +214,8 @@ def build_parser(
     p.add_argument("--seed", type=int, default=0, help="random seed")
     p.add_argument("--out", type=Path, required=True, help="output directory")
     p.set_defaults(func=_cmd_laps_generate)
+    if command in sub.choices:
+        return parser
 
     from bbw.sessions.cli.analyze import add_parser as add_analyze_parser
     from bbw.sessions.cli.compare import add_parser as add_compare_parser
@@ -239,7 +251,7 @@ def run_command(parser: argparse.ArgumentParser, argv: list[str] | None = None) 
 
 def main(argv: list[str] | None = None) -> int:
     """The commands of this package (``bbw`` adds ``serve`` in :mod:`bbw.server.cli`)."""
-    return run_command(build_parser(), argv)
+    return run_command(build_parser(command=requested_command(argv)), argv)
 
 
 if __name__ == "__main__":
