@@ -14,15 +14,15 @@ What it measures
    adds a run with ``NUMBA_CACHE_DIR`` pointing to an empty temporary directory, which
    forces a real compile without touching ``core/__pycache__``.
 2. *Steady state*: ``simulate(params, inputs)`` of the ``lap`` scenario's reference
-   truncated or zero-padded to 60 s (12,000 pressure ticks), best of N, as x real time
-   on one core (BLAS pinned to one thread, see ``--blas-threads``); plus a breakdown of
-   the cost: Inputs, Simulation.__init__ (kernel_config with the PID design and
-   ``control.c2d``), the sensor-noise draws of a run with noise (none without), advance
-   alone (its arguments captured from a real ``Simulation.run``), advance on one tick
-   (dispatch), the plant substeps alone, and the lap advanced in 1 s chunks as is and
-   with subnormal state entries flushed to zero between chunks (the pressure decays
-   geometrically into subnormals between braking events, which makes those seconds ~10x
-   slower).
+   truncated or zero-padded to 60 s (12,000 pressure ticks), best of N, as x real time on
+   one core (BLAS pinned to one thread, see ``--blas-threads``); plus a breakdown of the
+   cost: Inputs, Simulation.__init__ (kernel_config with the PID design: the plant's
+   exact zero-order hold, ``bbw.core.zoh``), the sensor-noise draws of a run with noise
+   (none without), advance alone (its arguments captured from a real ``Simulation.run``),
+   advance on one tick (dispatch), the plant substeps alone, and the lap advanced in 1 s
+   chunks as is and with subnormal state entries flushed to zero between chunks (the
+   pressure decays geometrically into subnormals between braking events, which makes
+   those seconds ~10x slower).
 3. *Peer*: the same closed loop written with python-control: a discrete ``nlsys``
    plant (eq. (1) with the 100 Hz current loop, play, hydraulic lag and end stops,
    10 substeps of 0.1 ms per 1 ms update) and a discrete ``nlsys`` controller at 1 ms
@@ -714,7 +714,7 @@ def main(argv: list[str] | None = None) -> int:
         f"({ss['ns_per_plant_substep_advance']:.1f} ns/plant step)",
     )
     row("  Simulation.__init__ (kernel_config)", f"{1e3 * ss['simulation_init_s']:.3f} ms")
-    row("    kernel_config (incl. PID design, c2d)", f"{1e3 * ss['kernel_config_s']:.3f} ms")
+    row("    kernel_config (incl. PID design, ZOH)", f"{1e3 * ss['kernel_config_s']:.3f} ms")
     row("      design_position_controller", f"{1e3 * ss['design_position_controller_s']:.3f} ms")
     row("  Inputs(p_ref) validation", f"{1e3 * ss['inputs_init_s']:.3f} ms")
     row("  Telemetry(out)", f"{1e3 * ss['telemetry_init_s']:.4f} ms")
@@ -800,10 +800,11 @@ def main(argv: list[str] | None = None) -> int:
 def _pin_blas_threads(argv: list[str]) -> None:
     """Set the BLAS thread count before numpy/scipy are first imported.
 
-    ``kernel_config`` calls ``control.c2d`` (scipy LAPACK on 3x3 matrices) at every
-    ``Simulation``; with multi-threaded OpenBLAS on a loaded machine each of those tiny
-    calls can take ~7 ms instead of ~0.3 ms (the worker threads wait for a CPU), which
-    multiplies ``kernel_config`` by 6-8. The benchmark is defined on one core.
+    ``kernel_config`` takes the plant's zero-order hold (``scipy.linalg.expm`` on a small
+    matrix) at every ``Simulation``; with multi-threaded OpenBLAS on a loaded machine
+    each tiny LAPACK call could take ~7 ms instead of ~0.3 ms (the worker threads wait
+    for a CPU; measured when the design called ``control.c2d``, which multiplied
+    ``kernel_config`` by 6-8). The benchmark is defined on one core.
     """
     n = 1
     for k, arg in enumerate(argv):
