@@ -76,6 +76,22 @@ def _missed(points: Sequence[CampaignPoint], figure: TableFigure) -> int:
                if figure.applies(p.play_mm))
 
 
+def _panel(fig: Figure, ax: Axes, points: Sequence[CampaignPoint], figure: TableFigure,
+           x: tuple[np.ndarray, str], colour: tuple[np.ndarray, str, str, float],
+           ylabel: str, name: str) -> None:
+    """One panel: ``figure`` of every plant against ``x`` (values, label), coloured by
+    ``colour`` (values, label, colour map, top of its scale), the target dashed and the
+    misses counted in the title."""
+    values = np.array([p.value(figure.key) for p in points])
+    drawn = _scatter(ax, x[0], values, colour[0], colour[2], colour[3])
+    _target(ax, figure)
+    ax.set_xlabel(x[1])
+    ax.set_ylabel(ylabel)
+    ax.set_title(f"{name}: {_missed(points, figure)} of {len(points)} above "
+                 f"{figure.target:g}{' ' + figure.unit if figure.unit else ''}", fontsize=10)
+    fig.colorbar(drawn, ax=ax, label=colour[1])
+
+
 def campaign_figure(points: Sequence[CampaignPoint], title: str) -> Figure:
     """The four panels of the module docstring for ``points``, titled ``title``."""
     if not points:
@@ -88,23 +104,11 @@ def campaign_figure(points: Sequence[CampaignPoint], title: str) -> Figure:
     (ax_ratio, ax_rise), (ax_bw, ax_os) = fig.subplots(2, 2)
 
     ratio, rise = _table_figure("rise_ratio"), _table_figure("rise_5_10_ms")
-    sc_play = _scatter(ax_ratio, lag, np.array([p.value(ratio.key) for p in points]), play,
-                       "viridis", play_max)
-    _target(ax_ratio, ratio)
-    ax_ratio.set_xlabel("hydraulic lag T_i [ms]")
-    ax_ratio.set_ylabel("5→10 bar rise / time-optimal rise [-]")
-    ax_ratio.set_title(f"rise ratio: {_missed(points, ratio)} of {len(points)} above "
-                       f"{ratio.target:g}", fontsize=10)
-    fig.colorbar(sc_play, ax=ax_ratio, label="play [mm]")
-
-    sc_lag = _scatter(ax_rise, play, np.array([p.value(rise.key) for p in points]), lag,
-                      "plasma", lag_max)
-    _target(ax_rise, rise)
-    ax_rise.set_xlabel("play [mm]")
-    ax_rise.set_ylabel("5→10 bar rise, 10–90 % [ms]")
-    ax_rise.set_title(f"rise: {_missed(points, rise)} of {len(points)} above "
-                      f"{rise.target:g} ms", fontsize=10)
-    fig.colorbar(sc_lag, ax=ax_rise, label="T_i [ms]")
+    _panel(fig, ax_ratio, points, ratio, (lag, "hydraulic lag T_i [ms]"),
+           (play, "play [mm]", "viridis", play_max),
+           "5→10 bar rise / time-optimal rise [-]", "rise ratio")
+    _panel(fig, ax_rise, points, rise, (play, "play [mm]"),
+           (lag, "T_i [ms]", "plasma", lag_max), "5→10 bar rise, 10–90 % [ms]", "rise")
 
     tight, wide = _table_figure("bandwidth_hz", "tight"), _table_figure("bandwidth_hz", "wide")
     bandwidth = np.array([p.value(tight.key) for p in points])
