@@ -163,7 +163,8 @@ def measure(files: list[Path], out: Path) -> dict[str, float]:
 def zstd_levels(files: list[Path], out: Path, levels: tuple[int, ...] = (-1, 1, 2, 3)
                 ) -> dict[int, dict[str, float]]:
     """Writing each lap's telemetry MCAP at each zstd level: mean seconds and bytes per
-    file, each file checked by the ``mcap`` package's reader (CRCs validated)."""
+    file, the last file of each level read back by the ``mcap`` package's reader (CRCs
+    validated)."""
     import zstandard
     from mcap.reader import make_reader
 

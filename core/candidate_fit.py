@@ -18,9 +18,11 @@ __all__ = ["FIT_SUMS", "SIGNIFICANCE", "accumulate_fit", "best_candidate", "sign
 
 #: Slots of one candidate's fit statistics.
 FIT_SUMS = 5
-#: How much less residual, in residual variances per sample, a candidate must leave than
-#: the one an estimate holds for the estimate to move to it (a likelihood-ratio test of
-#: about 2 sigma): few samples that the pressure noise decides leave it where it is.
+#: How much less residual, in residual variances per counted tick, a candidate must leave
+#: than the one an estimate holds for the estimate to move to it (a likelihood-ratio test,
+#: 2 sigma were the ticks independent; the pressure noise is drawn once per 200 Hz tick
+#: and shared by its five 1 kHz ticks, so the test is looser than that): few samples that
+#: the pressure noise decides leave it where it is.
 SIGNIFICANCE = 4.0
 
 
@@ -52,8 +54,29 @@ def significantly_better(
     block: np.ndarray, m0: int, best: int, held: int, p2_sum: float, weight: float
 ) -> bool:
     """Does candidate ``best`` fit significantly better (:data:`SIGNIFICANCE`) than
-    candidate ``held``? ``p2_sum`` is the statistics' sum of p^2 and ``weight`` their
-    number of samples (both forgotten as the statistics are)."""
+    candidate ``held``?
+
+    Parameters
+    ----------
+    block : ndarray
+        The bank's slots; the fit statistics start at ``block[m0]``, :data:`FIT_SUMS`
+        per candidate.
+    m0 : int
+        Slot of the first candidate's statistics.
+    best, held : int
+        The candidate that fits best and the one the estimate holds (the grid point
+        nearest it).
+    p2_sum : float
+        The statistics' sum of p^2, bar^2 (forgotten as they are).
+    weight : float
+        Their number of counted ticks (forgotten as they are).
+
+    Returns
+    -------
+    bool
+        True when ``best`` is ``held`` or leaves at least :data:`SIGNIFICANCE` residual
+        variances per tick less residual.
+    """
     if best == held:
         return True
     r_best = _residual(block, m0 + FIT_SUMS * best)

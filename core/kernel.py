@@ -175,11 +175,11 @@ def _plant_substeps(
     p = state[S_P]
     xh = state[S_XH]
     # eq. (1) per step: v' = v + (K i - D v - S x - A p) dt / m, with dt / m folded in
-    k = PLANT_DT_S / cfg.mass_kg
-    keep_v = 1.0 - k * cfg.damping_n_s_per_m
-    per_a = k * cfg.force_per_amp_n_per_a
-    per_m = k * cfg.spring_n_per_m
-    per_pa = k * cfg.area_m2
+    dt_over_mass_s_per_kg = PLANT_DT_S / cfg.mass_kg
+    v_kept = 1.0 - dt_over_mass_s_per_kg * cfg.damping_n_s_per_m  # of v per step, 1
+    dv_per_a = dt_over_mass_s_per_kg * cfg.force_per_amp_n_per_a  # m/s per A
+    dv_per_x = dt_over_mass_s_per_kg * cfg.spring_n_per_m  # m/s per m of travel, 1/s
+    dv_per_pa = dt_over_mass_s_per_kg * cfg.area_m2  # m/s per Pa
     h = cfg.hysteresis_m
     for _ in range(PLANT_SUBSTEPS):
         i += (i_cmd - i) * cfg.current_alpha
@@ -188,7 +188,7 @@ def _plant_substeps(
         elif x < xh - h:
             xh = x + h
         p += (static_pressure_pa(xh - cfg.x_dz_m, a_pa_per_m2, b_pa_per_m) - p) * cfg.lag_alpha
-        v = keep_v * v + per_a * i - per_m * x - per_pa * p
+        v = v_kept * v + dv_per_a * i - dv_per_x * x - dv_per_pa * p
         x += v * PLANT_DT_S
         if x < 0.0:
             x = 0.0

@@ -138,9 +138,21 @@ def lag_estimate_step(lag: np.ndarray) -> None:
 @njit(cache=True, inline="always")
 def lag_settled_spread_s(lag: np.ndarray) -> float:
     """How far apart the estimates settled after the transients seen (the estimate now
-    among them), s; infinite before one has settled. A first-order lag reads the same
-    in every transient; a play read as lag does not (its crossing depends on the
-    transient's direction and speed)."""
+    among them). A first-order lag reads the same in every transient; a play read as lag
+    does not (its crossing depends on the transient's direction and speed). The range is
+    kept for the whole run: one transient that disagrees keeps the lag overdrive of
+    :mod:`bbw.core.planner` off from then on (the controller of before it).
+
+    Parameters
+    ----------
+    lag : ndarray
+        The lag estimate's block of the kernel state.
+
+    Returns
+    -------
+    float
+        The spread, s; infinite before a transient has settled.
+    """
     if lag[LAG_HI] == 0.0:
         return np.inf
     return float(max(lag[LAG_HI], lag[LAG_S]) - min(lag[LAG_LO], lag[LAG_S]))

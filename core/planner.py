@@ -149,8 +149,11 @@ def lag_overdrive_pa(
     the play in use at most :data:`OVERDRIVE_MAX_PLAY_M`),
     the target pressure ``u`` is raised by ``g (u - p_pred)``, ``g = G (T_hat / T_i* - 1)``
     (a lag inverse that brings the response towards the model's lag), bounded by
-    ``_OVERDRIVE_MAX_PA``. ``p_pred`` is the model's expected pressure (``S_PEXP``) a
-    horizon ``H`` ahead, ``p_exp + H / T_hat (p_static(x_plan) - p_exp)``, so that the
+    ``_OVERDRIVE_MAX_PA``. ``p_pred`` is the model's expected pressure (``S_PEXP``)
+    extrapolated linearly a horizon ``H`` ahead at its present rate towards the plan's
+    pressure, ``p_exp + H / T_hat (p_static(x_plan) - p_exp)`` (with ``H / T_hat`` of
+    0.95-1.33 it runs past the first-order value ``1 - exp(-H / T_hat)``: an early end
+    errs on the side of less overdrive), so that the
     overdrive is given back while the plan still has to come back to the target. It ends
     for the step once ``p_pred`` reaches ``u`` or the request falls. Called at 200 Hz
     only (no work at 1 kHz); the flag ``S_OVERDRIVE`` holds whether a step's overdrive

@@ -113,6 +113,16 @@ class PositionController:
         :meth:`continuous_tf` at Tustin's ``s = (2/dt)(z - 1)/(z + 1)``: exactly
         :meth:`discrete_tf`, without python-control's state-space round trip (which
         carries 1e-11 to 2e-9 relative error on this controller, measured).
+
+        Parameters
+        ----------
+        z : complex
+            Where to evaluate, e.g. ``exp(j w dt)`` on the unit circle.
+
+        Returns
+        -------
+        complex
+            The controller's response there, A/m.
         """
         s = 2.0 / self.dt_s * (z - 1.0) / (z + 1.0)
         c = self.kp_a_per_m * (1.0 + 1.0 / (self.ti_s * s)) * (1.0 + self.td_s * s) / (
@@ -197,6 +207,11 @@ def position_plant_response(
         Where to evaluate, e.g. ``exp(j w dt)`` on the unit circle.
     dt_s : float
         Sample time of the hold, s.
+
+    Returns
+    -------
+    complex
+        The plant's response there, m/A.
     """
     mass_kg = model.equivalent_mass_kg
     w_i = 2 * math.pi * model.current_bandwidth_hz

@@ -28,6 +28,7 @@ from bbw.core.kernel_state import (
     S_LAG_S,
     S_LEAD,
     S_MODE,
+    S_OVERDRIVE,
     S_PEXP,
     S_PLAY,
     S_PREF_PREV,
@@ -181,6 +182,7 @@ def position_on_map_step(
     state[S_CORR_INT] = 0.0
     state[S_CORR] = 0.0
     state[S_LEAD] = 0.0
+    state[S_OVERDRIVE] = 0.0
     state[S_PREF_PREV] = p_ref_pa
     return cfg.m_x_dz_m + invert_map_m(p_ref_pa, a_si, b_si)
 
@@ -195,6 +197,7 @@ def rest_step(state: np.ndarray, cfg: KernelConfig) -> None:
     state[S_XTARGET] = 0.0
     state[S_CORR_INT] = 0.0
     state[S_CORR] = 0.0
+    state[S_OVERDRIVE] = 0.0
     if cfg.strategy != STRATEGY_CASCADE:
         state[S_XTARGET] = cfg.rest_position_m
         state[S_MODE] = 0.0

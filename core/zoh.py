@@ -25,6 +25,13 @@ def zoh(a: np.ndarray, b: np.ndarray, dt_s: float) -> tuple[np.ndarray, np.ndarr
         Input matrix.
     dt_s : float
         Sample time, s.
+
+    Returns
+    -------
+    a_d : ndarray, shape (n, n)
+        The discrete state matrix.
+    b_d : ndarray, shape (n, m)
+        The discrete input matrix (the input held over each sample).
     """
     # loaded on first use, as numba's first compiled call loads it anyway
     from scipy.linalg import expm

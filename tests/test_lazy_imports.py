@@ -2,10 +2,11 @@
 command's modules (issue 12).
 
 python-control (which loads scipy.signal and matplotlib), matplotlib, scipy.signal,
-scipy.optimize and pyarrow cost 1.3-2.3 s of a fresh process (measured: importing the
-command line took 1.7-2.7 s with them, 0.44-0.50 s without); a run needs none of them,
-so `bbw run` builds its whole parser and runs a scenario without loading them (they load
-where a stability certificate, an identification, a figure or a KPI table is made).
+scipy.optimize and pyarrow cost 1.3-2.3 s of a fresh process (importing the command line
+took 1.7-1.9 s with them, 0.37 s without, at load 2-2.7); a run needs none of them, so
+`bbw run` builds only its own parser and runs a scenario without loading them (they load
+where a stability certificate, an identification, a figure, a KPI table or a frequency
+response is made: `bbw run sweep` loads scipy.signal for its KPIs).
 Checked in a fresh interpreter, the only place where "not imported" means anything.
 """
 

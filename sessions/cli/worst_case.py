@@ -162,7 +162,7 @@ def _write_plot(plan: WorstCasePlan, figures: dict[int, dict[str, float]],
     from bbw.sessions.figures.campaign import CampaignPoint, campaign_figure
 
     lag = plan.uset.range("pressure_lag_s")
-    points = [CampaignPoint(k, 1e3 * plan.plants[k].values.get(lag.name, lag.model),
+    points = [CampaignPoint(1e3 * plan.plants[k].values.get(lag.name, lag.model),
                             play_mm[k], figures[k]) for k in sorted(figures)]
     fig = campaign_figure(points, f"{len(points)} plants of {plan.uset.name} (seed "
                                   f"{plan.seed}): each point one plant, dashed the targets")
@@ -273,12 +273,12 @@ def cmd_worst_case(args: argparse.Namespace) -> int:
             print(f"bbw: error: cannot run the campaign: {exc}", file=sys.stderr)
             return common.EXIT_FAILED
         failures += saving
+    plot_error = None
     if plan.plot is not None:
         try:
             _write_plot(plan, figures, play, plan.plot)
-        except OSError as exc:
-            print(f"bbw: error: --plot {plan.plot}: cannot be written ({exc})", file=sys.stderr)
-            return common.EXIT_FAILED
+        except OSError as exc:  # the results are printed all the same
+            plot_error = f"bbw: error: --plot {plan.plot}: cannot be written ({exc})"
     doc = _document(plan, rows, wc.fault_plants(masks), wc.no_coherent_counts(figures, play),
                     failures, elapsed_s)
     for row, fig in zip(rows, doc["figures"], strict=True):
@@ -291,4 +291,7 @@ def cmd_worst_case(args: argparse.Namespace) -> int:
         print(table)
     else:
         print(_text(doc, table))
+    if plot_error is not None:
+        print(plot_error, file=sys.stderr)
+        return common.EXIT_FAILED
     return common.EXIT_OK if doc["targets_met"] else common.EXIT_FAILED

@@ -32,8 +32,6 @@ class CampaignPoint:
 
     Attributes
     ----------
-    plant : int
-        Its index in the campaign.
     lag_ms : float
         Its hydraulic lag T_i, ms.
     play_mm : float
@@ -43,7 +41,6 @@ class CampaignPoint:
         gave none).
     """
 
-    plant: int
     lag_ms: float
     play_mm: float
     figures: Mapping[str, float]
@@ -98,26 +95,26 @@ def campaign_figure(points: Sequence[CampaignPoint], title: str) -> Figure:
         raise ValueError("a campaign plot needs at least one plant")
     lag = np.array([p.lag_ms for p in points])
     play = np.array([p.play_mm for p in points])
-    lag_max = float(max(lag.max(), 1e-9))
-    play_max = float(max(play.max(), 1e-9))
+    lag_max_ms = float(max(lag.max(), 1e-9))
+    play_max_mm = float(max(play.max(), 1e-9))
     fig = new_figure(title, size=(11.0, 8.0))
     (ax_ratio, ax_rise), (ax_bw, ax_os) = fig.subplots(2, 2)
 
     ratio, rise = _table_figure("rise_ratio"), _table_figure("rise_5_10_ms")
     _panel(fig, ax_ratio, points, ratio, (lag, "hydraulic lag T_i [ms]"),
-           (play, "play [mm]", "viridis", play_max),
+           (play, "play [mm]", "viridis", play_max_mm),
            "5→10 bar rise / time-optimal rise [-]", "rise ratio")
     _panel(fig, ax_rise, points, rise, (play, "play [mm]"),
-           (lag, "T_i [ms]", "plasma", lag_max), "5→10 bar rise, 10–90 % [ms]", "rise")
+           (lag, "T_i [ms]", "plasma", lag_max_ms), "5→10 bar rise, 10–90 % [ms]", "rise")
 
     tight, wide = _table_figure("bandwidth_hz", "tight"), _table_figure("bandwidth_hz", "wide")
     bandwidth = np.array([p.value(tight.key) for p in points])
     coherent = np.isfinite(bandwidth)
-    sc = _scatter(ax_bw, play[coherent], bandwidth[coherent], lag[coherent], "plasma", lag_max)
+    sc = _scatter(ax_bw, play[coherent], bandwidth[coherent], lag[coherent], "plasma", lag_max_ms)
     ax_bw.scatter(play[~coherent], np.zeros(int((~coherent).sum())), marker="x", s=18,
                   color=COLORS["grey"], label="no coherent bandwidth")
     _target(ax_bw, tight, (0.0, TIGHT_PLAY_MM))
-    _target(ax_bw, wide, (TIGHT_PLAY_MM, play_max))
+    _target(ax_bw, wide, (TIGHT_PLAY_MM, play_max_mm))
     ax_bw.set_xlabel("play [mm]")
     ax_bw.set_ylabel("sweep bandwidth, coherence ≥ 0.8 [Hz]")
     ax_bw.set_title(f"sweep: {_missed(points, tight) + _missed(points, wide)} of "

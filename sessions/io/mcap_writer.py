@@ -54,8 +54,8 @@ _MESSAGE_HEADER = np.dtype(
 MESSAGE_HEADER_BYTES = _MESSAGE_HEADER.itemsize
 _INDEX_ENTRY = np.dtype([("log_time", "<u8"), ("offset", "<u8")])
 #: zstd level 1, the cheapest that keeps files small: on a 100 s lap's telemetry (7.9 MB of
-#: JSON rows) 11.6 ms and 1.31 MB, against 15.9 ms and 1.37 MB at level 2, 25.1 ms and
-#: 1.43 MB at 3 (the default); level -1 saves 2 ms for 32 % more bytes (issue 12)
+#: JSON rows) 11.6 ms and 1.32 MB, against 15.9 ms and 1.38 MB at level 2, 25.1 ms and
+#: 1.44 MB at 3 (the default); level -1 saves 2 ms for 32 % more bytes (issue 12)
 _ZSTD = zstandard.ZstdCompressor(level=1)
 
 

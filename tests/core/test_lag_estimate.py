@@ -127,7 +127,7 @@ def test_a_lag_settles_alike_in_every_transient() -> None:
     # the interpolation between the candidates differs from one transient's data to the
     # next (within 2 % of the lag each, above). A play read as lag in U's step runs:
     # 1.9 ms median with 0.04-0.05 mm (tests/core/test_planner.py)
-    assert 0.0 < lag[LAG_HI] - lag[LAG_LO] <= lag_settled_spread_s(lag)
+    assert lag[LAG_HI] - lag[LAG_LO] > 0.0
     assert lag_settled_spread_s(lag) <= 0.04 * 0.008 < OVERDRIVE_MAX_SPREAD_S
 
 

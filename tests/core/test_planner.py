@@ -25,6 +25,8 @@ from bbw.core.planner import (
     lag_overdrive_pa,
 )
 from bbw.core.pressure_map import invert_map_m
+from bbw.core.simulation import kernel_config
+from bbw.core.strategy_steps import position_on_map_step, rest_step
 from bbw.sessions.uncertainty import U, campaign_plants
 from bbw.sessions.worst_case import run_figures
 
@@ -68,11 +70,32 @@ def test_a_step_on_a_trusted_slow_lag_is_overdriven_within_its_bound() -> None:
     assert _overdrive(state, 0.0) == 0.0  # not before the next step
 
 
+def test_a_fall_of_the_request_ends_a_running_overdrive() -> None:
+    state = _state(0.010, 0.0, 5.0e5)
+    assert _overdrive(state, 5.0e5) > 0.0 and state[S_OVERDRIVE] == 1.0
+    assert _overdrive(state, -0.5e5) == 0.0
+    assert state[S_OVERDRIVE] == 0.0
+    assert _overdrive(state, 0.0) == 0.0  # and it stays off while the request holds
+
+
+def test_the_dead_zone_and_the_position_mode_clear_the_overdrive() -> None:
+    """The flag is cleared with the pressure loop's other memories: a release into the
+    dead zone or a drop to position control (hybrid, pressure fault) does not leave an
+    overdrive armed for the next pressure-loop tick."""
+    cfg, _ = kernel_config(Params())
+    for clear in (lambda st: rest_step(st, cfg),
+                  lambda st: position_on_map_step(st, cfg, 5.0e5, A_SI, B_SI)):
+        state = _state(0.010, 0.0, 5.0e5)
+        _overdrive(state, 5.0e5)
+        assert state[S_OVERDRIVE] == 1.0
+        clear(state)
+        assert state[S_OVERDRIVE] == 0.0
+
+
 @pytest.mark.parametrize(
     ("lag_s", "spread_s", "request_step_pa"),
     [
         (0.010, 0.0, 0.9 * OVERDRIVE_ARM_PA),  # a ramp or the sweep's multisine
-        (0.010, 0.0, -5.0e5),  # a fall
         (0.995 * OVERDRIVE_MIN_LAG_S, 0.0, 5.0e5),  # too close to a play read as lag
         (0.011, 0.0, 5.0e5),  # beyond U's lags: play read as lag
         (0.010, 1.01 * OVERDRIVE_MAX_SPREAD_S, 5.0e5),  # transients that disagree

@@ -8,11 +8,10 @@ import math
 import pytest
 
 from bbw.sessions.figures.campaign import CampaignPoint, campaign_figure
-from bbw.sessions.worst_case import FIGURES
 
 
-def _point(k: int, lag_ms: float, play_mm: float, **figures: float) -> CampaignPoint:
-    return CampaignPoint(k, lag_ms, play_mm, figures)
+def _point(lag_ms: float, play_mm: float, **figures: float) -> CampaignPoint:
+    return CampaignPoint(lag_ms, play_mm, figures)
 
 
 def test_the_panels_count_the_misses_against_the_tables_targets() -> None:
@@ -20,13 +19,12 @@ def test_the_panels_count_the_misses_against_the_tables_targets() -> None:
     one, the sweep by the narrow-play plant at 12 Hz (< 15 Hz) and the wide-play plant
     without a coherent band, not by the wide one at 12 Hz (>= 10 Hz); plant 0 overshoots
     3.5 % (> 3 %), the others have no overshoot figures (NaN meets no target)."""
-    assert {f.key for f in FIGURES} >= {"rise_ratio", "rise_5_10_ms", "bandwidth_hz"}
     points = [
-        _point(0, 5.0, 0.01, rise_ratio=1.2, rise_5_10_ms=21.0, bandwidth_hz=12.0,
+        _point(5.0, 0.01, rise_ratio=1.2, rise_5_10_ms=21.0, bandwidth_hz=12.0,
                overshoot_5_10_pct=3.5, first_contact_overshoot_pct=0.0,
                later_overshoot_pct=0.0),
-        _point(1, 9.0, 0.04, rise_ratio=1.9, rise_5_10_ms=41.0, bandwidth_hz=12.0),
-        _point(2, 3.0, 0.05, rise_ratio=1.3, rise_5_10_ms=20.0, bandwidth_hz=math.nan),
+        _point(9.0, 0.04, rise_ratio=1.9, rise_5_10_ms=41.0, bandwidth_hz=12.0),
+        _point(3.0, 0.05, rise_ratio=1.3, rise_5_10_ms=20.0, bandwidth_hz=math.nan),
     ]
     fig = campaign_figure(points, "three plants")
     titles = [ax.get_title() for ax in fig.axes if ax.get_title()]
