@@ -173,16 +173,23 @@ def hybrid_step(
     return position_on_map_step(state, cfg, p_ref_pa, a_si, b_si)
 
 
+@njit(cache=True, inline="always")
+def _rest_correction(state: np.ndarray) -> None:
+    """The pressure loop's correction at rest: its integrator, its output and a running
+    lag overdrive (:func:`bbw.core.planner.lag_overdrive_pa`) cleared."""
+    state[S_CORR_INT] = 0.0
+    state[S_CORR] = 0.0
+    state[S_OVERDRIVE] = 0.0
+
+
 @njit(cache=True)
 def position_on_map_step(
     state: np.ndarray, cfg: KernelConfig, p_ref_pa: float, a_si: float, b_si: float
 ) -> float:
     """Position control on the map estimate: the target where the map gives ``p_ref``,
     m; the pressure correction rests (hybrid's first phase, the pressure-fault mode)."""
-    state[S_CORR_INT] = 0.0
-    state[S_CORR] = 0.0
+    _rest_correction(state)
     state[S_LEAD] = 0.0
-    state[S_OVERDRIVE] = 0.0
     state[S_PREF_PREV] = p_ref_pa
     return cfg.m_x_dz_m + invert_map_m(p_ref_pa, a_si, b_si)
 
@@ -195,9 +202,7 @@ def rest_step(state: np.ndarray, cfg: KernelConfig) -> None:
     reservoir holes for no-retract, 0 for the others) with their own memories cleared.
     """
     state[S_XTARGET] = 0.0
-    state[S_CORR_INT] = 0.0
-    state[S_CORR] = 0.0
-    state[S_OVERDRIVE] = 0.0
+    _rest_correction(state)
     if cfg.strategy != STRATEGY_CASCADE:
         state[S_XTARGET] = cfg.rest_position_m
         state[S_MODE] = 0.0
