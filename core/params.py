@@ -233,7 +233,12 @@ class SupervisorParams:
         0.15, 0.0, 10.0, "1", "... plus this fraction of its inertial force ..."
     )
     force_constant_tolerance: float = _num(
-        0.12, 0.0, 10.0, "1", "... plus this fraction of the motor force (K_T +-10 %)"
+        0.12, 0.0, 10.0, "1", "... plus this fraction of the motor force (K_T +-10 %) ..."
+    )
+    # 3 RMS of the noise's share (1.2 bar at 2 µm) clears the run's many peaks with the
+    # fixed 2 bar beside it; more delays the detection of a drift (100 -> 105 ms at 4)
+    force_noise_sigmas: float = _num(
+        3.0, 0.0, 20.0, "1", "... plus this many RMS of the encoder noise's share of it"
     )
     position_jump_mm: float = _num(
         0.1, 0.005, 10.0, "mm", "a position innovation above this is an offset step"

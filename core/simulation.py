@@ -359,6 +359,7 @@ def supervisor_config(params: Params) -> SupervisorConfig:
         force_damping_tol=sup.damping_tolerance,
         force_mass_tol=sup.mass_tolerance,
         force_gain_tol=sup.force_constant_tolerance,
+        force_noise_sigmas=sup.force_noise_sigmas,
         x_min_m=-0.5e-3,
         x_max_m=(model.stroke_mm + 0.5) * 1e-3,
         x_jump_m=sup.position_jump_mm * 1e-3,

@@ -18,9 +18,13 @@ independent view of the same quantity:
   four signals through one low-pass filter so that the derivatives are clean), whose
   disagreement with the filtered reading beyond ``force_thr_pa + force_rel * p`` plus
   the model's uncertainty (``force_damping_tol`` of the damping force,
-  ``force_mass_tol`` of the inertial force and ``force_gain_tol`` of the motor force)
-  flags an offset or drift that no single
-  reading shows;
+  ``force_mass_tol`` of the inertial force, ``force_gain_tol`` of the motor force and
+  ``force_noise_sigmas`` RMS of the encoder noise's share, below) flags an offset or
+  drift that no single reading shows. The filter's acceleration passes the reading
+  through with gain ``w^2``, so an encoder noise of RMS ``s`` reaches the inferred
+  pressure as ``M w^2 s / A`` RMS (0.4 bar at 2 µm on the nominal model); ``s`` is read
+  from the second difference's mean square over 0.5 s (``SUP_XNOISE_SLOW``, ``6 s^2``
+  for white noise), which a hard stop's acceleration raises only for its tens of ms;
 * **position sensor** (1 kHz): a reading outside the stroke or not finite is rejected;
   the second difference of the readings is the piston's acceleration times dt^2,
   physically below ~4e-6 m at 10 A, so its running RMS above ``x_noise_m`` is noise and
@@ -169,6 +173,7 @@ class SupervisorConfig(NamedTuple):
     force_damping_tol: float
     force_mass_tol: float
     force_gain_tol: float
+    force_noise_sigmas: float
     x_min_m: float
     x_max_m: float
     x_jump_m: float
@@ -209,12 +214,17 @@ SUP_FTOL = SUP_XBAD + 1  # tolerance of the force balance for the model's uncert
 SUP_MAPSEEN = SUP_FTOL + 1  # 1.0 once a map change was seen in this braking event
 SUP_PRE_MAP = SUP_MAPSEEN + 1  # 2 slots: estimates b, a from before that change
 SUP_XFILT = SUP_PRE_MAP + 2  # low-passed position, what the position loop uses on noise, m
+SUP_XNOISE_SLOW = SUP_XFILT + 1  # SUP_XNOISE over _NOISE_MEMORY_TICKS, m^2
 #: Length of the supervisor state.
-SUP_STATE_SIZE = SUP_XFILT + 1
+SUP_STATE_SIZE = SUP_XNOISE_SLOW + 1
 #: Travel at which two maps are compared (which one is softer), mm.
 COMPARE_TRAVEL_MM = 2.0
 # Ticks of the last-good-estimates pipeline (a candidate is promoted after a calm window).
 _GOOD_WINDOW_TICKS = 10.0
+# Memory of the encoder-noise level the force balance budgets for, position ticks (0.5 s:
+# a noisy encoder stays noisy, while a hard stop's acceleration, which also raises the
+# second difference, lasts some tens of ms).
+_NOISE_MEMORY_TICKS = 500.0
 
 
 def initial_supervisor_state(
@@ -328,6 +338,7 @@ def check_position(sup: np.ndarray, scfg: SupervisorConfig, raw_m: float) -> flo
         _evidence(sup, FAULT_POSITION)
     a = scfg.x_noise_alpha
     sup[SUP_XNOISE] = (1.0 - a) * sup[SUP_XNOISE] + a * innovation * innovation
+    sup[SUP_XNOISE_SLOW] += (sup[SUP_XNOISE] - sup[SUP_XNOISE_SLOW]) / _NOISE_MEMORY_TICKS
     if sup[SUP_XNOISE] > scfg.x_noise_m * scfg.x_noise_m:
         _evidence(sup, FAULT_POSITION)
         if sup[SUP_XOFF] != sup[SUP_XOFF_CALM]:
@@ -365,6 +376,7 @@ def observe_force(
         scfg.force_damping_tol * damping_n_s_per_m * abs(sup[SUP_OBS + 1])
         + scfg.force_mass_tol * mass_kg * abs(acc_x)
         + scfg.force_gain_tol * abs(sup[SUP_OBS + 2])
+        + scfg.force_noise_sigmas * mass_kg * w * w * np.sqrt(sup[SUP_XNOISE_SLOW] / 6.0)
     ) / area_m2
     sup[SUP_PFORCE] = (
         sup[SUP_OBS + 2]

@@ -33,7 +33,10 @@ hold:
      would be as large as what the rider modulates on purpose.
 
 :func:`detected_faults` gives the faults the supervisor flagged during a run; they are
-reported beside the verdict, not part of it.
+reported beside the verdict, not part of it. :func:`map_change_detected` tells apart the
+one flag a healthy plant can rightly raise: a map change flagged while the plant's map
+really differs from the one it started the run with (the ``knock-off`` scenario's
+knocked-back pads), which is the supervisor doing its job, not a false alarm.
 """
 
 from __future__ import annotations
@@ -46,6 +49,7 @@ from typing import Any
 import numpy as np
 
 from bbw.core.simulation import PRESSURE_RATE_HZ
+from bbw.core.supervisor import FAULT_MAP
 from bbw.core.telemetry import COLUMNS, Telemetry
 
 __all__ = [
@@ -58,6 +62,7 @@ __all__ = [
     "classify",
     "detected_faults",
     "end_windows",
+    "map_change_detected",
     "oscillation_amplitude_bar",
 ]
 
@@ -205,3 +210,22 @@ def detected_faults(telemetry: Telemetry) -> int:
     flagged during the run (0 for none; non-finite entries are skipped)."""
     fault = telemetry["fault"]
     return int(np.bitwise_or.reduce(fault[np.isfinite(fault)].astype(np.int64), initial=0))
+
+
+def map_change_detected(telemetry: Telemetry, hold_s: float) -> bool:
+    """Was every map-change fault of the run flagged while the plant's map differed from
+    its first tick's, or within ``hold_s`` (``supervisor.hold_s``, how long a fault stays
+    active after its evidence) after it? Then the supervisor saw a real change of the
+    plant, and ``False`` when no map change was flagged or one was flagged on an unchanged
+    map (a false alarm). Real data carries no true map (NaN): nothing is excused there."""
+    fault = telemetry["fault"]
+    flagged = np.isfinite(fault) & ((np.nan_to_num(fault).astype(np.int64) & FAULT_MAP) != 0)
+    if not flagged.any():
+        return False
+    a, b = telemetry["a_true_bar_per_mm2"], telemetry["b_true_bar_per_mm"]
+    changed = (a != a[0]) | (b != b[0])  # NaN compares unequal: no excuse on real data
+    changed &= np.isfinite(a) & np.isfinite(b)
+    hold_ticks = int(math.ceil(hold_s * PRESSURE_RATE_HZ))
+    # a tick is excused if the map differed at it or at any of the hold_ticks before it
+    excused = np.convolve(changed.astype(np.int64), np.ones(hold_ticks + 1, dtype=np.int64))
+    return bool(np.all(excused[: len(changed)][flagged] > 0))

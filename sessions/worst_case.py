@@ -32,10 +32,10 @@ import numpy as np
 from bbw.core.analysis.time_optimal import time_optimal_step
 from bbw.core.metrics import ABOVE_BAND, NO_COHERENT_BANDWIDTH, step_metrics
 from bbw.core.params import Params
-from bbw.core.supervisor import fault_names
+from bbw.core.supervisor import FAULT_MAP, fault_names
 from bbw.core.telemetry import Telemetry
 from bbw.sessions.batch import LapJob, LapOutcome
-from bbw.sessions.boundedness import detected_faults
+from bbw.sessions.boundedness import detected_faults, map_change_detected
 from bbw.sessions.robustness import condensed_run
 from bbw.sessions.runner import run_scenario
 from bbw.sessions.scenarios import sweep_response
@@ -47,6 +47,7 @@ __all__ = [
     "WorstRow",
     "extract_figures",
     "fault_plants",
+    "map_change_plants",
     "knock_off_figures",
     "markdown_table",
     "merge_runs",
@@ -142,12 +143,19 @@ def run_figures(scenario: str, overrides: Mapping[str, Any] | None = None) -> di
 def worst_case_task(job: LapJob) -> LapOutcome:
     """:func:`bbw.sessions.batch.run_job` condensed in the worker: adds
     ``result_json["worst_case"] = {"figures": ..., "faults_detected": mask,
-    "play_mm": ...}`` and drops the telemetry. A failed run comes back as is."""
+    "map_change_detected": bool, "play_mm": ...}`` and drops the telemetry. A map change
+    flagged only while the plant's map really changed (the knock-off:
+    :func:`bbw.sessions.boundedness.map_change_detected`) is a detection, not a fault of a
+    healthy plant: it leaves the mask and sets ``map_change_detected``. A failed run
+    comes back as is."""
 
     def condense(tel: Telemetry, params: Params) -> dict[str, Any]:
+        faults = detected_faults(tel)
+        detected = map_change_detected(tel, params.supervisor.hold_s)
         return {
             "figures": extract_figures(str(job.scenario), tel, params),
-            "faults_detected": detected_faults(tel),
+            "faults_detected": faults & ~FAULT_MAP if detected else faults,
+            "map_change_detected": detected,
             "play_mm": params.plant.hysteresis_mm,
         }
 
@@ -336,6 +344,12 @@ def fault_plants(masks: Mapping[int, int]) -> dict[str, list[int]]:
         for name in fault_names(masks[index]):
             out.setdefault(name, []).append(index)
     return out
+
+
+def map_change_plants(records: Sequence[tuple[int, Mapping[str, Any]]]) -> list[int]:
+    """The plants on which the supervisor flagged a real change of the plant's map (a
+    knock-off detected), from ``(plant index, result_json["worst_case"])`` pairs."""
+    return sorted({index for index, doc in records if doc.get("map_change_detected")})
 
 
 def no_coherent_counts(figures: Mapping[int, Mapping[str, float]],

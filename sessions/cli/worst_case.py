@@ -193,8 +193,8 @@ def _save_worst(plan: WorstCasePlan, rows: list[wc.WorstRow]
 
 
 def _document(plan: WorstCasePlan, rows: list[wc.WorstRow], faults: dict[str, list[int]],
-              no_coherent: dict[str, int], failures: list[dict[str, Any]],
-              elapsed_s: float) -> dict[str, Any]:
+              map_changes: list[int], no_coherent: dict[str, int],
+              failures: list[dict[str, Any]], elapsed_s: float) -> dict[str, Any]:
     return {
         "set": plan.uset.name, "plants": len(plan.plants), "seed": plan.seed,
         "corners": sum(p.kind == "corner" for p in plan.plants),
@@ -210,6 +210,7 @@ def _document(plan: WorstCasePlan, rows: list[wc.WorstRow], faults: dict[str, li
                      "nominal": r.nominal, "best": r.best, "plants": r.plants,
                      "missed": r.missed, "met": r.met} for r in rows],
         "faults_reported_on_plants": faults,
+        "map_changes_detected_on_plants": map_changes,
         "no_coherent_bandwidth_plants": no_coherent,
         "targets_met": all(r.met for r in rows) and not failures,
         "failures": failures,
@@ -233,6 +234,10 @@ def _text(doc: dict[str, Any], table: str) -> str:
         "faults the supervisor reported: " + (", ".join(
             f"{k} on {len(v)} plants ({_first(v)})"
             for k, v in doc["faults_reported_on_plants"].items()) or "none"),
+        "real map changes it flagged (knock-offs detected): " + (
+            f"{len(doc['map_changes_detected_on_plants'])} plant(s) "
+            f"({_first(doc['map_changes_detected_on_plants'])})"
+            if doc["map_changes_detected_on_plants"] else "none"),
     ]
     lines += [f"failed: plant #{f['plant']} {f['scenario']}: {f['error']}"
               for f in doc["failures"]]
@@ -279,8 +284,8 @@ def cmd_worst_case(args: argparse.Namespace) -> int:
             _write_plot(plan, figures, play, plan.plot)
         except OSError as exc:  # the results are printed all the same
             plot_error = f"bbw: error: --plot {plan.plot}: cannot be written ({exc})"
-    doc = _document(plan, rows, wc.fault_plants(masks), wc.no_coherent_counts(figures, play),
-                    failures, elapsed_s)
+    doc = _document(plan, rows, wc.fault_plants(masks), wc.map_change_plants(records),
+                    wc.no_coherent_counts(figures, play), failures, elapsed_s)
     for row, fig in zip(rows, doc["figures"], strict=True):
         fig["session"] = sessions.get((row.plant, row.figure.scenario)) \
             if row.plant is not None else None

@@ -83,6 +83,26 @@ def test_no_false_alarm_on_healthy_plants(scenario: str, spread: dict) -> None:
     assert not tel["fault"].any(), fault_label(int(np.bitwise_or.reduce(tel["fault"].astype(int))))
 
 
+# U's plant #67 (seed 0): a 1.9 µm encoder on 0.044 mm of play. Its sweep drove the
+# force balance's residual to 4.5 bar against a 4.5 bar tolerance (a pressure-sensor
+# fault on a healthy plant) until the tolerance budgeted for the encoder's noise.
+NOISY_WIDE_PLAY = {
+    "plant.position_quantum_mm": 0.001, "plant.pressure_quantum_bar": 0.01,
+    "plant.pressure_lag_s": 0.00357, "plant.hysteresis_mm": 0.0438,
+    "plant.position_noise_mm": 0.00188, "plant.pressure_noise_bar": 0.0131,
+    "plant.a_bar_per_mm2": 1.017, "plant.b_bar_per_mm": 1.953,
+    "plant.damping_n_s_per_m": 1932.0, "plant.motor_inertia_kg_m2": 1.498e-05,
+    "plant.torque_constant_nm_per_a": 0.01810, "plant.current_limit_a": 9.92,
+}
+
+
+def test_no_false_alarm_from_a_noisy_encoder() -> None:
+    """The force balance's acceleration passes the encoder's noise through at w^2: its
+    tolerance carries that share, so a healthy noisy plant raises no pressure fault."""
+    tel = run_scenario("sweep", overrides=NOISY_WIDE_PLAY).telemetry
+    assert not tel["fault"].any(), fault_label(int(np.bitwise_or.reduce(tel["fault"].astype(int))))
+
+
 def test_a_fault_can_be_injected_into_any_scenario(capsys: pytest.CaptureFixture[str]) -> None:
     status = main(["run", "lap", "--json", "--set", "fault.kind=pressure-dropout",
                    "--set", "fault.start_s=10", "--set", "fault.duration_s=0.5"])

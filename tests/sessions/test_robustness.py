@@ -22,6 +22,7 @@ from mcap.reader import make_reader
 import bbw.sessions.boundedness as bnd
 import bbw.sessions.robustness as rob
 from bbw.core.params import Params, with_overrides
+from bbw.core.supervisor import FAULT_MAP, FAULT_PRESSURE
 from bbw.core.telemetry import COLUMN_INDEX, COLUMNS, Telemetry
 from bbw.sessions.cli.analyze import add_parser
 from bbw.sessions.cli.replay import ProgressBar
@@ -116,6 +117,28 @@ def test_a_slow_drift_at_the_end_of_a_hold_is_not_an_oscillation() -> None:
     hold = (tel["t_s"] >= 0.5) & (tel["t_s"] < 1.5)
     drift = 10.0 + np.linspace(0.0, 1.5, int(hold.sum()))  # 1.5 bar of slow creep
     assert bnd.classify(altered(tel, "p_true_bar", drift, hold), current_limit_a=LIMIT_A).bounded
+
+
+def test_a_map_change_flag_is_a_detection_only_while_the_plant_s_map_differs() -> None:
+    """The knock-off dilates the plant's map: a flag then, or within the fault's hold
+    after, is the change detected; a flag on an unchanged map is a false alarm."""
+    t = hold_and_rest()["t_s"]
+    a = np.where((t >= 0.6) & (t < 0.9), 1.4, 2.0)  # the map differs 0.6-0.9 s
+    tel = altered(altered(hold_and_rest(), "a_true_bar_per_mm2", a, t >= 0.0),
+                  "b_true_bar_per_mm", 2.0, t >= 0.0)
+    hold_s = 0.1
+    assert not bnd.map_change_detected(tel, hold_s)  # nothing flagged
+    flagged = (t >= 0.65) & (t < 0.95)  # during the change and 50 ms after
+    assert bnd.map_change_detected(altered(tel, "fault", float(FAULT_MAP), flagged), hold_s)
+    late = (t >= 0.65) & (t < 1.05)  # 150 ms after: longer than the hold
+    assert not bnd.map_change_detected(altered(tel, "fault", float(FAULT_MAP), late), hold_s)
+    # another fault during the change does not make a map change of it
+    other = altered(tel, "fault", float(FAULT_PRESSURE), flagged)
+    assert not bnd.map_change_detected(other, hold_s)
+    # real data has no true map: a flag there is never excused
+    unknown = altered(altered(tel, "a_true_bar_per_mm2", np.nan, t >= 0.0), "fault",
+                      float(FAULT_MAP), flagged)
+    assert not bnd.map_change_detected(unknown, hold_s)
 
 
 def test_non_finite_telemetry_is_unbounded() -> None:
