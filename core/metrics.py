@@ -13,10 +13,12 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from bbw.core.event_kpis import EVENT_KPI_COLUMNS, event_kpis
 from bbw.core.telemetry import BrakingEvent, Telemetry
 
 __all__ = [
     "ABOVE_BAND",
+    "MAX_DELAY_MS",
     "MIN_COHERENCE",
     "NO_COHERENT_BANDWIDTH",
     "CoherentBandwidth",
@@ -271,52 +273,45 @@ def frequency_response(
     return FrequencyResponse(f_hz=f[band], gain=t_yx[band] / t_xx[band], coherence=coh[band])
 
 
-def _delay_ms(p_ref: np.ndarray, p: np.ndarray, dt_s: float, max_ms: float = 100.0) -> float:
-    """Shift of ``p`` behind ``p_ref`` minimising the squared difference, ms
-    (parabolic refinement between samples)."""
-    n = len(p_ref)
-    max_lag = min(int(max_ms / 1e3 / dt_s), n - 2)
-    if max_lag < 1:
-        return float("nan")
-    cost = np.array([np.mean((p_ref[: n - k] - p[k:]) ** 2) for k in range(max_lag + 1)])
-    k = int(np.argmin(cost))
-    shift = float(k)
-    if 0 < k < max_lag:
-        c0, c1, c2 = cost[k - 1], cost[k], cost[k + 1]
-        curvature = c0 - 2 * c1 + c2
-        if curvature > 0:
-            shift += 0.5 * (c0 - c2) / curvature
-    return 1e3 * shift * dt_s
+#: Largest delay :func:`braking_events` searches, ms.
+MAX_DELAY_MS = 100.0
 
 
 def braking_events(telemetry: Telemetry) -> list[BrakingEvent]:
-    """KPIs of every braking event in a run (see :class:`bbw.core.telemetry.BrakingEvent`)."""
+    """KPIs of every braking event in a run (see :class:`bbw.core.telemetry.BrakingEvent`).
+
+    An event is every tick whose ``event`` column holds its index, in time order. Its
+    delay is the shift of ``p_bar`` behind ``p_ref_bar``, up to :data:`MAX_DELAY_MS`,
+    minimising their mean squared difference over the event (parabolic refinement
+    between ticks; NaN for an event of fewer than 3 ticks). The figures are computed in
+    one compiled pass (:func:`bbw.core.event_kpis.event_kpis`), identical to the NumPy
+    definition.
+    """
     t = telemetry["t_s"]
     if len(t) < 2:
         return []
     dt = float(t[1] - t[0])
-    event = telemetry.event_index
-    p_ref = telemetry["p_ref_bar"]
-    p = telemetry["p_bar"]
-    out = []
-    for idx in np.unique(event[event >= 0]):
-        k = np.flatnonzero(event == idx)
-        ref, meas, tt = p_ref[k], p[k], t[k]
-        peak = float(ref.max())
-        crossing = crossing_time_s(tt, meas, DEAD_ZONE_CROSSED_BAR) - tt[0]
-        out.append(
-            BrakingEvent(
-                event=int(idx),
-                t_start_s=float(tt[0]),
-                t_end_s=float(tt[-1] + dt),
-                peak_p_ref_bar=peak,
-                mse_bar2=float(np.mean((ref - meas) ** 2)),
-                dead_zone_crossing_ms=1e3 * float(crossing),
-                overshoot_pct=max(0.0, 100 * float(meas.max() - peak) / peak) if peak > 0 else 0.0,
-                delay_ms=_delay_ms(ref, meas, dt),
-            )
-        )
-    return out
+    event = telemetry["event"]
+    ticks = np.flatnonzero(event >= 0)
+    if len(ticks) == 0:
+        return []
+    index = event[ticks].astype(np.int64)
+    order = np.argsort(index, kind="stable")  # each event's ticks, in time order
+    ticks, index = ticks[order], index[order]
+    bounds = np.concatenate([[0], np.flatnonzero(np.diff(index)) + 1, [len(ticks)]])
+    kpis = event_kpis(
+        np.ascontiguousarray(t[ticks]), np.ascontiguousarray(telemetry["p_ref_bar"][ticks]),
+        np.ascontiguousarray(telemetry["p_bar"][ticks]), bounds, dt, DEAD_ZONE_CROSSED_BAR,
+        int(MAX_DELAY_MS / 1e3 / dt),
+    )
+    t_start_s = t[ticks[bounds[:-1]]]
+    t_end_s = t[ticks[bounds[1:] - 1]] + dt
+    return [
+        BrakingEvent(event=idx, t_start_s=t0, t_end_s=t1,
+                     **dict(zip(EVENT_KPI_COLUMNS, row, strict=True)))
+        for idx, t0, t1, row in zip(index[bounds[:-1]].tolist(), t_start_s.tolist(),
+                                    t_end_s.tolist(), kpis.tolist(), strict=True)
+    ]
 
 
 def estimation_error_pct(telemetry: Telemetry) -> dict[str, np.ndarray]:
