@@ -40,6 +40,7 @@ from bbw.sessions.errors import SessionsError
 __all__ = [
     "HARD_PEAK_NOMINAL_BAR",
     "LapGenError",
+    "LapLever",
     "LapTrace",
     "LeverEvent",
     "Rider",
@@ -47,6 +48,7 @@ __all__ = [
     "generate_stint",
     "get_rider",
     "iter_stint",
+    "iter_stint_levers",
     "lap_sample_times_s",
     "profile_at",
     "riders",
@@ -256,15 +258,43 @@ def generate_lap(
     """
     if isinstance(track, str):
         track = load_track(track)
-    if not (rate_hz >= 50.0 and math.isfinite(rate_hz)):
-        raise LapGenError(f"rate_hz={rate_hz!r} must be a finite number >= 50")
     if not (isinstance(lap_index, int) and lap_index >= 0):
         raise LapGenError(f"lap_index={lap_index!r} must be a non-negative integer")
     if not isinstance(rng, np.random.Generator):
         raise TypeError(f"rng={rng!r} must be a numpy.random.Generator")
+    profile, bar_per_mps2 = _lap_setup(track, rate_hz, limits)
+    lever = _lever(profile, rider, rng, rate_hz, bar_per_mps2)
+    distance_m, speed_m_per_s = profile_at(profile, lever.t_s, lever.lap_time_s)
+    return LapTrace(
+        lever.t_s, lever.p_ref_bar, lever.braking_events, lever.lap_time_s, track.name,
+        lap_index, rider.name, distance_m, speed_m_per_s,
+    )
+
+
+class LapLever(NamedTuple):
+    """The lever of one lap: the :class:`LapTrace` without its distance and speed (what
+    a simulated run of the lap needs); the same values as :func:`generate_lap`'s."""
+
+    t_s: np.ndarray
+    p_ref_bar: np.ndarray
+    braking_events: list[LeverEvent]
+    lap_time_s: float
+
+
+def _lap_setup(
+    track: Track, rate_hz: float, limits: BikeLimits | None
+) -> tuple[SpeedProfile, float]:
+    """The speed profile of the laps and the lever's bar per m/s^2 of deceleration;
+    :class:`LapGenError` for a bad ``rate_hz``."""
+    if not (rate_hz >= 50.0 and math.isfinite(rate_hz)):
+        raise LapGenError(f"rate_hz={rate_hz!r} must be a finite number >= 50")
     limits = limits or BikeLimits()
-    profile = speed_profile(track, limits)
-    bar_per_mps2 = HARD_PEAK_NOMINAL_BAR / limits.brake_decel_mps2
+    return speed_profile(track, limits), HARD_PEAK_NOMINAL_BAR / limits.brake_decel_mps2
+
+
+def _lever(profile: SpeedProfile, rider: Rider, rng: np.random.Generator, rate_hz: float,
+           bar_per_mps2: float) -> LapLever:
+    """One lap's lever drawn from ``rng`` (the draws of :func:`generate_lap`, in order)."""
     scale = _lap_time_scale(rider, rng)
     lap_time_s = profile.lap_time_s * scale
     plans = [_plan(zone, scale, rider, rng, bar_per_mps2) for zone in profile.zones]
@@ -272,10 +302,10 @@ def generate_lap(
 
     t_s = lap_sample_times_s(lap_time_s, rate_hz)
     n = len(t_s)
-    p_ref_bar = np.zeros(n)
     beta = math.exp(-2.0 * math.pi * _NOISE_CUTOFF_HZ / rate_hz)
     noise = first_order_filter(rng.standard_normal(n), beta, gain=1.0 - beta)
     noise *= rider.noise_bar / math.sqrt((1.0 - beta) / (1.0 + beta))  # unit variance first
+    p_ref_bar = np.zeros(n)
     events: list[LeverEvent] = []
     for plan in plans:
         i0, i1 = np.searchsorted(t_s, [plan.t_start_s, plan.t_end_s], side="right")
@@ -284,11 +314,7 @@ def generate_lap(
         p_ref_bar[i0:i1] = np.maximum(clean + fade * noise[i0:i1], 0.0)
         peak_bar = float(p_ref_bar[i0:i1].max()) if i1 > i0 else 0.0
         events.append(LeverEvent(plan.t_start_s, plan.t_end_s, plan.kind, peak_bar))
-    distance_m, speed_m_per_s = profile_at(profile, t_s, lap_time_s)
-    return LapTrace(
-        t_s, p_ref_bar, events, float(lap_time_s), track.name, lap_index, rider.name,
-        distance_m, speed_m_per_s,
-    )
+    return LapLever(t_s, p_ref_bar, events, float(lap_time_s))
 
 
 def _lap_time_scale(rider: Rider, rng: np.random.Generator) -> float:
@@ -373,6 +399,25 @@ def iter_stint(
     return (generate_lap(track, lap_index=k, rng=g, **options) for k, g in enumerate(rngs))
 
 
+def iter_stint_levers(
+    track: Track | str,
+    *,
+    laps: int,
+    rider: Rider,
+    seed: int,
+    rate_hz: float = 500.0,
+    limits: BikeLimits | None = None,
+) -> Iterator[LapLever]:
+    """The levers of the laps of :func:`iter_stint` (the same values), without their
+    distance and speed: what a simulated stint needs, at about four fifths of the cost.
+    The arguments are checked at the call."""
+    rngs = _stint_rngs(laps, seed)
+    if isinstance(track, str):
+        track = load_track(track)
+    profile, bar_per_mps2 = _lap_setup(track, rate_hz, limits)
+    return (_lever(profile, rider, g, rate_hz, bar_per_mps2) for g in rngs)
+
+
 def stint_lap_times_s(
     track: Track | str, *, laps: int, rider: Rider, seed: int, limits: BikeLimits | None = None
 ) -> list[float]:
@@ -454,7 +499,8 @@ def _separate(plans: list[_Plan], lap_time_s: float) -> list[_Plan]:
 
 
 def _shape(plan: _Plan, tau_s: np.ndarray) -> np.ndarray:
-    """Noise-free pressure of ``plan`` at ``tau_s`` s after its start, bar; 0 at both ends."""
+    """Noise-free pressure of ``plan`` at ``tau_s`` s after its start (increasing), bar;
+    0 at both ends. Each phase (ramp, hold, release) is evaluated on its samples only."""
     t_release = plan.ramp_s + plan.hold_s
 
     def held(tau: np.ndarray) -> np.ndarray:
@@ -464,8 +510,9 @@ def _shape(plan: _Plan, tau_s: np.ndarray) -> np.ndarray:
             p = p + a_bar * (np.sin(2.0 * np.pi * f_hz * th + ph) - math.sin(ph))
         return p
 
-    u_rise = np.clip(tau_s / plan.ramp_s, 0.0, 1.0)
-    u_rel = np.clip((tau_s - t_release) / plan.release_s, 0.0, 1.0)
+    holding, releasing = np.searchsorted(tau_s, [plan.ramp_s, t_release])  # tau < ramp: rise
+    u_rise = np.clip(tau_s[:holding] / plan.ramp_s, 0.0, 1.0)
+    u_rel = np.clip((tau_s[releasing:] - t_release) / plan.release_s, 0.0, 1.0)
     p_end = float(held(np.array([t_release]))[0])
     if plan.kind == "hard":
         rise = u_rise - _RAMP_ROUNDING * np.sin(2.0 * np.pi * u_rise) / (2.0 * np.pi)
@@ -473,9 +520,5 @@ def _shape(plan: _Plan, tau_s: np.ndarray) -> np.ndarray:
     else:
         rise = 0.5 * (1.0 - np.cos(np.pi * u_rise))
         release = 0.5 * (1.0 + np.cos(np.pi * u_rel))
-    p = np.where(
-        tau_s < plan.ramp_s,
-        plan.level_bar * rise,
-        np.where(tau_s < t_release, held(tau_s), p_end * release),
-    )
+    p = np.concatenate([plan.level_bar * rise, held(tau_s[holding:releasing]), p_end * release])
     return np.maximum(p, 0.0)

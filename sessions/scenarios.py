@@ -22,7 +22,7 @@ from bbw.core.simulation import PRESSURE_RATE_HZ, Inputs, InputSource, InputStre
 from bbw.core.telemetry import Telemetry
 
 if TYPE_CHECKING:
-    from bbw.sessions.lapgen import LapTrace
+    from bbw.sessions.lapgen import LapLever
 
 __all__ = [
     "SCENARIOS", "Scenario", "UnknownScenarioError", "get_scenario", "scenario_names",
@@ -461,13 +461,13 @@ def _kpis_fault(tel: Telemetry, inputs: Inputs) -> dict[str, Any]:
 _LAP_RATE_HZ = 500.0
 
 
-def _laps(params: Params, *, laps: int) -> Iterator[LapTrace]:
-    """The synthetic laps of ``scenario.track``, generated one at a time."""
+def _laps(params: Params, *, laps: int) -> Iterator[LapLever]:
+    """The levers of the synthetic laps of ``scenario.track``, generated one at a time."""
     from bbw.sessions.circuit import load_track
-    from bbw.sessions.lapgen import iter_stint, riders
+    from bbw.sessions.lapgen import iter_stint_levers, riders
 
-    return iter_stint(load_track(params.scenario.track), laps=laps, rider=riders()[0],
-                      seed=params.scenario.seed, rate_hz=_LAP_RATE_HZ)
+    return iter_stint_levers(load_track(params.scenario.track), laps=laps, rider=riders()[0],
+                             seed=params.scenario.seed, rate_hz=_LAP_RATE_HZ)
 
 
 def _lap_grid_s(trace_end_s: float) -> np.ndarray:
@@ -475,8 +475,8 @@ def _lap_grid_s(trace_end_s: float) -> np.ndarray:
     return np.arange(0.0, trace_end_s, _DT_S)
 
 
-def _lap_reference_bar(trace: LapTrace) -> np.ndarray:
-    """A lap trace's lever reference at the pressure-loop ticks, bar."""
+def _lap_reference_bar(trace: LapLever) -> np.ndarray:
+    """A lap's lever reference at the pressure-loop ticks, bar."""
     return np.maximum(np.interp(_lap_grid_s(trace.t_s[-1]), trace.t_s, trace.p_ref_bar), 0.0)
 
 

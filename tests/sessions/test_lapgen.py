@@ -329,3 +329,57 @@ def test_distance_and_speed_follow_the_track(stints: dict, name: str) -> None:
                 if event.kind == "hard":
                     i0, i1 = np.searchsorted(lap.t_s, [event.t_start_s, event.t_end_s])
                     assert v_mps[i1 - 1] < v_mps[i0] - 5.0
+
+
+def test_stint_levers_are_the_laps_levers_to_the_bit() -> None:
+    # what a simulated stint reads: the same lever as the laps, without distance and speed
+    rider = RIDERS[2]
+    traces = lapgen.iter_stint("porto", laps=3, rider=rider, seed=4, rate_hz=250.0)
+    levers = lapgen.iter_stint_levers("porto", laps=3, rider=rider, seed=4, rate_hz=250.0)
+    for trace, lever in zip(traces, levers, strict=True):
+        assert trace.t_s.tobytes() == lever.t_s.tobytes()
+        assert trace.p_ref_bar.tobytes() == lever.p_ref_bar.tobytes()
+        assert (trace.braking_events, trace.lap_time_s) == (lever.braking_events,
+                                                             lever.lap_time_s)
+    with pytest.raises(lapgen.LapGenError, match="rate_hz"):
+        lapgen.iter_stint_levers("porto", laps=1, rider=rider, seed=4, rate_hz=20.0)
+
+
+def _shape_where(plan: lapgen._Plan, tau_s: np.ndarray) -> np.ndarray:
+    """The lever shape as first written: every phase's expression on every sample, the
+    phase chosen by np.where (the oracle of the phase-by-phase evaluation)."""
+    t_release = plan.ramp_s + plan.hold_s
+
+    def held(tau: np.ndarray) -> np.ndarray:
+        th = tau - plan.ramp_s
+        p = plan.level_bar * (1.0 - plan.drift * th / plan.hold_s)
+        for f_hz, a_bar, ph in plan.waves:
+            p = p + a_bar * (np.sin(2.0 * np.pi * f_hz * th + ph) - math.sin(ph))
+        return p
+
+    u_rise = np.clip(tau_s / plan.ramp_s, 0.0, 1.0)
+    u_rel = np.clip((tau_s - t_release) / plan.release_s, 0.0, 1.0)
+    p_end = float(held(np.array([t_release]))[0])
+    if plan.kind == "hard":
+        rise = u_rise - 0.1 * np.sin(2.0 * np.pi * u_rise) / (2.0 * np.pi)
+        release = (1.0 - u_rel) ** plan.release_exp
+    else:
+        rise = 0.5 * (1.0 - np.cos(np.pi * u_rise))
+        release = 0.5 * (1.0 + np.cos(np.pi * u_rel))
+    p = np.where(tau_s < plan.ramp_s, plan.level_bar * rise,
+                 np.where(tau_s < t_release, held(tau_s), p_end * release))
+    return np.maximum(p, 0.0)
+
+
+def test_lever_shape_phase_by_phase_is_the_whole_window_definition() -> None:
+    profile = speed_profile(load_track("valle"), BikeLimits())
+    rng = np.random.default_rng(9)
+    plans = [lapgen._plan(zone, 1.0, RIDERS[0], rng, 1.2) for zone in profile.zones]
+    assert {p.kind for p in plans} == {"hard", "modulation"}
+    for plan in plans:
+        # samples before, on and after each phase boundary
+        tau_s = np.sort(np.concatenate([
+            np.arange(0.0, plan.t_end_s - plan.t_start_s, 0.002),
+            [plan.ramp_s, plan.ramp_s + plan.hold_s],
+        ]))
+        assert lapgen._shape(plan, tau_s).tobytes() == _shape_where(plan, tau_s).tobytes()
