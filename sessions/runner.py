@@ -105,13 +105,13 @@ class SessionResult:
 
 def summary_kpis(telemetry: Telemetry, events: list[BrakingEvent]) -> dict[str, Any]:
     """Whole-run figures: pressure error over the events and the worst event KPIs."""
-    in_event = telemetry.event_index >= 0
-    err = telemetry["p_ref_bar"] - telemetry["p_bar"]
+    in_event = np.flatnonzero(telemetry["event"] >= 0)
+    err = telemetry["p_ref_bar"][in_event] - telemetry["p_bar"][in_event]
     crossing = [e.dead_zone_crossing_ms for e in events if np.isfinite(e.dead_zone_crossing_ms)]
     return {
         "duration_s": float(len(telemetry) / PRESSURE_RATE_HZ),
         "braking_events": len(events),
-        "mse_bar2": float(np.mean(err[in_event] ** 2)) if in_event.any() else 0.0,
+        "mse_bar2": float(np.mean(err**2)) if len(in_event) else 0.0,
         "max_overshoot_pct": max((e.overshoot_pct for e in events), default=0.0),
         "mean_delay_ms": float(np.mean([e.delay_ms for e in events])) if events else 0.0,
         "max_dead_zone_crossing_ms": max(crossing, default=float("nan")),
