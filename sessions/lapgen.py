@@ -320,7 +320,7 @@ def _lever(profile: SpeedProfile, rider: Rider, rng: np.random.Generator, rate_h
 def _lap_time_scale(rider: Rider, rng: np.random.Generator) -> float:
     """The lap's time over the profile's, the first draw of a lap from its ``rng``: a
     harder braker laps a little quicker; the rest is lap-to-lap spread."""
-    spread = float(np.clip(rng.normal(0.0, 0.004), -0.01, 0.01))
+    spread = _clip(rng.normal(0.0, 0.004), -0.01, 0.01)
     return 1.0 + 0.1 * (1.0 - rider.brake_gain) + spread
 
 
@@ -436,6 +436,12 @@ def _stint_rngs(laps: int, seed: int) -> list[np.random.Generator]:
     return [np.random.default_rng(c) for c in np.random.SeedSequence(seed).spawn(laps)]
 
 
+def _clip(value: float, low: float, high: float) -> float:
+    """``value`` clipped to ``[low, high]`` (``numpy.clip`` of one number, without its
+    per-call cost)."""
+    return float(min(max(value, low), high))
+
+
 def _plan(
     zone: BrakingZone, scale: float, rider: Rider, rng: np.random.Generator, bar_per_mps2: float
 ) -> _Plan:
@@ -444,11 +450,11 @@ def _plan(
     nominal_bar = bar_per_mps2 * zone.decel_mps2 * rider.brake_gain
     jitter = rng.standard_normal(4)
     if zone.kind == "hard":
-        level = float(np.clip(nominal_bar * (1.0 + 0.035 * jitter[0]), *_HARD_LEVEL_BAR))
-        ramp_s = float(np.clip(rider.onset_ms / 1e3 * math.exp(0.1 * jitter[1]), *_HARD_RAMP_S))
+        level = _clip(nominal_bar * (1.0 + 0.035 * jitter[0]), *_HARD_LEVEL_BAR)
+        ramp_s = _clip(rider.onset_ms / 1e3 * math.exp(0.1 * jitter[1]), *_HARD_RAMP_S)
         trail_s = (0.3 + 1.2 * rider.trail_off) * math.exp(0.15 * jitter[2])
-        release_s = float(np.clip(trail_s, 0.2, 2.0))
-        drift = float(np.clip(0.08 + 0.04 * jitter[3], 0.0, 0.18))
+        release_s = _clip(trail_s, 0.2, 2.0)
+        drift = _clip(0.08 + 0.04 * jitter[3], 0.0, 0.18)
         exp = float(rng.uniform(1.3, 1.8))
         waves = tuple(
             (float(f), float(a) * level, float(ph))
@@ -466,11 +472,9 @@ def _plan(
         t_start_s = zone.t_end_s * scale - (ramp_s + hold_s + 0.5 * release_s)
         t_start_s += 0.03 * float(rng.standard_normal())
         return _Plan("hard", t_start_s, ramp_s, hold_s, release_s, level, drift, waves, exp)
-    level = float(np.clip(nominal_bar * math.exp(0.12 * jitter[0]), *_MOD_LEVEL_BAR))
-    ramp_s = float(np.clip(2e-3 * rider.onset_ms * math.exp(0.15 * jitter[1]), *_MOD_RAMP_S))
-    release_s = float(
-        np.clip(rng.uniform(0.25, 0.45) * (0.8 + 0.4 * rider.trail_off), *_MOD_RAMP_S)
-    )
+    level = _clip(nominal_bar * math.exp(0.12 * jitter[0]), *_MOD_LEVEL_BAR)
+    ramp_s = _clip(2e-3 * rider.onset_ms * math.exp(0.15 * jitter[1]), *_MOD_RAMP_S)
+    release_s = _clip(rng.uniform(0.25, 0.45) * (0.8 + 0.4 * rider.trail_off), *_MOD_RAMP_S)
     waves = ((float(rng.uniform(0.5, 1.4)), float(rng.uniform(0.08, 0.2)) * level, 0.0),)
     hold_s = max(0.2, area / level - 0.5 * (ramp_s + release_s))
     t_mid_s = 0.5 * (zone.t_start_s + zone.t_end_s) * scale + 0.06 * float(jitter[2])
