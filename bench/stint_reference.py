@@ -18,7 +18,9 @@ inputs is not counted, which favours the reference.
 
 Ours is measured end to end: ``bbw run stint --set scenario.laps=N`` in a fresh process
 (wall time, imports and numba cache load included), and the same ``main([...])`` in
-this process (warm, what a long-running worker pays), without and with ``--mcap``.
+this process (warm, what a long-running worker pays; best of three, as the reference),
+without and with ``--mcap``. The table gives both, and the fresh process's start-up
+(its wall time less the warm run's): a long stint (``--laps 100``) amortises it.
 Target (issue 12): ours >= 1x the reference's real-time factor.
 
 ``--breakdown`` adds where the time goes: in a fresh process, the imports of ``bbw``'s
@@ -111,11 +113,14 @@ def time_ours(laps: int, folder: Path) -> dict[str, Any]:
         subprocess.run([sys.executable, "-m", "bbw.sessions.cli.main", *argv, *extra],
                        check=True, capture_output=True, cwd=ROOT)
         out[f"process{label}_s"] = time.perf_counter() - start
+        best = float("inf")
         with contextlib.redirect_stdout(io.StringIO()) as printed:
             main(argv + extra)  # warm: compiled kernel and tracks loaded
-            start = time.perf_counter()
-            main(argv + extra)
-            out[f"in_process{label}_s"] = time.perf_counter() - start
+            for _ in range(3):  # best of three, as the reference
+                start = time.perf_counter()
+                main(argv + extra)
+                best = min(best, time.perf_counter() - start)
+        out[f"in_process{label}_s"] = best
         out["kpis"] = json.loads(printed.getvalue().strip().splitlines()[-1])["kpis"]
     return out
 
@@ -185,13 +190,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--breakdown", action="store_true", help="also where the time goes")
     args = ap.parse_args(argv)
+    load_start = os.getloadavg()[0]
     ref = time_reference(args.laps)
     with tempfile.TemporaryDirectory(prefix="bbw-bench-stint-") as tmp:
         ours = time_ours(args.laps, Path(tmp))
         parts = breakdown(args.laps, Path(tmp)) if args.breakdown else None
     sim_s = ref["sim_s"]
-    report = {"laps": args.laps, "load_average": os.getloadavg(), "reference": ref,
+    report = {"laps": args.laps, "load_average": (load_start, os.getloadavg()[0]), "reference": ref,
               "ours": ours, "breakdown": parts}
+    ours["startup_s"] = ours["process_s"] - ours["in_process_s"]
     for key in ("process_s", "in_process_s", "process_mcap_s", "in_process_mcap_s"):
         ours[key.replace("_s", "_x_real_time")] = sim_s / ours[key]
         ours[key.replace("_s", "_vs_reference")] = sim_s / ours[key] / ref["x_real_time"]
@@ -199,15 +206,17 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(report, indent=2))
         return 0
     print(f"stint of {args.laps} laps, {sim_s:.0f} s simulated"
-          f" (load average {report['load_average'][0]:.1f})")
+          f" (load average {load_start:.1f} at the start,"
+          f" {report['load_average'][1]:.1f} at the end)")
     print(f"  compiled single-loop reference   {ref['loop_s']:7.2f} s"
           f"  {ref['x_real_time']:7.0f}x real time")
-    for label, key in (("bbw run stint, fresh process", "process"),
-                       ("bbw run stint, in process", "in_process"),
-                       ("bbw run stint --mcap, fresh process", "process_mcap"),
-                       ("bbw run stint --mcap, in process", "in_process_mcap")):
+    for label, key in (("bbw run stint, in process (warm)", "in_process"),
+                       ("bbw run stint, fresh process", "process"),
+                       ("bbw run stint --mcap, in process", "in_process_mcap"),
+                       ("bbw run stint --mcap, fresh process", "process_mcap")):
         print(f"  {label:34} {ours[key + '_s']:7.2f} s  {ours[key + '_x_real_time']:7.0f}x"
               f" real time = {ours[key + '_vs_reference']:.2f}x the reference")
+    print(f"  fresh process start-up (fresh less warm): {ours['startup_s']:.2f} s")
     print(f"  KPIs: reference mse {ref['mse_bar2']:.4g} bar^2, max |i| "
           f"{ref['max_abs_current_a']:.4g} A; ours mse {ours['kpis']['mse_bar2']:.4g} bar^2,"
           f" max |i| {ours['kpis']['max_abs_current_a']:.4g} A")
