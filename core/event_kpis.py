@@ -52,7 +52,7 @@ def _block_sum(a: np.ndarray, lo: int, n: int) -> float:
     while i < lo + n:
         res += a[i]
         i += 1
-    return res
+    return float(res)
 
 
 #: Pairwise summation stops splitting at this many values.
@@ -88,7 +88,7 @@ def pairwise_sum(a: np.ndarray, lo: int, n: int) -> float:
             tasks[n_tasks + 1, 0], tasks[n_tasks + 1, 1] = start + half, length - half
             tasks[n_tasks + 2, 0], tasks[n_tasks + 2, 1] = start, half
             n_tasks += 3
-    return sums[0]
+    return float(sums[0])
 
 
 @njit(cache=True)
@@ -99,7 +99,7 @@ def _max(a: np.ndarray, lo: int, hi: int) -> float:
         if math.isnan(a[i]):
             return math.nan
         best = max(best, a[i])
-    return best
+    return float(best)
 
 
 @njit(cache=True)
@@ -123,7 +123,7 @@ def _crossing_ms(t_s: np.ndarray, y: np.ndarray, lo: int, hi: int, level: float)
                 return 0.0
             y0, y1 = y[k - 1], y[k]
             frac = (level - y0) / (y1 - y0) if y1 != y0 else 0.0
-            return 1e3 * (t_s[k - 1] + frac * (t_s[k] - t_s[k - 1]) - t_s[lo])
+            return float(1e3 * (t_s[k - 1] + frac * (t_s[k] - t_s[k - 1]) - t_s[lo]))
     return math.nan
 
 
