@@ -409,8 +409,8 @@ def iter_stint_levers(
     limits: BikeLimits | None = None,
 ) -> Iterator[LapLever]:
     """The levers of the laps of :func:`iter_stint` (the same values), without their
-    distance and speed: what a simulated stint needs, at about four fifths of the cost.
-    The arguments are checked at the call."""
+    distance and speed, which are not computed: what a simulated stint needs. The
+    arguments are checked at the call."""
     rngs = _stint_rngs(laps, seed)
     if isinstance(track, str):
         track = load_track(track)
