@@ -13,8 +13,9 @@ drifting map, sensor noise, fault arrays) prepared beforehand exactly as
 ``Simulation.run`` prepares them (captured from one), writing each tick's telemetry row
 into one reused row and keeping the run's KPIs as running sums: what a standalone
 compiled simulator of the stint would do, with no Python between ticks. Its real-time
-factor is the simulated time over the loop's wall time (best of three); building the
-inputs is not counted, which favours the reference.
+factor is the simulated time over the loop's wall time (best of three before ours and
+three after: on a shared machine the load changes within a run); building the inputs
+is not counted, which favours the reference.
 
 Ours is measured end to end: ``bbw run stint --set scenario.laps=N`` in a fresh process
 (wall time, imports and numba cache load included), and the same ``main([...])`` in
@@ -194,6 +195,9 @@ def main(argv: list[str] | None = None) -> int:
     ref = time_reference(args.laps)
     with tempfile.TemporaryDirectory(prefix="bbw-bench-stint-") as tmp:
         ours = time_ours(args.laps, Path(tmp))
+        # timed again after ours, the best kept: on a shared machine the load changes
+        # within a run, and the reference gets the quieter moment of the two
+        ref = min(ref, time_reference(args.laps), key=lambda r: r["loop_s"])
         parts = breakdown(args.laps, Path(tmp)) if args.breakdown else None
     sim_s = ref["sim_s"]
     report = {"laps": args.laps, "load_average": (load_start, os.getloadavg()[0]), "reference": ref,
