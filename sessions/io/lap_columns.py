@@ -161,6 +161,18 @@ class FlatColumns:
             self.kinds[key].update(np.unique(kinds[:, j]).tolist())
         self.n_rows += len(batch)
 
+    def append_numbers(self, values: np.ndarray, present: int) -> None:
+        """Append rows decoded elsewhere (:mod:`bbw.sessions.io.lever_fast`): column ``j``
+        of ``values`` is field ``keys[j]``, a number in every row for the first
+        ``present`` fields, missing in every row for the others."""
+        n = len(values)
+        for j, key in enumerate(self.keys):
+            kind = KIND_NUMBER if j < present else KIND_MISSING
+            self._parts[key].append(values[:, j])
+            self._kind_parts[key].append(np.full(n, kind, dtype=np.int8))
+            self.kinds[key].add(kind)
+        self.n_rows += n
+
     def _fill_from_python(
         self, batch: MessageBatch, rows: np.ndarray, values: np.ndarray, kinds: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray]:

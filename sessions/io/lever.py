@@ -47,6 +47,7 @@ from bbw.sessions.io.lap_checks import (
 )
 from bbw.sessions.io.lap_columns import FlatColumns, PayloadError
 from bbw.sessions.io.lever_csv import CSV_HEADER, DISTANCE, csv_samples
+from bbw.sessions.io.lever_fast import LEVER_KEYS, LeverChunkState, clean_lever_rows
 from bbw.sessions.io.mcap_chunk import KIND_MISSING, KIND_NULL, KIND_NUMBER, KIND_OTHER
 from bbw.sessions.io.mcap_scan import MCAP_MAGIC, McapLimitError, McapStream, MessageBatch
 from bbw.sessions.io.mcap_writer import ChunkedMcapWriter
@@ -195,13 +196,13 @@ def _reference(
 
 @dataclass
 class _LeverRead:
-    """The lever and measured columns of an MCAP file, read chunk by chunk."""
+    """The lever and measured columns of an MCAP file, read chunk by chunk (the lever's
+    by :mod:`bbw.sessions.io.lever_fast` where it can, unless ``fast`` is False)."""
 
     path: PathLike
     limits: LapLimits
-    lever: FlatColumns = field(
-        default_factory=lambda: FlatColumns(LEVER_TOPIC, [*_CSV_HEADER, _DISTANCE])
-    )
+    fast: bool = True
+    lever: FlatColumns = field(default_factory=lambda: FlatColumns(LEVER_TOPIC, [*LEVER_KEYS]))
     measured: FlatColumns | None = None
     measured_log_ns: list[np.ndarray] = field(default_factory=list)
     _t_first_s: float = 0.0
@@ -254,9 +255,24 @@ class _LeverRead:
                 self.path, f"{TELEMETRY_TOPIC} holds over {self.limits.max_samples} rows"
             )
 
+    def _add_clean(self, values: np.ndarray, present: int) -> None:
+        """Append a chunk that took the fast path (its checks passed there)."""
+        if self.lever.n_rows == 0:
+            self._t_first_s = float(values[0, 0])
+        self._t_last_s = float(values[-1, 0])
+        if present == len(LEVER_KEYS):
+            self._d_last_m = float(values[-1, 2])
+        self.lever.append_numbers(values, present)
+
     def add(self, batch: MessageBatch) -> None:
         if batch.channel.topic == LEVER_TOPIC:
-            self.lever.add(batch, self._check_lever)
+            state = LeverChunkState(self.lever.n_rows, self._t_first_s, self._t_last_s,
+                                    self._d_last_m, self.limits)
+            clean = clean_lever_rows(batch, state) if self.fast else None
+            if clean is None:
+                self.lever.add(batch, self._check_lever)
+            else:
+                self._add_clean(*clean)
         elif batch.channel.topic == TELEMETRY_TOPIC:
             if self.measured is None:
                 self.measured = FlatColumns(TELEMETRY_TOPIC, [], open_keys=True)
@@ -304,13 +320,13 @@ def _truncated_error(
 
 
 def _lever_from_mcap(
-    path: PathLike, raw: bytes, *, salvage: bool, limits: LapLimits
+    path: PathLike, raw: bytes, *, salvage: bool, limits: LapLimits, fast: bool = True
 ) -> LeverReference:
     # lever samples and measured rows; and never more messages than the file has bytes
     # (a message record is >= 31 bytes; real files hold one per >= 6 bytes compressed)
     by_size = len(raw) < 2 * limits.max_samples
     stream = McapStream(raw, max_messages=min(2 * limits.max_samples, len(raw)))
-    read = _LeverRead(path, limits)
+    read = _LeverRead(path, limits, fast)
     try:
         for batch in stream.batches():
             problem = _lever_channel_problem(stream)

@@ -30,6 +30,8 @@ __all__ = [
     "WALK_OK",
     "WALK_SHORT_MESSAGE",
     "WALK_TOO_MANY",
+    "POW10",
+    "json_number",
     "parse_flat_objects",
     "walk_records",
 ]
@@ -54,7 +56,8 @@ KIND_NUMBER = 1
 KIND_NULL = 2
 KIND_OTHER = 3  # a string or a boolean
 
-_POW10 = np.array([10.0**k for k in range(23)])  # all exact doubles
+#: The powers of ten :func:`json_number` multiplies or divides by (all exact doubles).
+POW10 = np.array([10.0**k for k in range(23)])
 _TRUE = np.frombuffer(b"true", dtype=np.uint8)
 _FALSE = np.frombuffer(b"false", dtype=np.uint8)
 _NULL = np.frombuffer(b"null", dtype=np.uint8)
@@ -150,7 +153,7 @@ def _skip_ws(data: np.ndarray, p: int, e: int) -> int:
 
 
 @nb.njit(cache=True)
-def _number(data: np.ndarray, p: int, e: int, pow10: np.ndarray) -> tuple[float, int, bool]:
+def json_number(data: np.ndarray, p: int, e: int, pow10: np.ndarray) -> tuple[float, int, bool]:
     """(value, next byte, ok) of the JSON number at ``p``; ok False: leave it to Python."""
     negative = False
     if p < e and data[p] == 45:  # '-'
@@ -297,7 +300,7 @@ def _parse_one(
         elif _literal(data, p, e, _FALSE):
             p += 5
         else:
-            value, p, ok = _number(data, p, e, pow10)
+            value, p, ok = json_number(data, p, e, pow10)
             if not ok:
                 return PAYLOAD_PYTHON
             kind = KIND_NUMBER
@@ -365,6 +368,6 @@ def parse_flat_objects(
     kinds = np.zeros((n, len(keys)), dtype=np.int8)
     status = np.zeros(n, dtype=np.int8)
     if n:
-        _parse_all(data, starts, ends, key_bytes, key_offsets, values, kinds, status, _POW10,
+        _parse_all(data, starts, ends, key_bytes, key_offsets, values, kinds, status, POW10,
                    only_keys)
     return values, kinds, status
