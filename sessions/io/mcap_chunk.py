@@ -73,7 +73,7 @@ def _u64(data: np.ndarray, pos: int) -> int:
 
 @nb.njit(cache=True)
 def _walk(
-    data: np.ndarray, max_messages: int, fill: bool, msg_channel: np.ndarray,
+    data: np.ndarray, max_messages: int, msg_channel: np.ndarray,
     msg_log_time: np.ndarray, msg_start: np.ndarray, msg_end: np.ndarray,
     chan_start: np.ndarray, chan_end: np.ndarray,
 ) -> tuple[int, int, int, int]:
@@ -95,16 +95,14 @@ def _walk(
                 return WALK_SHORT_MESSAGE, pos, n_msg, n_chan
             if n_msg >= max_messages:
                 return WALK_TOO_MANY, pos, n_msg, n_chan
-            if fill:
-                msg_channel[n_msg] = np.int64(data[content]) | (np.int64(data[content + 1]) << 8)
-                msg_log_time[n_msg] = _u64(data, content + 6)
-                msg_start[n_msg] = content + _MESSAGE_HEADER_BYTES
-                msg_end[n_msg] = end
+            msg_channel[n_msg] = np.int64(data[content]) | (np.int64(data[content + 1]) << 8)
+            msg_log_time[n_msg] = _u64(data, content + 6)
+            msg_start[n_msg] = content + _MESSAGE_HEADER_BYTES
+            msg_end[n_msg] = end
             n_msg += 1
         elif opcode == OP_CHANNEL:
-            if fill:
-                chan_start[n_chan] = content
-                chan_end[n_chan] = end
+            chan_start[n_chan] = content
+            chan_end[n_chan] = end
             n_chan += 1
         pos = end
     return WALK_OK, pos, n_msg, n_chan
@@ -131,17 +129,16 @@ def walk_records(data: np.ndarray, max_messages: int) -> tuple[int, int, dict[st
         message before the stop, and ``channel_start``/``channel_end`` (content bytes)
         of each Channel record, all int64.
     """
-    empty = np.empty(0, dtype=np.int64)
-    _, _, n_msg, n_chan = _walk(data, max_messages, False, empty, empty, empty, empty,
-                                empty, empty)
-    records = {name: np.empty(n_msg, dtype=np.int64)
-               for name in ("channel", "log_time_ns", "start", "end")}
-    records["channel_start"] = np.empty(n_chan, dtype=np.int64)
-    records["channel_end"] = np.empty(n_chan, dtype=np.int64)
-    status, stop, _, _ = _walk(
-        data, max_messages, True, records["channel"], records["log_time_ns"],
-        records["start"], records["end"], records["channel_start"], records["channel_end"],
-    )
+    # one pass into arrays as long as the data allows: every record is at least 9 bytes,
+    # a message at least 9 + its header (a shorter one stops the walk), so no more fit;
+    # np.empty commits only the entries written
+    message_bound = min(len(data) // (9 + _MESSAGE_HEADER_BYTES), max(max_messages, 0))
+    messages = [np.empty(message_bound, dtype=np.int64) for _ in range(4)]
+    channels = [np.empty(len(data) // 9, dtype=np.int64) for _ in range(2)]
+    status, stop, n_msg, n_chan = _walk(data, max_messages, *messages, *channels)
+    records = dict(zip(("channel", "log_time_ns", "start", "end"),
+                       (a[:n_msg] for a in messages), strict=True))
+    records["channel_start"], records["channel_end"] = (a[:n_chan] for a in channels)
     return int(status), int(stop), records
 
 

@@ -331,7 +331,7 @@ class McapStream:
             record = Metadata.read(content)
         elif opcode == Opcode.DATA_END:
             data_end: DataEnd = DataEnd.read(content)
-            crc = zlib.crc32(raw[:start])
+            crc = zlib.crc32(memoryview(raw)[:start])  # no copy of the file
             if data_end.data_section_crc not in (0, crc):
                 raise CRCValidationError(data_end.data_section_crc, crc, data_end)
         elif opcode == Opcode.FOOTER:
