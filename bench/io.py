@@ -16,7 +16,13 @@ worker), numba cache warm, every figure the mean over ``--laps`` files:
 - the peer: the lever file read with ``mcap.reader.make_reader(...).iter_messages()`` and
   ``json.loads`` per message (CRCs validated), and the telemetry written with
   ``mcap.writer.Writer.add_message`` per row (the payloads encoded as ours are), each
-  replacing our reader or writer in the same pipeline.
+  replacing our reader or writer in the same pipeline;
+- our reader without its fast path (``bbw.sessions.io.lever_fast``): the general path
+  that reads any other layout, e.g. a foreign logger's file.
+
+``--cpu`` times with the process's CPU time instead of the wall clock: on a machine
+shared with other work that is the figure of one worker with a core of its own (the
+wall clock counts the time the process waited for a core).
 
 Targets (issue 12): >= 20 laps/s with telemetry MCAP, >= 40 laps/s KPIs only.
 
@@ -121,16 +127,27 @@ def peer_write(path: Path, result: Any) -> None:
         writer.finish()
 
 
-def _mean_s(paths: list[Path], work: Callable[[Path], None]) -> float:
+def _mean_s(paths: list[Path], work: Callable[[Path], None],
+            clock: Callable[[], float] = time.perf_counter) -> float:
     work(paths[0])  # warm: caches, compiled code, file pages
-    start = time.perf_counter()
+    start = clock()
     for path in paths:
         work(path)
-    return (time.perf_counter() - start) / len(paths)
+    return (clock() - start) / len(paths)
 
 
-def measure(files: list[Path], out: Path) -> dict[str, float]:
-    """Seconds per lap of each stage and pipeline, ours and the peer's."""
+def general_read(path: Path) -> Any:
+    """Our reader without its fast path (every chunk read the general way)."""
+    from bbw.sessions.io.lap_checks import LapLimits
+    from bbw.sessions.io.lever import _lever_from_mcap
+
+    return _lever_from_mcap(path, path.read_bytes(), salvage=False, limits=LapLimits(),
+                            fast=False)
+
+
+def measure(files: list[Path], out: Path, clock: Callable[[], float] = time.perf_counter
+            ) -> dict[str, float]:
+    """Seconds per lap of each stage and pipeline, ours and the peer's, by ``clock``."""
     from bbw.core.params import flatten
     from bbw.core.simulation import PRESSURE_RATE_HZ
     from bbw.sessions.io.lever import read_lever, resample
@@ -147,16 +164,21 @@ def measure(files: list[Path], out: Path) -> dict[str, float]:
     def replay(read: Callable[[Path], Any], path: Path) -> Any:
         return run_reference(resample(read(path), PRESSURE_RATE_HZ)[1], source=path.name)
 
+    def mean_s(paths: list[Path], work: Callable[[Path], None]) -> float:
+        return _mean_s(paths, work, clock)
+
     return {
-        "read_s": _mean_s(files, lambda p: read_lever(p)),
-        "peer_read_s": _mean_s(files, lambda p: peer_read(p)),
-        "kernel_only_s": _mean_s(files, lambda p: run_reference(refs[p], source=p.name)),
-        "kpis_only_s": _mean_s(files, lambda p: replay(read_lever, p)),
-        "with_mcap_s": _mean_s(files, lambda p: write(replay(read_lever, p))),
-        "peer_kpis_only_s": _mean_s(files, lambda p: replay(peer_read, p)),
-        "peer_with_mcap_s": _mean_s(files, lambda p: peer_write(out, replay(peer_read, p))),
-        "write_s": _mean_s(files[:3], lambda p: write(run_reference(refs[p], source=p.name)))
-        - _mean_s(files[:3], lambda p: run_reference(refs[p], source=p.name)),
+        "read_s": mean_s(files, lambda p: read_lever(p)),
+        "general_read_s": mean_s(files, lambda p: general_read(p)),
+        "peer_read_s": mean_s(files, lambda p: peer_read(p)),
+        "kernel_only_s": mean_s(files, lambda p: run_reference(refs[p], source=p.name)),
+        "kpis_only_s": mean_s(files, lambda p: replay(read_lever, p)),
+        "general_kpis_only_s": mean_s(files, lambda p: replay(general_read, p)),
+        "with_mcap_s": mean_s(files, lambda p: write(replay(read_lever, p))),
+        "peer_kpis_only_s": mean_s(files, lambda p: replay(peer_read, p)),
+        "peer_with_mcap_s": mean_s(files, lambda p: peer_write(out, replay(peer_read, p))),
+        "write_s": mean_s(files[:3], lambda p: write(run_reference(refs[p], source=p.name)))
+        - mean_s(files[:3], lambda p: run_reference(refs[p], source=p.name)),
     }
 
 
@@ -205,12 +227,16 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--laps", type=int, default=10, help="files of each kind")
     ap.add_argument("--json", action="store_true")
+    ap.add_argument("--cpu", action="store_true",
+                    help="time with the process's CPU time, not the wall clock")
     ap.add_argument("--zstd-levels", action="store_true",
                     help="only: the telemetry MCAP's write time and size at zstd levels -1..3")
     args = ap.parse_args(argv)
     from bbw.sessions.io.lever import read_lever
 
+    clock = time.process_time if args.cpu else time.perf_counter
     report: dict[str, Any] = {"lap_s": LAP_S, "laps": args.laps, "cpus": os.cpu_count(),
+                              "clock": "process CPU time" if args.cpu else "wall clock",
                               "load_average": os.getloadavg()}
     with tempfile.TemporaryDirectory(prefix="bbw-bench-io-") as tmp:
         files = make_laps(Path(tmp), args.laps)
@@ -224,22 +250,25 @@ def main(argv: list[str] | None = None) -> int:
                       f" (CRCs validated): {row['messages_read_back']:.0f} messages")
             return 0
         for kind, paths in files.items():
-            report[kind] = measure(paths, Path(tmp) / "out.mcap")
+            report[kind] = measure(paths, Path(tmp) / "out.mcap", clock)
             report[kind]["messages"] = len(read_lever(paths[0]))
             report[kind]["file_bytes"] = paths[0].stat().st_size
     if args.json:
         print(json.dumps(report, indent=2))
         return 0
-    print(f"replay of {LAP_S:g} s laps, one worker, mean of {args.laps} files"
-          f" (load average {report['load_average'][0]:.1f} on {report['cpus']} cpus)")
+    print(f"replay of {LAP_S:g} s laps, one worker, mean of {args.laps} files, by"
+          f" {report['clock']} (load average {report['load_average'][0]:.1f} on"
+          f" {report['cpus']} cpus)")
     for kind in files:
         r = report[kind]
         print(f"\n{kind} lever files ({r['messages']} samples, {r['file_bytes'] / 1e3:.0f} kB)")
         rows = [
             ("read the lever file", r["read_s"], r["peer_read_s"]),
+            ("  the same, general path", r["general_read_s"], None),
             ("write the telemetry MCAP", r["write_s"], None),
             ("kernel only", r["kernel_only_s"], None),
             ("KPIs only", r["kpis_only_s"], r["peer_kpis_only_s"]),
+            ("  the same, general path", r["general_kpis_only_s"], None),
             ("with telemetry MCAP", r["with_mcap_s"], r["peer_with_mcap_s"]),
         ]
         print(f"  {'':28} {'ours ms':>9} {'laps/s':>8}   {'mcap pkg ms':>11} {'laps/s':>8}")

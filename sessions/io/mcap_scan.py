@@ -163,6 +163,32 @@ def _decompressed(compression: str, body: bytes, limit: int) -> bytes | bytearra
     raise ChunkError(f"unknown compression {compression[:40]!r}")
 
 
+_CHUNK_HEAD = struct.Struct("<QQQII")  # times, uncompressed size and CRC, name length
+
+
+def _chunk_record(raw: bytes, pos: int, end: int) -> Chunk | None:
+    """The Chunk record whose content is ``raw[pos:end]``, read as ``Chunk.read`` reads
+    it but without a stream over a copy; None where a field would not fit in the record
+    or the compression's name is not UTF-8 (``Chunk.read`` then says what is wrong)."""
+    if pos + _CHUNK_HEAD.size > end:
+        return None
+    start_ns, end_ns, size, crc, name_length = _CHUNK_HEAD.unpack_from(raw, pos)
+    pos += _CHUNK_HEAD.size
+    if pos + name_length + 8 > end:
+        return None
+    try:
+        compression = str(raw[pos : pos + name_length], "utf-8")
+    except UnicodeDecodeError:
+        return None
+    (data_length,) = struct.unpack_from("<Q", raw, pos + name_length)
+    pos += name_length + 8
+    if pos + data_length > end:
+        return None
+    return Chunk(compression=compression, data=raw[pos : pos + data_length],
+                 message_end_time=end_ns, message_start_time=start_ns,
+                 uncompressed_crc=crc, uncompressed_size=size)
+
+
 def _checked_chunk_data(chunk: Chunk, budget_bytes: int, total_bytes: int) -> bytes | bytearray:
     """The decompressed content of ``chunk``, its sizes and CRC checked."""
     size = chunk.uncompressed_size
@@ -319,23 +345,26 @@ class McapStream:
         """The record at ``start`` of the data section if it is one this reader uses
         (indexes and the summary are skipped unparsed); checks the data-section CRC."""
         raw = self.raw
-        content = ReadDataStream(io.BytesIO(raw[start + 9 : end]))
+
+        def content() -> ReadDataStream:
+            return ReadDataStream(io.BytesIO(raw[start + 9 : end]))
+
         record: McapRecord | None = None
         if opcode == Opcode.CHUNK:
-            record = Chunk.read(content)
+            record = _chunk_record(raw, start + 9, end) or Chunk.read(content())
         elif opcode == Opcode.CHANNEL:
-            record = Channel.read(content)
+            record = Channel.read(content())
         elif opcode == Opcode.MESSAGE:
-            record = Message.read(content, end - start - 9)
+            record = Message.read(content(), end - start - 9)
         elif opcode == Opcode.METADATA:
-            record = Metadata.read(content)
+            record = Metadata.read(content())
         elif opcode == Opcode.DATA_END:
-            data_end: DataEnd = DataEnd.read(content)
+            data_end: DataEnd = DataEnd.read(content())
             crc = zlib.crc32(memoryview(raw)[:start])  # no copy of the file
             if data_end.data_section_crc not in (0, crc):
                 raise CRCValidationError(data_end.data_section_crc, crc, data_end)
         elif opcode == Opcode.FOOTER:
-            record = Footer.read(content)
+            record = Footer.read(content())
             if raw[end : end + len(MCAP_MAGIC)] != MCAP_MAGIC:
                 raise McapError("the footer is not followed by the closing magic")
         return record

@@ -1,6 +1,7 @@
 """The lever read's fast path (:mod:`bbw.sessions.io.lever_fast`) against the general
 path it stands in for: the same reference from every kind of file, the same error
-message for every bad sample, and the fast path taken exactly on our writer's layout.
+message for every bad sample, and the fast path taken exactly on our writer's layout;
+and the Chunk records the scan reads itself against the ``mcap`` package's reading.
 
 The two paths must agree exactly (``np.array_equal``, no tolerance): the fast path
 converts each number with the general parser's own conversion, and a chunk it does not
@@ -9,11 +10,16 @@ accept is read by the general path itself.
 
 from __future__ import annotations
 
+import io
 import json
+import struct
 from pathlib import Path
 
 import numpy as np
 import pytest
+from mcap.data_stream import ReadDataStream
+from mcap.opcode import Opcode
+from mcap.records import Chunk
 from mcap.writer import CompressionType, Writer
 
 from bbw.sessions.circuit import load_track
@@ -21,7 +27,7 @@ from bbw.sessions.errors import LeverFileError
 from bbw.sessions.io.lap_checks import LapLimits
 from bbw.sessions.io.lever import LEVER_TOPIC, LeverReference, _lever_from_mcap, write_lever_mcap
 from bbw.sessions.io.lever_fast import LeverChunkState, clean_lever_rows
-from bbw.sessions.io.mcap_scan import McapStream
+from bbw.sessions.io.mcap_scan import MCAP_MAGIC, McapStream, _chunk_record
 from bbw.sessions.io.telemetry_mcap import FLOAT_FORMAT
 from bbw.sessions.lapgen import generate_stint, riders
 
@@ -171,3 +177,29 @@ def test_a_bad_sample_gives_the_general_paths_message(tmp_path: Path, kind: str,
         messages.append(str(error.value))
     assert messages[0] == messages[1]
     assert named in messages[0], messages[0]
+
+
+def test_chunk_records_read_without_a_stream_are_those_of_the_mcap_package(
+    tmp_path: Path,
+) -> None:
+    t_s = np.arange(600) / 200.0
+    path = _compact_mcap(tmp_path / "lap.mcap", _our_layout(t_s, 5.0 + 0.0 * t_s))
+    raw = path.read_bytes()
+    offset, chunks = len(MCAP_MAGIC), 0
+    while offset + 9 <= len(raw):
+        opcode, length = struct.unpack_from("<BQ", raw, offset)
+        end = offset + 9 + length
+        if opcode == Opcode.CHUNK:
+            chunks += 1
+            content = raw[offset + 9 : end]
+            assert _chunk_record(raw, offset + 9, end) == Chunk.read(
+                ReadDataStream(io.BytesIO(content)))
+            # a record cut inside each field: left to Chunk.read (which reads a short body
+            # without complaint, or fails on a short field)
+            for cut in (0, 8, 31, 35, len(content) - 1):
+                assert _chunk_record(content[:cut], 0, cut) is None
+            named = bytearray(content)
+            named[32:36] = b"\xff\xfe\xfd\xfc"  # the compression's name, not UTF-8
+            assert _chunk_record(bytes(named), 0, len(named)) is None
+        offset = end
+    assert chunks > 3
