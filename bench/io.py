@@ -26,6 +26,11 @@ wall clock counts the time the process waited for a core).
 
 Targets (issue 12): >= 20 laps/s with telemetry MCAP, >= 40 laps/s KPIs only.
 
+``--read-parts`` instead splits the read of each kind of file into what bounds it: the
+zstd decompression of its chunks and the CRC32 of the chunks and of the file (the
+libraries' own calls), the compiled record walk, the compiled parse and checks of the
+fast path, and the rest (Python between them, the final checks).
+
 ``--zstd-levels`` instead times writing each generated lap's telemetry MCAP at zstd
 levels -1, 1 (ours), 2 and 3, with the files' sizes, each level's file read back by the
 ``mcap`` package with CRC validation.
@@ -34,6 +39,7 @@ levels -1, 1 (ours), 2 and 3, with the files' sizes, each level's file read back
 from __future__ import annotations
 
 import argparse
+import io
 import json
 import os
 import sys
@@ -182,6 +188,52 @@ def measure(files: list[Path], out: Path, clock: Callable[[], float] = time.perf
     }
 
 
+def read_parts(files: list[Path], clock: Callable[[], float] = time.perf_counter
+               ) -> dict[str, float]:
+    """Seconds per lap of the parts of our lever read (see the module docstring)."""
+    import zlib
+
+    import zstandard
+    from mcap.records import Chunk
+    from mcap.stream_reader import StreamReader
+
+    from bbw.sessions.io.lap_checks import LapLimits
+    from bbw.sessions.io.lever import read_lever
+    from bbw.sessions.io.lever_fast import LeverChunkState, clean_lever_rows
+    from bbw.sessions.io.mcap_chunk import walk_records
+    from bbw.sessions.io.mcap_scan import McapStream
+
+    raws = {p: p.read_bytes() for p in files}
+    chunks = {p: [r for r in StreamReader(io.BytesIO(raws[p]), emit_chunks=True).records
+                  if isinstance(r, Chunk)] for p in files}
+    batches = {p: list(McapStream(raws[p], max_messages=len(raws[p])).batches())
+               for p in files}
+    first = LeverChunkState(0, 0.0, None, None, LapLimits())
+
+    def decompress(p: Path) -> None:
+        for chunk in chunks[p]:
+            zstandard.ZstdDecompressor().decompress(chunk.data)
+
+    def crc(p: Path) -> None:
+        zlib.crc32(raws[p])
+        for batch in batches[p]:
+            zlib.crc32(batch.data)
+
+    def walk(p: Path) -> None:
+        for batch in batches[p]:
+            walk_records(batch.data, len(batch.data))
+
+    def parse(p: Path) -> None:  # each chunk checked as a first one: the same work
+        for batch in batches[p]:
+            clean_lever_rows(batch, first)
+
+    parts = {name: _mean_s(files, work, clock) for name, work in (
+        ("read_s", lambda p: read_lever(p)), ("zstd_s", decompress), ("crc32_s", crc),
+        ("walk_s", walk), ("parse_and_checks_s", parse))}
+    parts["rest_s"] = parts["read_s"] - sum(v for k, v in parts.items() if k != "read_s")
+    return parts
+
+
 def zstd_levels(files: list[Path], out: Path, levels: tuple[int, ...] = (-1, 1, 2, 3)
                 ) -> dict[int, dict[str, float]]:
     """Writing each lap's telemetry MCAP at each zstd level: mean seconds and bytes per
@@ -229,6 +281,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--cpu", action="store_true",
                     help="time with the process's CPU time, not the wall clock")
+    ap.add_argument("--read-parts", action="store_true",
+                    help="only: the lever read split into its parts")
     ap.add_argument("--zstd-levels", action="store_true",
                     help="only: the telemetry MCAP's write time and size at zstd levels -1..3")
     args = ap.parse_args(argv)
@@ -240,6 +294,15 @@ def main(argv: list[str] | None = None) -> int:
                               "load_average": os.getloadavg()}
     with tempfile.TemporaryDirectory(prefix="bbw-bench-io-") as tmp:
         files = make_laps(Path(tmp), args.laps)
+        if args.read_parts:
+            print(f"the lever read of a {LAP_S:g} s lap in parts, mean of {args.laps}, by"
+                  f" {report['clock']} (load average {report['load_average'][0]:.1f})")
+            for kind, paths in files.items():
+                parts = read_parts(paths, clock)
+                print(f"  {kind:>9}: " + ", ".join(
+                    f"{name.removesuffix('_s').replace('_', ' ')} {1e3 * v:.2f} ms"
+                    for name, v in parts.items()))
+            return 0
         if args.zstd_levels:
             levels = zstd_levels(files["generated"], Path(tmp) / "out.mcap")
             print(f"telemetry MCAP of a generated {LAP_S:g} s lap by zstd level, mean of"
