@@ -20,11 +20,11 @@ worker), numba cache warm, every figure the mean over ``--laps`` files:
 - our reader without its fast path (``bbw.sessions.io.lever_fast``): the general path
   that reads any other layout, e.g. a foreign logger's file.
 
+Targets (issue 12): >= 20 laps/s with telemetry MCAP, >= 40 laps/s KPIs only.
+
 ``--cpu`` times with the process's CPU time instead of the wall clock: on a machine
 shared with other work that is the figure of one worker with a core of its own (the
 wall clock counts the time the process waited for a core).
-
-Targets (issue 12): >= 20 laps/s with telemetry MCAP, >= 40 laps/s KPIs only.
 
 ``--read-parts`` instead splits the read of each kind of file into what bounds it: the
 zstd decompression of its chunks and the CRC32 of the chunks and of the file (the
