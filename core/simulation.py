@@ -359,7 +359,10 @@ def supervisor_config(params: Params) -> SupervisorConfig:
         force_damping_tol=sup.damping_tolerance,
         force_mass_tol=sup.mass_tolerance,
         force_gain_tol=sup.force_constant_tolerance,
-        force_noise_sigmas=sup.force_noise_sigmas,
+        # supervisor.force_noise_sigmas RMS of M w^2 s / A, s = sqrt(SUP_XNOISE_SLOW / 6)
+        force_noise_pa_per_m=sup.force_noise_sigmas * model.equivalent_mass_kg
+        * (2 * math.pi * sup.observer_bandwidth_hz) ** 2
+        / (model.master_cylinder_area_m2 * math.sqrt(6.0)),
         x_min_m=-0.5e-3,
         x_max_m=(model.stroke_mm + 0.5) * 1e-3,
         x_jump_m=sup.position_jump_mm * 1e-3,

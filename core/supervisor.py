@@ -19,12 +19,13 @@ independent view of the same quantity:
   disagreement with the filtered reading beyond ``force_thr_pa + force_rel * p`` plus
   the model's uncertainty (``force_damping_tol`` of the damping force,
   ``force_mass_tol`` of the inertial force, ``force_gain_tol`` of the motor force and
-  ``force_noise_sigmas`` RMS of the encoder noise's share, below) flags an offset or
-  drift that no single reading shows. The filter's acceleration passes the reading
-  through with gain ``w^2``, so an encoder noise of RMS ``s`` reaches the inferred
-  pressure as ``M w^2 s / A`` RMS (0.4 bar at 2 µm on the nominal model); ``s`` is read
-  from the second difference's mean square over 0.5 s (``SUP_XNOISE_SLOW``, ``6 s^2``
-  for white noise), which a hard stop's acceleration raises only for its tens of ms;
+  the encoder noise's share, below) flags an offset or drift that no single reading
+  shows. The filter's acceleration passes the reading through with gain ``w^2``, so an
+  encoder noise of RMS ``s`` reaches the inferred pressure as ``M w^2 s / A`` RMS
+  (0.4 bar at 2 µm on the nominal model). ``s`` is read from the second difference's
+  mean square over 0.5 s (``SUP_XNOISE_SLOW``, ``6 s^2`` for white noise), which a hard
+  stop's acceleration raises only for its tens of ms; the tolerance carries
+  ``force_noise_pa_per_m * sqrt(SUP_XNOISE_SLOW)``, a number of RMS of that share;
 * **position sensor** (1 kHz): a reading outside the stroke or not finite is rejected;
   the second difference of the readings is the piston's acceleration times dt^2,
   physically below ~4e-6 m at 10 A, so its running RMS above ``x_noise_m`` is noise and
@@ -173,7 +174,7 @@ class SupervisorConfig(NamedTuple):
     force_damping_tol: float
     force_mass_tol: float
     force_gain_tol: float
-    force_noise_sigmas: float
+    force_noise_pa_per_m: float
     x_min_m: float
     x_max_m: float
     x_jump_m: float
@@ -376,7 +377,6 @@ def observe_force(
         scfg.force_damping_tol * damping_n_s_per_m * abs(sup[SUP_OBS + 1])
         + scfg.force_mass_tol * mass_kg * abs(acc_x)
         + scfg.force_gain_tol * abs(sup[SUP_OBS + 2])
-        + scfg.force_noise_sigmas * mass_kg * w * w * np.sqrt(sup[SUP_XNOISE_SLOW] / 6.0)
     ) / area_m2
     sup[SUP_PFORCE] = (
         sup[SUP_OBS + 2]
@@ -414,7 +414,10 @@ def check_consistency(
     if scfg.enabled == 0.0:
         return
     p_filtered = sup[SUP_OBS + 4]
-    tolerance = scfg.force_thr_pa + scfg.force_rel * abs(p_filtered) + sup[SUP_FTOL]
+    tolerance = (
+        scfg.force_thr_pa + scfg.force_rel * abs(p_filtered) + sup[SUP_FTOL]
+        + scfg.force_noise_pa_per_m * np.sqrt(sup[SUP_XNOISE_SLOW])
+    )
     position_doubtful = (int(sup[SUP_EVID]) | int(sup[SUP_FAULT])) & FAULT_POSITION
     if operative and position_doubtful == 0 and abs(p_filtered - sup[SUP_PFORCE]) > tolerance:
         # (a bad position reading spoils the observer: it says nothing about the pressure)
