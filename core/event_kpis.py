@@ -5,9 +5,10 @@ the means are taken with NumPy's own pairwise summation (:func:`pairwise_sum`, t
 algorithm of ``numpy.add.reduce`` on a contiguous float64 array: blocks of 128 summed
 in 8 interleaved partial sums, halves of longer runs summed separately), the maxima and
 the delay's arg-min propagate NaN as ``numpy.max`` and ``numpy.argmin`` do, and every
-other expression keeps NumPy's order of operations. A stint's 150 events cost about a
-millisecond here against 25 ms for the same definition written with one NumPy call
-per lag (the delay's 21 shifted means per event).
+other expression keeps NumPy's order of operations. A 5-lap stint's events cost 2–5 ms
+of CPU here (a shared machine, load 4–7) against 15 ms for the same definition written
+with one NumPy call per lag (the delay's 21 shifted means per event), which also grew
+with ticks × events.
 """
 
 from __future__ import annotations
@@ -63,9 +64,24 @@ _COMBINE = -1  # task marker of pairwise_sum: add the two sums on top of the sta
 @njit(cache=True)
 def pairwise_sum(a: np.ndarray, lo: int, n: int) -> float:
     """Sum of ``a[lo:lo + n]`` as ``numpy.sum`` computes it on a contiguous float64 array
-    (the same additions in the same order): a run longer than 128 values is the sum of
-    its halves (the first rounded down to a multiple of 8), each summed so; written with
-    explicit stacks, since numba cannot cache a recursive function."""
+    (the same additions in the same order).
+
+    A run longer than 128 values is the sum of its halves (the first rounded down to a
+    multiple of 8), each summed so; written with explicit stacks, since numba cannot
+    cache a recursive function.
+
+    Parameters
+    ----------
+    a : ndarray of float64, 1-D
+        The values.
+    lo, n : int
+        First index and length of the run summed, ``n >= 0``.
+
+    Returns
+    -------
+    float
+        The sum, bit for bit ``numpy.sum(a[lo:lo + n])``.
+    """
     if n <= _PAIRWISE_BLOCK:
         return _block_sum(a, lo, n)
     tasks = np.empty((192, 2), np.int64)  # (lo, n) to sum, or (_COMBINE, 0); depth < 64

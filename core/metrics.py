@@ -286,6 +286,17 @@ def braking_events(telemetry: Telemetry) -> list[BrakingEvent]:
     between ticks; NaN for an event of fewer than 3 ticks). The figures are computed in
     one compiled pass (:func:`bbw.core.event_kpis.event_kpis`), identical to the NumPy
     definition.
+
+    Parameters
+    ----------
+    telemetry : Telemetry
+        A run's telemetry; its ``event`` column numbers the events (negative: none).
+
+    Returns
+    -------
+    list of BrakingEvent
+        One per event index, in index order; empty for a run of fewer than 2 ticks or
+        without an event.
     """
     t = telemetry["t_s"]
     if len(t) < 2:

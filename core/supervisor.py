@@ -22,10 +22,12 @@ independent view of the same quantity:
   the encoder noise's share, below) flags an offset or drift that no single reading
   shows. The filter's acceleration passes the reading through with gain ``w^2``, so an
   encoder noise of RMS ``s`` reaches the inferred pressure as ``M w^2 s / A`` RMS
-  (0.4 bar at 2 µm on the nominal model). ``s`` is read from the second difference's
-  mean square over 0.5 s (``SUP_XNOISE_SLOW``, ``6 s^2`` for white noise), which a hard
-  stop's acceleration raises only for its tens of ms; the tolerance carries
-  ``force_noise_pa_per_m * sqrt(SUP_XNOISE_SLOW)``, a number of RMS of that share;
+  (0.4 bar at 2 µm on the nominal model). ``s`` (m) is read from the second
+  difference's mean square over 0.5 s (``SUP_XNOISE_SLOW``: six times ``s`` squared for
+  white noise), which a hard stop's acceleration raises only for its tens of ms; the
+  tolerance carries ``force_noise_pa_per_m * sqrt(SUP_XNOISE_SLOW)``, a number of RMS of
+  that share. The mean starts at zero, and the check runs only past the dead zone: a run
+  starts at rest, and its first approach gives the mean tens of ms of readings;
 * **position sensor** (1 kHz): a reading outside the stroke or not finite is rejected;
   the second difference of the readings is the piston's acceleration times dt^2,
   physically below ~4e-6 m at 10 A, so its running RMS above ``x_noise_m`` is noise and

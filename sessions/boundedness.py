@@ -217,7 +217,13 @@ def map_change_detected(telemetry: Telemetry, hold_s: float) -> bool:
     its first tick's, or within ``hold_s`` (``supervisor.hold_s``, how long a fault stays
     active after its evidence) after it? Then the supervisor saw a real change of the
     plant, and ``False`` when no map change was flagged or one was flagged on an unchanged
-    map (a false alarm). Real data carries no true map (NaN): nothing is excused there."""
+    map (a false alarm). Real data carries no true map (NaN): nothing is excused there.
+
+    The comparison with the first tick's map suits runs whose map changes in steps and
+    comes back (the ``knock-off`` scenario, the only one of the campaign's scenarios whose
+    map changes). Under a continuous drift (a ``stint``'s temperature and wear) nearly
+    every tick differs from the first, so nearly every flag would be excused: do not use it
+    there."""
     fault = telemetry["fault"]
     flagged = np.isfinite(fault) & ((np.nan_to_num(fault).astype(np.int64) & FAULT_MAP) != 0)
     if not flagged.any():

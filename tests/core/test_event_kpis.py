@@ -110,7 +110,9 @@ def test_event_kpis_are_the_numpy_definition_on_noisy_events() -> None:
     lengths = [int(n) for n in rng.integers(3, 700, 25)] + [1, 2, 3, 4, 23]
     events = _assert_identical(_telemetry(*_events_with_noise(rng, lengths)))
     assert len(events) == len(lengths)
-    # the delay found is the 3-tick (15 ms) lag of the measurement, on the long events
+    # the delay found is the 3-tick (15 ms) lag of the measurement, on the long events,
+    # within half a tick (2.5 ms): the parabolic refinement between ticks on a noisy mean
+    # squared difference moves it by less than that
     long_delays = [e.delay_ms for e, n in zip(events, lengths, strict=True) if n > 200]
     assert np.allclose(long_delays, 15.0, atol=2.5), long_delays
     # events of 1 or 2 ticks have no shift to search

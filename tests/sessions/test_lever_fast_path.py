@@ -61,9 +61,9 @@ def _fast_chunks(path: Path) -> list[bool]:
             continue
         clean = clean_lever_rows(batch, state)
         taken.append(clean is not None)
-        if clean is None:  # what the general path would have kept
-            values, present = np.full((len(batch), 3), np.nan), 3
-            values[:, 0] = np.arange(state.first, state.first + len(batch))
+        if clean is None:  # what the general path keeps: the payloads' own times
+            values, present = np.full((len(batch), 3), np.nan), 2
+            values[:, 0] = [json.loads(p)["t_s"] for p in batch.payloads()]
         else:
             values, present = clean
         state = LeverChunkState(state.first + len(batch), values[0, 0] if not state.first
@@ -132,7 +132,9 @@ def test_foreign_layouts_and_awkward_numbers_fall_back_with_the_same_result(
         payloads[k] = b'{"t_s":%r,"p_ref_bar":%s}' % (float(t_s[k]), p_text)
     odd = _compact_mcap(tmp_path / "odd.mcap", payloads)
     taken = _fast_chunks(odd)
-    assert not all(taken) and any(taken)
+    # the chunks of the exponent and the 17 digits fall back (-0.0 the fast conversion
+    # takes), and the fast path takes the chunks after each again
+    assert taken.count(False) == 3 and taken[-1], taken
     for path in (foreign, odd):
         _assert_same(*_both(path))
     assert _both(odd)[0].p_ref_bar[250] == 0.1 + 0.2

@@ -130,11 +130,17 @@ def test_a_map_change_flag_is_a_detection_only_while_the_plant_s_map_differs() -
     assert not bnd.map_change_detected(tel, hold_s)  # nothing flagged
     flagged = (t >= 0.65) & (t < 0.95)  # during the change and 50 ms after
     assert bnd.map_change_detected(altered(tel, "fault", float(FAULT_MAP), flagged), hold_s)
-    late = (t >= 0.65) & (t < 1.05)  # 150 ms after: longer than the hold
+    # the hold's edge: the last tick of the change is 0.895 s, 20 ticks (100 ms) more
+    # reach 0.995 s, and the tick after is not excused
+    edge = (t >= 0.65) & (t < 1.0)
+    assert bnd.map_change_detected(altered(tel, "fault", float(FAULT_MAP), edge), hold_s)
+    late = (t >= 0.65) & (t < 1.004)
     assert not bnd.map_change_detected(altered(tel, "fault", float(FAULT_MAP), late), hold_s)
-    # another fault during the change does not make a map change of it
-    other = altered(tel, "fault", float(FAULT_PRESSURE), flagged)
-    assert not bnd.map_change_detected(other, hold_s)
+    # the map bit is what counts: with a pressure fault beside it, still the change
+    both = altered(tel, "fault", float(FAULT_MAP | FAULT_PRESSURE), flagged)
+    assert bnd.map_change_detected(both, hold_s)
+    assert not bnd.map_change_detected(altered(tel, "fault", float(FAULT_PRESSURE), flagged),
+                                       hold_s)
     # real data has no true map: a flag there is never excused
     unknown = altered(altered(tel, "a_true_bar_per_mm2", np.nan, t >= 0.0), "fault",
                       float(FAULT_MAP), flagged)

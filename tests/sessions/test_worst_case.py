@@ -16,7 +16,9 @@ import bbw.sessions.uncertainty as unc
 import bbw.sessions.worst_case as wc
 from bbw.core.params import Params, with_overrides
 from bbw.core.simulation import PRESSURE_RATE_HZ
+from bbw.core.supervisor import FAULT_MAP
 from bbw.core.telemetry import COLUMN_INDEX, COLUMNS, Telemetry
+from bbw.sessions.batch import LapJob
 from bbw.sessions.cli.analyze import add_parser
 from bbw.sessions.io.telemetry_mcap import read_telemetry_mcap
 from bbw.sessions.scenarios import get_scenario
@@ -225,6 +227,22 @@ def test_run_figures_measure_a_scenario_run_as_the_campaign_does() -> None:
 # --- the table -----------------------------------------------------------------------------
 
 
+def test_a_knock_off_flagged_as_a_map_change_is_a_detection_not_a_fault() -> None:
+    """U's #172 (seed 0; a x1.76, b x0.51) flags the knock-off's dilated map as a map
+    change: the worker keeps it out of the fault mask and marks the detection, which the
+    campaign lists apart; the same flag on an unchanged map stays a fault."""
+    plant = unc.campaign_plants(unc.U, 300, 0)[172]
+    grid = dict(plant.overrides(unc.U, Params().plant))
+    doc = wc.worst_case_task(LapJob(scenario="knock-off", overrides={}, grid_point=grid)
+                             ).result_json["worst_case"]
+    assert doc["faults_detected"] == 0 and doc["map_change_detected"] is True
+    records = [(172, doc), (3, {**doc, "map_change_detected": False,
+                                "faults_detected": FAULT_MAP})]
+    assert wc.map_change_plants(records) == [172]
+    assert wc.fault_plants({k: int(d["faults_detected"]) for k, d in records}) == {
+        "map_change": [3]}
+
+
 def test_worst_rows_pick_the_worst_plant_and_count_the_misses() -> None:
     figures = {
         0: {"rise_5_10_ms": 21.0, "bandwidth_hz": 30.0, "peak_db": 0.5},
@@ -287,6 +305,7 @@ def test_the_campaign_over_u_reports_the_nominal_plant_and_the_corners(capsys, t
         assert session is not None and session.endswith(f"__plant{plant:04d}.mcap")
         assert read_telemetry_mcap(session).session["scenario"] in wc.SCENARIOS
     assert status in (EXIT_OK, EXIT_FAILED) and doc["plants"] == 17 and not doc["failures"]
+    assert isinstance(doc["map_changes_detected_on_plants"], list)
     assert status == (EXIT_OK if doc["targets_met"] else EXIT_FAILED)
     rows = {(f["key"], f["label"]): f for f in doc["figures"]}
     by_key = {k: f for (k, _), f in rows.items()}
