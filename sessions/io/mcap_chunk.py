@@ -130,8 +130,9 @@ def walk_records(data: np.ndarray, max_messages: int) -> tuple[int, int, dict[st
         of each Channel record, all int64.
     """
     # one pass into arrays as long as the data allows: every record is at least 9 bytes,
-    # a message at least 9 + its header (a shorter one stops the walk), so no more fit;
-    # np.empty commits only the entries written
+    # a message at least 9 + its header (a shorter one stops the walk), so no more fit.
+    # That reserves about 2.8x the chunk's bytes (at most mcap_scan.MAX_CHUNK_BYTES): with
+    # Linux's default overcommit only the pages of the entries written become resident
     message_bound = min(len(data) // (9 + _MESSAGE_HEADER_BYTES), max(max_messages, 0))
     messages = [np.empty(message_bound, dtype=np.int64) for _ in range(4)]
     channels = [np.empty(len(data) // 9, dtype=np.int64) for _ in range(2)]
