@@ -22,7 +22,7 @@ from __future__ import annotations
 import math
 from collections.abc import Iterator
 from dataclasses import dataclass, replace
-from typing import Any, NamedTuple
+from typing import NamedTuple
 
 import numpy as np
 
@@ -264,6 +264,12 @@ def generate_lap(
         raise TypeError(f"rng={rng!r} must be a numpy.random.Generator")
     profile, bar_per_mps2 = _lap_setup(track, rate_hz, limits)
     lever = _lever(profile, rider, rng, rate_hz, bar_per_mps2)
+    return _trace(lever, profile, track, lap_index, rider)
+
+
+def _trace(lever: LapLever, profile: SpeedProfile, track: Track, lap_index: int,
+           rider: Rider) -> LapTrace:
+    """The :class:`LapTrace` of a lap's lever: its distance and speed on ``profile``."""
     distance_m, speed_m_per_s = profile_at(profile, lever.t_s, lever.lap_time_s)
     return LapTrace(
         lever.t_s, lever.p_ref_bar, lever.braking_events, lever.lap_time_s, track.name,
@@ -392,11 +398,10 @@ def iter_stint(
 ) -> Iterator[LapTrace]:
     """The laps of :func:`generate_stint`, each generated when it is asked for (a long
     stint holds one lap at a time). The arguments are checked at the call."""
-    rngs = _stint_rngs(laps, seed)
-    if isinstance(track, str):
-        track = load_track(track)
-    options: dict[str, Any] = {"rider": rider, "rate_hz": rate_hz, "limits": limits}
-    return (generate_lap(track, lap_index=k, rng=g, **options) for k, g in enumerate(rngs))
+    track, rngs = _stint_start(track, laps, seed)
+    profile, bar_per_mps2 = _lap_setup(track, rate_hz, limits)
+    return (_trace(_lever(profile, rider, g, rate_hz, bar_per_mps2), profile, track, k, rider)
+            for k, g in enumerate(rngs))
 
 
 def iter_stint_levers(
@@ -411,9 +416,7 @@ def iter_stint_levers(
     """The levers of the laps of :func:`iter_stint` (the same values), without their
     distance and speed, which are not computed: what a simulated stint needs. The
     arguments are checked at the call."""
-    rngs = _stint_rngs(laps, seed)
-    if isinstance(track, str):
-        track = load_track(track)
+    track, rngs = _stint_start(track, laps, seed)
     profile, bar_per_mps2 = _lap_setup(track, rate_hz, limits)
     return (_lever(profile, rider, g, rate_hz, bar_per_mps2) for g in rngs)
 
@@ -422,18 +425,20 @@ def stint_lap_times_s(
     track: Track | str, *, laps: int, rider: Rider, seed: int, limits: BikeLimits | None = None
 ) -> list[float]:
     """Lap times (s) of the laps :func:`generate_stint` gives, without generating them."""
-    rngs = _stint_rngs(laps, seed)
-    if isinstance(track, str):
-        track = load_track(track)
+    track, rngs = _stint_start(track, laps, seed)
     lap_time_s = speed_profile(track, limits or BikeLimits()).lap_time_s
     return [float(lap_time_s * _lap_time_scale(rider, g)) for g in rngs]
 
 
-def _stint_rngs(laps: int, seed: int) -> list[np.random.Generator]:
-    """The generators of a stint's laps: lap ``k`` draws from the ``k``-th child seed."""
+def _stint_start(
+    track: Track | str, laps: int, seed: int
+) -> tuple[Track, list[np.random.Generator]]:
+    """The stint's track (loaded by name) and the generators of its laps: lap ``k``
+    draws from the ``k``-th child seed."""
     if not (isinstance(laps, int) and laps >= 1):
         raise LapGenError(f"laps={laps!r} must be a positive integer")
-    return [np.random.default_rng(c) for c in np.random.SeedSequence(seed).spawn(laps)]
+    rngs = [np.random.default_rng(c) for c in np.random.SeedSequence(seed).spawn(laps)]
+    return (load_track(track) if isinstance(track, str) else track), rngs
 
 
 def _clip(value: float, low: float, high: float) -> float:
